@@ -1,0 +1,1 @@
+"""The closet command line."""

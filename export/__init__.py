@@ -1,0 +1,1 @@
+"""Export to TorchScript and ONNX bundles."""

@@ -1,0 +1,215 @@
+"""SMPL-X pose parameters as the wire sees them: parsing and validation in plain numpy (no torch).
+
+The field names are those of SMPL-X / AMASS and are part of the public contract::
+
+    global_orient (3), body_pose (63 or 21x3; SMPL's 69 or 23x3 is accepted for SMPL bodies),
+    left_hand_pose (45 or 15x3), right_hand_pose (45 or 15x3), jaw_pose (3), leye_pose (3),
+    reye_pose (3), transl (3), betas (S), expression (E)
+
+Axis-angle in radians; omitted fields are zero. A batch is a leading dimension on every field, or a list
+of single poses (see :func:`parse_pose_batch`). Used by the CLI, the data tools and the service alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+#: field -> number of 3-vectors (None: free length, i.e. betas/expression)
+POSE_FIELDS: dict[str, int | None] = {
+    "global_orient": 1,
+    "body_pose": 21,
+    "left_hand_pose": 15,
+    "right_hand_pose": 15,
+    "jaw_pose": 1,
+    "leye_pose": 1,
+    "reye_pose": 1,
+    "transl": 1,
+    "betas": None,
+    "expression": None,
+}
+#: AMASS ``poses`` (B, 165) layout: global, body, jaw, eyes, hands (SMPL-X joint order)
+AMASS_SLICES = {
+    "global_orient": (0, 3),
+    "body_pose": (3, 66),
+    "jaw_pose": (66, 69),
+    "leye_pose": (69, 72),
+    "reye_pose": (72, 75),
+    "left_hand_pose": (75, 120),
+    "right_hand_pose": (120, 165),
+}
+
+
+class PoseError(ValueError):
+    """A pose that cannot be used; the message names the field and the problem."""
+
+
+@dataclass
+class SMPLXPose:
+    """A batch of SMPL-X parameters, float32 numpy arrays with leading batch size ``B``.
+
+    Shapes: ``global_orient (B,3)``, ``body_pose (B,J_body,3)`` with J_body 21 (or 23 for SMPL),
+    ``left_hand_pose``/``right_hand_pose (B,15,3)``, ``jaw_pose``/``leye_pose``/``reye_pose (B,3)``,
+    ``transl (B,3)``, ``betas (B,S)``, ``expression (B,E)`` (S, E may be 0).
+    """
+
+    global_orient: np.ndarray
+    body_pose: np.ndarray
+    left_hand_pose: np.ndarray
+    right_hand_pose: np.ndarray
+    jaw_pose: np.ndarray
+    leye_pose: np.ndarray
+    reye_pose: np.ndarray
+    transl: np.ndarray
+    betas: np.ndarray = field(default_factory=lambda: np.zeros((1, 0), np.float32))
+    expression: np.ndarray = field(default_factory=lambda: np.zeros((1, 0), np.float32))
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.global_orient.shape[0])
+
+    @classmethod
+    def zeros(cls, batch_size: int = 1, body_joints: int = 21) -> "SMPLXPose":
+        return parse_pose({}, batch_size=batch_size, body_joints=body_joints)
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __getitem__(self, idx) -> "SMPLXPose":
+        sl = idx if isinstance(idx, slice) else slice(idx, idx + 1)
+        return SMPLXPose(**{k: v[sl] for k, v in self.as_dict().items()})
+
+
+def _to_float32(name: str, value) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise PoseError(f"{name}: not an array of numbers ({exc})") from None
+    if arr.dtype == object:
+        raise PoseError(f"{name}: ragged or non-numeric array")
+    out = arr.astype(np.float32)
+    if not np.isfinite(out).all():  # checked after the cast: float64 beyond float32 range becomes inf
+        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)")
+    return out
+
+
+def parse_pose(params: dict, batch_size: int | None = None, body_joints: int = 21) -> SMPLXPose:
+    """Validate one pose dict (fields optionally batched) into an :class:`SMPLXPose`.
+
+    Args:
+        params: mapping of SMPL-X field names to arrays/lists; AMASS's ``poses (B,156|165)`` and ``trans``
+            are accepted as well. Unknown keys are an error.
+        batch_size: expected batch size; inferred from the fields when None (1 for unbatched fields).
+        body_joints: 21 for SMPL-X/SMPL-H, 23 when the body model is SMPL.
+    """
+    if not isinstance(params, dict):
+        raise PoseError("pose must be an object of named fields")
+    params = dict(params)
+    if "poses" in params:  # AMASS layout
+        poses = _to_float32("poses", params.pop("poses"))
+        if poses.ndim == 1:
+            poses = poses[None]
+        if poses.ndim != 2 or poses.shape[1] not in (156, 165):
+            raise PoseError(f"poses: expected (B,165) SMPL-X or (B,156) SMPL-H layout, got {poses.shape}")
+        slices = dict(AMASS_SLICES)
+        if poses.shape[1] == 156:  # SMPL-H: no jaw/eyes
+            slices = {"global_orient": (0, 3), "body_pose": (3, 66), "left_hand_pose": (66, 111), "right_hand_pose": (111, 156)}
+        for k, (a, b) in slices.items():
+            if k in params:
+                raise PoseError(f"{k}: given both directly and inside 'poses'")
+            params[k] = poses[:, a:b]
+    if "trans" in params:
+        if "transl" in params:
+            raise PoseError("give 'transl' or 'trans', not both")
+        params["transl"] = params.pop("trans")
+    unknown = sorted(set(params) - set(POSE_FIELDS))
+    if unknown:
+        raise PoseError(f"unknown pose field(s): {', '.join(unknown)}; known: {', '.join(POSE_FIELDS)}")
+
+    counts = dict(POSE_FIELDS, body_pose=body_joints)
+    arrays: dict[str, np.ndarray] = {}
+    for name, count in counts.items():
+        if name not in params or params[name] is None:
+            continue
+        arr = _to_float32(name, params[name])
+        if count is None:  # betas / expression: (S,) or (B,S)
+            if arr.ndim == 1:
+                arr = arr[None]
+            if arr.ndim != 2:
+                raise PoseError(f"{name}: expected (S,) or (B,S), got shape {arr.shape}")
+        else:
+            n = 3 * count
+            if arr.ndim >= 1 and arr.shape[-1] == 3 and arr.ndim >= 2 and arr.shape[-2] == count and count > 1:
+                arr = arr.reshape(arr.shape[:-2] + (n,))
+            if arr.ndim == 1:
+                arr = arr[None]
+            if arr.ndim != 2 or arr.shape[1] != n:
+                want = f"[{n}]" if count == 1 else f"[{n}] or [{count}][3]"
+                raise PoseError(f"{name}: expected {want} (optionally batched), got shape {list(np.shape(params[name]))}")
+            arr = arr.reshape(arr.shape[0], count, 3) if count > 1 else arr
+        arrays[name] = arr
+
+    sizes = {a.shape[0] for a in arrays.values()} - {1}
+    if len(sizes) > 1:
+        raise PoseError(f"fields disagree on the batch size: {sorted(sizes)}")
+    B = sizes.pop() if sizes else 1
+    if batch_size is not None:
+        if B not in (1, batch_size):
+            raise PoseError(f"expected batch size {batch_size}, got {B}")
+        B = batch_size
+    if B < 1:
+        raise PoseError("empty batch")
+
+    out = {}
+    for name, count in counts.items():
+        if name in arrays:
+            arr = arrays[name]
+            out[name] = np.ascontiguousarray(np.broadcast_to(arr, (B,) + arr.shape[1:]))
+        elif count is None:
+            out[name] = np.zeros((B, 0), np.float32)
+        else:
+            out[name] = np.zeros((B, count, 3) if count > 1 else (B, 3), np.float32)
+    return SMPLXPose(**out)
+
+
+def parse_pose_batch(items, body_joints: int = 21) -> SMPLXPose:
+    """A list of pose dicts (each unbatched or batched) -> one concatenated :class:`SMPLXPose`."""
+    if isinstance(items, dict):
+        return parse_pose(items, body_joints=body_joints)
+    if not isinstance(items, (list, tuple)) or not items:
+        raise PoseError("poses must be a non-empty list of pose objects")
+    parts = []
+    for i, item in enumerate(items):
+        try:
+            parts.append(parse_pose(item, body_joints=body_joints))
+        except PoseError as exc:
+            raise PoseError(f"poses[{i}]: {exc}") from None
+    for name in ("betas", "expression"):
+        widths = {getattr(p, name).shape[1] for p in parts} - {0}
+        if len(widths) > 1:
+            raise PoseError(f"poses disagree on the length of {name}: {sorted(widths)}")
+        w = widths.pop() if widths else 0
+        for p in parts:
+            if getattr(p, name).shape[1] == 0 and w:
+                setattr(p, name, np.zeros((p.batch_size, w), np.float32))
+    return SMPLXPose(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in POSE_FIELDS})
+
+
+def load_pose_file(path: str, body_joints: int = 21) -> SMPLXPose:
+    """Read SMPL-X parameters from ``.npz`` (named fields or AMASS ``poses``/``trans``) or ``.json``
+    (one object, an object with ``"poses": [...]``, or a list)."""
+    import json
+
+    if str(path).endswith(".json"):
+        with open(path) as fh:
+            data = json.load(fh)
+        if isinstance(data, dict) and isinstance(data.get("poses"), list):
+            return parse_pose_batch(data["poses"], body_joints=body_joints)
+        if isinstance(data, dict) and "pose" in data:
+            data = data["pose"]
+        return parse_pose_batch(data, body_joints=body_joints)
+    with np.load(path, allow_pickle=False) as z:
+        keep = set(POSE_FIELDS) | {"poses", "trans"}
+        data = {k: z[k] for k in z.files if k in keep}
+    return parse_pose(data, body_joints=body_joints)

@@ -1,0 +1,1 @@
+"""Data: packed-format datasets, motions, garments, cloth solve and synthetic scans."""

@@ -1,0 +1,1 @@
+"""The CloSET network: PointNet++ encoders with cached indices, decoders, full model."""

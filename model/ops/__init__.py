@@ -1,0 +1,1 @@
+"""Geometry algorithms written once: rotations, LBS, mesh quantities, surface sampling, local frames."""

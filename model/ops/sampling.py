@@ -1,0 +1,103 @@
+"""Points on a triangle mesh as (face index, barycentric coordinates), and evaluation at those points.
+
+A surface point is ``p = b0 * v[f0] + b1 * v[f1] + b2 * v[f2]`` with ``b >= 0``, ``sum b = 1``. Because the
+point is attached to the mesh, the same ``(face_idx, bary)`` evaluates on the rest mesh, on any posed
+mesh and on any per-vertex quantity (features, skinning weights, local frames) - CloSET's continuous
+surface (Eq. 2).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .mesh import face_areas, vertex_normals
+
+
+def _faces_by_area(vertices: torch.Tensor, faces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Invert the cumulative-area distribution at ``u`` in [0, 1) ``(M,)`` -> face indices ``(M,)``."""
+    areas = face_areas(vertices.double(), faces)
+    cdf = torch.cumsum(areas, 0)
+    cdf = cdf / cdf[-1]
+    return torch.searchsorted(cdf, u.double(), right=True).clamp_max(faces.shape[0] - 1)
+
+
+def _fold_to_triangle(r1: torch.Tensor, r2: torch.Tensor) -> torch.Tensor:
+    """Two uniform numbers in [0,1) -> uniform barycentric coordinates ``(M, 3)`` (parallelogram fold)."""
+    flip = (r1 + r2) > 1.0
+    r1 = torch.where(flip, 1.0 - r1, r1)
+    r2 = torch.where(flip, 1.0 - r2, r2)
+    return torch.stack([1.0 - r1 - r2, r1, r2], -1)
+
+
+def sample_random(
+    vertices: torch.Tensor, faces: torch.Tensor, n: int, seed: int | torch.Generator = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-uniform random points.
+
+    Args:
+        vertices: ``(V, 3)`` mesh (usually the rest template).
+        faces: ``(F, 3)`` long.
+        n: number of points.
+        seed: an int seed or a ``torch.Generator`` (for a fresh draw every training step).
+    Returns:
+        face_idx ``(n,)`` long, bary ``(n, 3)`` float32.
+    """
+    gen = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
+    u = torch.rand(n, generator=gen, dtype=torch.float64)
+    r = torch.rand(n, 2, generator=gen, dtype=torch.float64)
+    fidx = _faces_by_area(vertices, faces, u)
+    return fidx, _fold_to_triangle(r[:, 0], r[:, 1]).float()
+
+
+def sample_fixed(vertices: torch.Tensor, faces: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A deterministic, evenly spread set of ``n`` points (no RNG involved).
+
+    Faces are chosen by stratified inversion of the area CDF at ``(i + 0.5) / n`` and positions inside a
+    face by the R2 low-discrepancy sequence, so the set depends only on the mesh and ``n``.
+    Returns face_idx ``(n,)`` long, bary ``(n, 3)`` float32.
+    """
+    i = torch.arange(n, dtype=torch.float64)
+    fidx = _faces_by_area(vertices, faces, (i + 0.5) / n)
+    g = 1.32471795724474602596  # plastic number: R2 sequence
+    r1 = torch.frac(0.5 + i / g)
+    r2 = torch.frac(0.5 + i / (g * g))
+    return fidx, _fold_to_triangle(r1, r2).float()
+
+
+def interpolate(values: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """Barycentric interpolation of per-vertex values.
+
+    Args:
+        values: ``(..., V, C)``.
+        faces: ``(F, 3)``.
+        face_idx: ``(M,)``; bary: ``(M, 3)``.
+    Returns:
+        ``(..., M, C...)``.
+    """
+    corners = faces[face_idx]  # (M, 3)
+    b = bary.to(values.dtype)[..., None]  # (M, 3, 1)
+    out = values.index_select(-2, corners[:, 0]) * b[:, 0]
+    out = out + values.index_select(-2, corners[:, 1]) * b[:, 1]
+    out = out + values.index_select(-2, corners[:, 2]) * b[:, 2]
+    return out
+
+
+def interpolate_matrices(values: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """Barycentric blend of per-vertex matrices ``(..., V, R, C)`` -> ``(..., M, R, C)``."""
+    flat = values.flatten(-2)
+    return interpolate(flat, faces, face_idx, bary).unflatten(-1, values.shape[-2:])
+
+
+def surface_points(
+    vertices: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions and smooth unit normals at surface points.
+
+    Args:
+        vertices: ``(..., V, 3)``.
+    Returns:
+        points ``(..., M, 3)``, normals ``(..., M, 3)`` (interpolated area-weighted vertex normals).
+    """
+    p = interpolate(vertices, faces, face_idx, bary)
+    n = interpolate(vertex_normals(vertices, faces), faces, face_idx, bary)
+    return p, n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)

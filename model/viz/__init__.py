@@ -1,0 +1,1 @@
+"""Renders to PNG (software point splatting, numpy + Pillow)."""
