@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..ops.lbs import forward_kinematics, skin, vertex_rotations
+from ..ops.lbs import forward_kinematics, rigid_matrix, skin, vertex_rotations
 from ..ops.rotation import axis_angle_to_matrix
 
 
@@ -99,7 +99,7 @@ class BodyModel(torch.nn.Module):
         joints, A = forward_kinematics(rot, j_rest, self.parents)
         if transl is not None:
             joints = joints + transl[:, None]
-            A = torch.cat([A[..., :3, :3], A[..., :3, 3:] + transl[:, None, :, None], A[..., 3:, :]], -2)
+            A = rigid_matrix(A[..., :3, :3], A[..., :3, 3] + transl[:, None])
         verts = skin(v_rest, self.weights, A)
         return BodyOutput(vertices=verts, joints=joints, joint_transforms=A, rest_vertices=v_shaped)
 

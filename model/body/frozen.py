@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .base import BodyModel
 from ..ops.rotation import axis_angle_to_matrix, rotation_between
+from .base import BodyModel
 
 FORMAT = "closet-frozen-body/1"
 ASSETS = Path(__file__).resolve().parent / "assets"

@@ -70,13 +70,13 @@ class SMPLXPose:
         return int(self.global_orient.shape[0])
 
     @classmethod
-    def zeros(cls, batch_size: int = 1, body_joints: int = 21) -> "SMPLXPose":
+    def zeros(cls, batch_size: int = 1, body_joints: int = 21) -> SMPLXPose:
         return parse_pose({}, batch_size=batch_size, body_joints=body_joints)
 
     def as_dict(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
-    def __getitem__(self, idx) -> "SMPLXPose":
+    def __getitem__(self, idx) -> SMPLXPose:
         sl = idx if isinstance(idx, slice) else slice(idx, idx + 1)
         return SMPLXPose(**{k: v[sl] for k, v in self.as_dict().items()})
 
@@ -88,7 +88,8 @@ def _to_float32(name: str, value) -> np.ndarray:
         raise PoseError(f"{name}: not an array of numbers ({exc})") from None
     if arr.dtype == object:
         raise PoseError(f"{name}: ragged or non-numeric array")
-    out = arr.astype(np.float32)
+    with np.errstate(over="ignore"):
+        out = arr.astype(np.float32)
     if not np.isfinite(out).all():  # checked after the cast: float64 beyond float32 range becomes inf
         raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)")
     return out
@@ -165,7 +166,7 @@ def parse_pose(params: dict, batch_size: int | None = None, body_joints: int = 2
     for name, count in counts.items():
         if name in arrays:
             arr = arrays[name]
-            out[name] = np.ascontiguousarray(np.broadcast_to(arr, (B,) + arr.shape[1:]))
+            out[name] = np.broadcast_to(arr, (B,) + arr.shape[1:]).copy()
         elif count is None:
             out[name] = np.zeros((B, 0), np.float32)
         else:
@@ -213,3 +214,36 @@ def load_pose_file(path: str, body_joints: int = 21) -> SMPLXPose:
         keep = set(POSE_FIELDS) | {"poses", "trans"}
         data = {k: z[k] for k in z.files if k in keep}
     return parse_pose(data, body_joints=body_joints)
+
+
+def preset_poses() -> dict[str, SMPLXPose]:
+    """A few named SMPL-X poses for looking at a body: ``zero`` (T-pose), ``arms_down``, ``walk``, ``squat``."""
+    out = {}
+    out["zero"] = SMPLXPose.zeros(1)
+    p = SMPLXPose.zeros(1)
+    p.body_pose[0, 15] = [0.0, 0.0, -1.3]  # left shoulder down
+    p.body_pose[0, 16] = [0.0, 0.0, 1.3]  # right shoulder down
+    out["arms_down"] = p
+    w = SMPLXPose.zeros(1)
+    w.body_pose[0, 15] = [0.4, 0.0, -1.3]  # arms down, swinging opposite to the legs
+    w.body_pose[0, 16] = [-0.4, 0.0, 1.3]
+    w.body_pose[0, 0] = [-0.5, 0.0, 0.0]  # left hip forward
+    w.body_pose[0, 1] = [0.35, 0.0, 0.0]  # right hip back
+    w.body_pose[0, 3] = [0.25, 0.0, 0.0]  # knees
+    w.body_pose[0, 4] = [0.6, 0.0, 0.0]
+    w.body_pose[0, 17] = [0.0, -0.3, 0.0]  # elbows
+    w.body_pose[0, 18] = [0.0, 0.3, 0.0]
+    out["walk"] = w
+    s = SMPLXPose.zeros(1)
+    s.body_pose[0, 0] = [-1.5, 0.0, 0.15]  # hips flexed, slightly apart
+    s.body_pose[0, 1] = [-1.5, 0.0, -0.15]
+    s.body_pose[0, 3] = [2.0, 0.0, 0.0]  # knees
+    s.body_pose[0, 4] = [2.0, 0.0, 0.0]
+    s.body_pose[0, 6] = [-0.4, 0.0, 0.0]  # ankles
+    s.body_pose[0, 7] = [-0.4, 0.0, 0.0]
+    s.body_pose[0, 15] = [0.0, -1.3, 0.0]  # arms forward
+    s.body_pose[0, 16] = [0.0, 1.3, 0.0]
+    s.global_orient[0] = [0.3, 0.0, 0.0]  # lean forward
+    s.transl[0] = [0.0, -0.45, 0.0]
+    out["squat"] = s
+    return out

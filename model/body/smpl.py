@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..ops.rotation import axis_angle_to_matrix
 from .base import BodyModel
 from .frozen import SMPLX_JOINTS
-from ..ops.rotation import axis_angle_to_matrix
 
 REQUIRED = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table")
 SMPL_JOINTS = SMPLX_JOINTS[:22] + ["left_hand", "right_hand"]

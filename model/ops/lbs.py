@@ -15,7 +15,7 @@ ONNX; the only Python loop is over the (constant) joint tree.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

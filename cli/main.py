@@ -1,0 +1,21 @@
+"""``closet``: the command line. Sub-commands live in their own modules and import heavy parts lazily."""
+
+from __future__ import annotations
+
+import typer
+
+from .body import app as body_app
+
+app = typer.Typer(help="CloSET: clothed humans as point clouds on a body surface (train, export, serve).",
+                  no_args_is_help=True, add_completion=False)
+app.add_typer(body_app, name="body")
+
+try:  # sub-apps that arrive with later parts of the pipeline
+    from .data import app as data_app
+
+    app.add_typer(data_app, name="data")
+except ImportError:  # pragma: no cover
+    pass
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,117 @@
+"""Rotations, surface sampling and interpolation, joint-transform recovery."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from closet.model.ops import rotation as rot
+from closet.model.ops.frames import recover_joint_transforms
+from closet.model.ops.lbs import skin
+from closet.model.ops.mesh import face_areas, vertex_normals
+from closet.model.ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random, surface_points
+from scipy.spatial.transform import Rotation
+
+
+def test_rotations_against_scipy():
+    rv = np.random.default_rng(0).normal(size=(500, 3))
+    rv[0] = 0.0
+    rv[1] = [1e-9, 0, 0]
+    rv[2] = [np.pi - 1e-4, 0, 0]
+    R = rot.axis_angle_to_matrix(torch.as_tensor(rv))
+    assert np.abs(R.numpy() - Rotation.from_rotvec(rv).as_matrix()).max() < 1e-12
+    back = rot.matrix_to_axis_angle(R)
+    assert np.abs(rot.axis_angle_to_matrix(back).numpy() - R.numpy()).max() < 1e-9
+    q = rot.matrix_to_quaternion(R).numpy()
+    ref = Rotation.from_matrix(R.numpy()).as_quat()[:, [3, 0, 1, 2]]
+    ref *= np.sign(ref[:, :1] + 1e-300)
+    assert np.abs(np.abs(q) - np.abs(ref)).max() < 1e-9
+    assert np.abs(rot.quaternion_to_matrix(torch.as_tensor(q)).numpy() - R.numpy()).max() < 1e-9
+    a, b = torch.tensor([[0.3, -1.0, 0.2]], dtype=torch.float64), torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+    Rab = rot.rotation_between(a, b)
+    assert torch.allclose(Rab @ (a / a.norm())[..., None], b[..., None], atol=1e-12)
+
+
+def test_gradient_finite_at_zero_rotation():
+    x = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
+    rot.axis_angle_to_matrix(x).sum().backward()
+    assert torch.isfinite(x.grad).all()
+
+
+def _two_triangles():
+    v = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 0], [0, 3, 0]], dtype=torch.float64)
+    f = torch.tensor([[0, 1, 2], [0, 3, 4]])  # areas 0.5 and 4.5 (overlapping, fine for sampling)
+    return v, f
+
+
+def test_random_sampling_is_area_uniform_and_seeded():
+    v, f = _two_triangles()
+    fi, b = sample_random(v, f, 200_000, seed=3)
+    frac = (fi == 1).double().mean().item()
+    assert abs(frac - 0.9) < 0.005
+    assert torch.all(b >= 0) and torch.allclose(b.sum(-1), torch.ones(len(b)), atol=1e-6)
+    fi2, b2 = sample_random(v, f, 200_000, seed=3)
+    assert torch.equal(fi, fi2) and torch.equal(b, b2)
+    fi3, _ = sample_random(v, f, 200_000, seed=4)
+    assert not torch.equal(fi, fi3)
+    # uniform inside a face: mean of the barycentric coordinates is (1/3, 1/3, 1/3)
+    assert torch.allclose(b.double().mean(0), torch.full((3,), 1 / 3, dtype=torch.float64), atol=3e-3)
+
+
+def test_fixed_sampling_deterministic_and_even():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v, f = torch.as_tensor(sphere.vertices), torch.as_tensor(sphere.faces)
+    fi, b = sample_fixed(v, f, 5000)
+    fi2, b2 = sample_fixed(v, f, 5000)
+    assert torch.equal(fi, fi2) and torch.equal(b, b2)
+    counts = torch.bincount(fi, minlength=len(f)).double()
+    expected = face_areas(v, f) / face_areas(v, f).sum() * 5000
+    assert (counts - expected).abs().max() <= 1.0 + 1e-9, "stratified: every face within one point of its share"
+
+
+def test_interpolation_against_direct_evaluation():
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v, f = torch.as_tensor(sphere.vertices), torch.as_tensor(sphere.faces)
+    fi, b = sample_random(v, f, 1000, seed=0)
+    # a linear field is reproduced exactly by barycentric interpolation of its vertex values
+    A = torch.tensor([[1.0, 2.0], [-0.5, 0.3], [0.25, 4.0]], dtype=torch.float64)
+    vals = v @ A + 0.7  # (V, 2)
+    pts = interpolate(v, f, fi, b)
+    assert torch.allclose(interpolate(vals, f, fi, b), pts @ A + 0.7, atol=1e-6)
+    # batch dims and corner coordinates
+    corner = torch.tensor([[1.0, 0.0, 0.0]]).expand(len(f), 3)
+    allf = torch.arange(len(f))
+    assert torch.allclose(interpolate(vals[None].expand(3, -1, -1), f, allf, corner)[1], vals[f[:, 0]])
+    mats = torch.randn(len(v), 3, 3, dtype=torch.float64)
+    m = interpolate_matrices(mats, f, fi, b)
+    direct = sum(b[:, k, None, None].double() * mats[f[fi, k]] for k in range(3))
+    assert torch.allclose(m, direct, atol=1e-6)
+    p, n = surface_points(v, f, fi, b)
+    radial = p / p.norm(dim=-1, keepdim=True)
+    assert ((n * radial).sum(-1) > 0.99).all(), "sphere normals point outwards"
+    vn = vertex_normals(v, f)
+    assert ((vn * v).sum(-1) > 0.99).all()
+
+
+@pytest.mark.parametrize("spec", ["anny-10pc", "anny"])
+def test_recovered_transforms_reproduce_lbs_vertices(spec):
+    from closet.model.body import load_body_model
+
+    body = load_body_model(spec).double()
+    g = torch.Generator().manual_seed(0)
+    pose = torch.randn(2, body.num_joints, 3, dtype=torch.float64, generator=g) * 0.5
+    out = body(pose, transl=torch.randn(2, 3, dtype=torch.float64, generator=g))
+    A = recover_joint_transforms(out.vertices.float().numpy(), body.rest_vertices.numpy(), body.weights.numpy(), body.parents)
+    A = torch.as_tensor(A)
+    assert (skin(body.rest_vertices, body.weights, A) - out.vertices).abs().max() < 1e-5
+    # the same local frames as from pose parameters (POP vtransf)
+    assert (body.vertex_frames(A) - body.vertex_frames(out.joint_transforms)).abs().max() < 1e-4
+    R = A[..., :3, :3]
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-9)
+
+
+def test_recover_rejects_wrong_vertex_count(small_body):
+    with pytest.raises(ValueError, match="posed vertices must be"):
+        recover_joint_transforms(np.zeros((10, 3)), small_body.rest_vertices.numpy(), small_body.weights.numpy(),
+                                 small_body.parents)
