@@ -1,13 +1,13 @@
-"""Body models: the frozen free default (Anny) and the user's SMPL-family files, behind one loader."""
+"""Body models: the frozen free default (Anny) and the user's SMPL-family files, behind one loader.
+
+Attributes are imported lazily so that numpy-only parts (``pose``, ``frozen_format``) can be used
+without importing torch (the serving path).
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-
-from .base import BodyModel, BodyOutput
-from .frozen import FrozenBody, default_asset
-from .smpl import SMPLFamilyBody
 
 __all__ = ["BodyModel", "BodyOutput", "FrozenBody", "SMPLFamilyBody", "load_body_model", "BODY_SPECS"]
 
@@ -18,10 +18,23 @@ BODY_SPECS = {
     "smplx": "the user's SMPL-X .npz, from CLOSET_SMPLX_MODEL (or smplx:/path/to/SMPLX_NEUTRAL.npz)",
 }
 
+_LAZY = {"BodyModel": "base", "BodyOutput": "base", "FrozenBody": "frozen", "SMPLFamilyBody": "smpl"}
 
-def load_body_model(spec: str | os.PathLike | None = None, **kwargs) -> BodyModel:
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(name)
+
+
+def load_body_model(spec: str | os.PathLike | None = None, **kwargs):
     """``None``/``"anny"`` -> default body; ``"anny-10pc"``; ``"smplx"`` (env ``CLOSET_SMPLX_MODEL``) or
-    ``"smplx:PATH"``; or a path to a frozen-format ``.npz`` or an SMPL-family ``.npz``."""
+    ``"smplx:PATH"``; or a path to a frozen-format ``.npz``, an SMPL-family ``.npz`` or a folder holding one."""
+    from .frozen import FrozenBody, default_asset
+    from .smpl import SMPLFamilyBody
+
     s = "anny" if spec is None else str(spec)
     if s == "anny":
         return FrozenBody(default_asset(), **kwargs)

@@ -13,7 +13,6 @@ below it is conjugated, ``L = Q^T L' Q``, so a zero SMPL-X pose gives a T-pose.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +20,8 @@ import torch
 
 from ..ops.rotation import axis_angle_to_matrix, rotation_between
 from .base import BodyModel
+from .frozen_format import FORMAT, read_frozen, save_frozen  # noqa: F401  (re-exported)
 
-FORMAT = "closet-frozen-body/1"
 ASSETS = Path(__file__).resolve().parent / "assets"
 
 #: SMPL-X joint names in SMPL-X order (55)
@@ -67,18 +66,11 @@ class FrozenBody(BodyModel):
         path = Path(path) if path is not None else default_asset()
         if not path.is_file():
             raise FileNotFoundError(f"frozen body file not found: {path}")
-        with np.load(path, allow_pickle=False) as z:
-            if "format" not in z.files or str(z["format"]) != FORMAT:
-                raise ValueError(f"{path}: not a {FORMAT} file")
-            d = {k: z[k] for k in z.files}
+        d = read_frozen(path)
         self.path = str(path)
-        self.info = json.loads(str(d["meta"]))
+        self.info = d["meta"]
         self.name = self.info.get("name", path.stem)
-        V = d["rest_vertices"].shape[0]
-        J = d["parents"].shape[0]
-        w = np.zeros((V, J), np.float64)
-        np.add.at(w, (np.repeat(np.arange(V), d["skin_indices"].shape[1]), d["skin_indices"].reshape(-1)), d["skin_weights"].reshape(-1))
-        w /= w.sum(1, keepdims=True)
+        w = d["weights"]
         self.register_buffer("rest_vertices", torch.as_tensor(d["rest_vertices"], dtype=dtype))
         self.register_buffer("faces", torch.as_tensor(d["faces"].astype(np.int64)))
         self.register_buffer("weights", torch.as_tensor(w, dtype=dtype))
@@ -118,24 +110,3 @@ class FrozenBody(BodyModel):
         )  # (B, 55, 3) SMPL-X order
         rot = axis_angle_to_matrix(full.index_select(1, self.smplx_index))  # (B, J, 3, 3)
         return self.smplx_pre @ rot @ self.smplx_post
-
-
-def save_frozen(path: str | Path, *, rest_vertices, faces, skin_indices, skin_weights, parents, joint_names,
-                rest_joints, rest_joint_frames, meta: dict) -> Path:
-    """Write the frozen format (all arrays; ``meta`` as a JSON string)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        path,
-        format=np.array(FORMAT),
-        rest_vertices=np.asarray(rest_vertices, np.float32),
-        faces=np.asarray(faces, np.int32),
-        skin_indices=np.asarray(skin_indices, np.int16),
-        skin_weights=np.asarray(skin_weights, np.float32),
-        parents=np.asarray(parents, np.int32),
-        joint_names=np.asarray(joint_names, dtype=str),
-        rest_joints=np.asarray(rest_joints, np.float32),
-        rest_joint_frames=np.asarray(rest_joint_frames, np.float32),
-        meta=np.array(json.dumps(meta, sort_keys=True)),
-    )
-    return path

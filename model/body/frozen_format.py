@@ -1,0 +1,55 @@
+"""The frozen-body file format, in plain numpy (the serving path reads it without torch).
+
+One ``.npz`` (no pickles): ``format``, ``rest_vertices (V,3) f32``, ``faces (F,3) i32``, ``skin_indices (V,K) i16``,
+``skin_weights (V,K) f32``, ``parents (J,) i32`` (``parents[0] == -1``), ``joint_names (J,) str``,
+``rest_joints (J,3) f32``, ``rest_joint_frames (J,3,3) f32`` and ``meta`` (a JSON string: name, source,
+licence, phenotype, frame).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "closet-frozen-body/1"
+
+
+def read_frozen(path: str | Path) -> dict:
+    """Read a frozen body: the stored arrays plus ``weights (V,J) float64`` (dense, rows sum to 1) and
+    ``meta`` parsed into a dict. Raises ``ValueError`` for other files."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        if "format" not in z.files or str(z["format"]) != FORMAT:
+            raise ValueError(f"{path}: not a {FORMAT} file")
+        d = {k: z[k] for k in z.files}
+    V, J = d["rest_vertices"].shape[0], d["parents"].shape[0]
+    w = np.zeros((V, J), np.float64)
+    K = d["skin_indices"].shape[1]
+    np.add.at(w, (np.repeat(np.arange(V), K), d["skin_indices"].reshape(-1).astype(np.int64)), d["skin_weights"].reshape(-1))
+    w /= w.sum(1, keepdims=True)
+    d["weights"] = w
+    d["meta"] = json.loads(str(d["meta"]))
+    return d
+
+
+def save_frozen(path: str | Path, *, rest_vertices, faces, skin_indices, skin_weights, parents, joint_names,
+                rest_joints, rest_joint_frames, meta: dict) -> Path:
+    """Write the frozen format (all arrays; ``meta`` as a JSON string)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        path,
+        format=np.array(FORMAT),
+        rest_vertices=np.asarray(rest_vertices, np.float32),
+        faces=np.asarray(faces, np.int32),
+        skin_indices=np.asarray(skin_indices, np.int16),
+        skin_weights=np.asarray(skin_weights, np.float32),
+        parents=np.asarray(parents, np.int32),
+        joint_names=np.asarray(joint_names, dtype=str),
+        rest_joints=np.asarray(rest_joints, np.float32),
+        rest_joint_frames=np.asarray(rest_joint_frames, np.float32),
+        meta=np.array(json.dumps(meta, sort_keys=True)),
+    )
+    return path
