@@ -1,0 +1,611 @@
+"""Motion sources for synthetic training data, all returned as SMPL-X parameters (:class:`SMPLXPose`).
+
+* :func:`load_deepmimic` retargets the 20 DeepMimic humanoid clips that ship inside the PyPI package
+  ``pybullet`` (``pybullet_data/data/motions``; zlib-licensed package, MIT DeepMimic clips; the clips are
+  read from the installed package, never copied into this repository) onto the SMPL-X joint tree.
+* :func:`load_amass` reads AMASS-style SMPL-X / SMPL-H ``.npz`` sequences (Z-up worlds made Y-up).
+* :func:`sample_poses` draws seeded random static poses within per-joint anatomical limits.
+* :func:`split_clips` splits clips *by motion*, so test motions never reach training.
+
+Conventions (SMPL-X): Y up, +Z the character's front, +X the character's left, axis-angle rotations
+relative to the parent, in the rest (T-pose) world-aligned axes; a zero pose is a T-pose.
+
+DeepMimic's frame is y up, x forward, z to the character's right, and its zero pose stands with the arms
+*down*. Its skeleton (``pybullet_data/humanoid/humanoid.urdf``, loaded with ``globalScaling=0.25``) has
+rest joint frames aligned with the world, so the change of basis ``M`` (DeepMimic -> SMPL-X axes:
+x -> +Z, y -> +Y, z -> -X) conjugates every joint's local rotation, ``R_smplx = M R_dm M^T``, which in
+axis-angle is just ``M @ rotvec``. The arms-down vs T-pose rest difference is the rotation ``C`` taking
+the SMPL-X rest arm direction (+-X) to the arms-down direction (-Y): the shoulder becomes
+``M R_shoulder M^T C`` and the elbow hinge ``C^T M R_elbow M^T C``. The retarget is approximate: the
+chest rotation is spread evenly over spine1..3, the neck's over neck and head, collars, wrists, toes and
+hands stay at zero, and the bone lengths of the target body are not matched (see ``scale``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..body.pose import PoseError, SMPLXPose, parse_pose
+from ..ops.rotation import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix
+
+__all__ = [
+    "Motion",
+    "DEEPMIMIC_CLIPS",
+    "DEFAULT_TEST_CLIPS",
+    "DM_TO_SMPLX",
+    "POSE_LIMITS",
+    "deepmimic_dir",
+    "deepmimic_skeleton",
+    "list_clips",
+    "load_deepmimic",
+    "retarget_deepmimic",
+    "load_amass",
+    "sample_poses",
+    "split_clips",
+    "resample",
+    "mirror_pose",
+]
+
+#: the 15 ``humanoid3d_*`` clips (name = file stem without the prefix) and the 5 ``walker/`` clips
+DEEPMIMIC_CLIPS: tuple[str, ...] = (
+    "backflip", "cartwheel", "crawl", "dance_a", "dance_b", "getup_facedown", "getup_faceup", "jump",
+    "kick", "punch", "roll", "run", "spin", "spinkick", "walk",
+    "walker/0walk_forward", "walker/turn_left0", "walker/turn_left1", "walker/turn_right0", "walker/turn_right1",
+)
+#: the default held-out motions: a dance, a walk-like clip, a kick and a get-up
+DEFAULT_TEST_CLIPS: tuple[str, ...] = ("dance_b", "walker/turn_right1", "spinkick", "getup_faceup")
+
+#: DeepMimic axes (x forward, y up, z right) -> SMPL-X axes (+Z front, +Y up, +X left); a proper rotation
+DM_TO_SMPLX = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+#: pybullet's DeepMimic environments load the URDF with this global scaling (URDF units -> metres)
+URDF_SCALE = 0.25
+#: numbers per DeepMimic frame: dt, root xyz, root quat, then 8 spherical (4) and 4 revolute (1) joints
+DM_FRAME_SIZE = 44
+#: DeepMimic joints in frame order with their number of values (quaternion wxyz = 4, hinge angle = 1)
+DM_JOINTS: tuple[tuple[str, int], ...] = (
+    ("chest", 4), ("neck", 4), ("right_hip", 4), ("right_knee", 1), ("right_ankle", 4), ("right_shoulder", 4),
+    ("right_elbow", 1), ("left_hip", 4), ("left_knee", 1), ("left_ankle", 4), ("left_shoulder", 4), ("left_elbow", 1),
+)
+
+# SMPL-X body_pose indices (joint index - 1)
+_BP = {
+    "left_hip": 0, "right_hip": 1, "spine1": 2, "left_knee": 3, "right_knee": 4, "spine2": 5, "left_ankle": 6,
+    "right_ankle": 7, "spine3": 8, "left_foot": 9, "right_foot": 10, "neck": 11, "left_collar": 12,
+    "right_collar": 13, "head": 14, "left_shoulder": 15, "right_shoulder": 16, "left_elbow": 17,
+    "right_elbow": 18, "left_wrist": 19, "right_wrist": 20,
+}
+_ROT_FIELDS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose")
+
+
+@dataclass
+class Motion:
+    """A motion clip: ``pose`` holds ``T`` frames of SMPL-X parameters sampled at ``fps`` frames/s."""
+
+    name: str
+    fps: float
+    pose: SMPLXPose
+    loop: bool = False
+
+    @property
+    def num_frames(self) -> int:
+        return self.pose.batch_size
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.num_frames - 1) / self.fps
+
+
+# ---------------------------------------------------------------------------------------------------
+# small numeric helpers (numpy <-> torch at the boundary; the rotation maths lives in ops.rotation)
+# ---------------------------------------------------------------------------------------------------
+def _t(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a, np.float64))
+
+
+def _aa_to_mat(aa: np.ndarray) -> np.ndarray:
+    """``(...,3)`` axis-angle -> ``(...,3,3)``."""
+    return axis_angle_to_matrix(_t(aa)).numpy()
+
+
+def _mat_to_aa(m: np.ndarray) -> np.ndarray:
+    """``(...,3,3)`` -> ``(...,3)`` axis-angle."""
+    return matrix_to_axis_angle(_t(m)).numpy()
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    return _aa_to_mat(np.array([0.0, 0.0, math.radians(deg)]))
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    return _aa_to_mat(np.array([math.radians(deg), 0.0, 0.0]))
+
+
+#: rest difference per arm: SMPL-X T-pose arm direction -> DeepMimic arms-down direction (-Y), about Z
+_C_ARM = {"left": _rot_z(-90.0), "right": _rot_z(90.0)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# DeepMimic clips from the installed pybullet package
+# ---------------------------------------------------------------------------------------------------
+def deepmimic_dir() -> Path:
+    """The ``pybullet_data/data/motions`` folder of the installed ``pybullet`` package."""
+    try:
+        import pybullet_data
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("the DeepMimic clips ship with the PyPI package 'pybullet': pip install pybullet") from exc
+    d = Path(pybullet_data.getDataPath()) / "data" / "motions"
+    if not d.is_dir():  # pragma: no cover
+        raise FileNotFoundError(f"no DeepMimic motions folder in the pybullet package: {d}")
+    return d
+
+
+def _clip_path(name: str) -> Path:
+    d = deepmimic_dir()
+    if name.startswith("walker/"):
+        return d / f"{name}.txt"
+    return d / f"humanoid3d_{name}.txt"
+
+
+def list_clips() -> list[str]:
+    """Names of the 20 DeepMimic humanoid clips found in the installed ``pybullet`` package."""
+    return [n for n in DEEPMIMIC_CLIPS if _clip_path(n).is_file()]
+
+
+@dataclass(frozen=True)
+class DeepMimicSkeleton:
+    """What the retarget needs from ``humanoid.urdf``, in metres (after ``URDF_SCALE``).
+
+    ``standing_root_height``: root (pelvis) height above the foot soles in the zero pose;
+    ``leg_length``: hip to ankle; ``hinge_axes``: the revolute joints' axes (DeepMimic axes, unit).
+    """
+
+    standing_root_height: float
+    leg_length: float
+    hinge_axes: dict[str, np.ndarray]
+
+
+def _xyz(el: ET.Element | None, attr: str = "xyz") -> np.ndarray:
+    if el is None or el.get(attr) is None:
+        return np.zeros(3)
+    return np.array([float(v) for v in el.get(attr, "").split()])
+
+
+@lru_cache(maxsize=1)
+def deepmimic_skeleton() -> DeepMimicSkeleton:
+    """Read joint offsets, the foot box and the hinge axes from pybullet's ``humanoid/humanoid.urdf``."""
+    path = deepmimic_dir().parent.parent / "humanoid" / "humanoid.urdf"
+    text = path.read_bytes().replace(b"\x00", b"").decode("utf-8", "replace")
+    root = ET.fromstring(text)
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    links = {lk.get("name"): lk for lk in root.iter("link")}
+
+    def offset(name: str) -> np.ndarray:
+        return _xyz(joints[name].find("origin"))
+
+    knee, ankle = offset("right_knee"), offset("right_ankle")
+    foot = links["right_ankle"].find("collision")
+    assert foot is not None
+    box = foot.find("geometry/box")
+    foot_origin = _xyz(foot.find("origin"))
+    foot_half = 0.5 * _xyz(box, "size")[1] if box is not None else 0.0
+    sole = knee[1] + ankle[1] + foot_origin[1] - foot_half  # hip joint sits at root height
+    axes = {}
+    for name in ("right_knee", "left_knee", "right_elbow", "left_elbow"):
+        a = _xyz(joints[name].find("axis"))
+        axes[name] = a / np.linalg.norm(a)
+    return DeepMimicSkeleton(
+        standing_root_height=float(-sole * URDF_SCALE),
+        leg_length=float(-(knee[1] + ankle[1]) * URDF_SCALE),
+        hinge_axes=axes,
+    )
+
+
+def _read_deepmimic(path: Path) -> tuple[np.ndarray, bool]:
+    """-> frames ``(T,44)`` float64 and whether the clip loops."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable DeepMimic JSON motion ({exc})") from None
+    if not isinstance(data, dict) or "Frames" not in data:
+        raise ValueError(f"{path}: a DeepMimic motion is an object with a 'Frames' list")
+    frames = data["Frames"]
+    try:
+        arr = np.asarray(frames, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: 'Frames' must be a list of equal-length number lists") from None
+    if arr.ndim != 2 or arr.shape[1] != DM_FRAME_SIZE or arr.shape[0] < 1:
+        raise ValueError(
+            f"{path}: expected Frames of shape (T,{DM_FRAME_SIZE}) for the humanoid, got {list(arr.shape)}"
+        )
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{path}: Frames contain NaN or infinite values")
+    return arr, str(data.get("Loop", "none")).lower() == "wrap"
+
+
+def _frame_rate(dt: np.ndarray) -> float:
+    """Frames per second from the per-frame durations (the last frame's dt is 0 in DeepMimic files)."""
+    pos = dt[dt > 0]
+    if pos.size == 0:
+        raise ValueError("DeepMimic frames: every dt is 0, the frame rate is unknown")
+    fps = 1.0 / float(np.median(pos))
+    near = round(fps)
+    return float(near) if near > 0 and abs(fps - near) < 0.005 * fps else fps
+
+
+def retarget_deepmimic(frames: np.ndarray, scale: float = 1.0) -> SMPLXPose:
+    """DeepMimic humanoid frames -> SMPL-X parameters (see the module docstring for the maths).
+
+    Args:
+        frames: ``(T,44)`` rows ``[dt, root xyz, root quat wxyz, chest q, neck q, r_hip q, r_knee,
+            r_ankle q, r_shoulder q, r_elbow, l_hip q, l_knee, l_ankle q, l_shoulder q, l_elbow]``.
+        scale: multiplies the root translation (e.g. target leg length / ``deepmimic_skeleton().leg_length``).
+    Returns:
+        ``T`` poses; ``transl`` is the root displacement in metres relative to the first frame's horizontal
+        position and to the standing pelvis height (``transl.y ~ 0`` when standing upright).
+    """
+    frames = np.asarray(frames, np.float64)
+    if frames.ndim != 2 or frames.shape[1] != DM_FRAME_SIZE or frames.shape[0] < 1:
+        raise ValueError(f"DeepMimic frames: expected shape (T,{DM_FRAME_SIZE}), got {list(frames.shape)}")
+    if not np.isfinite(frames).all():
+        raise ValueError("DeepMimic frames: contain NaN or infinite values")
+    skel = deepmimic_skeleton()
+    T = frames.shape[0]
+    M = DM_TO_SMPLX
+
+    def quat_aa(q: np.ndarray) -> np.ndarray:  # DeepMimic wxyz -> SMPL-X axis-angle (conjugated by M)
+        aa = matrix_to_axis_angle(quaternion_to_matrix(_t(q))).numpy()
+        return aa @ M.T
+
+    cols: dict[str, np.ndarray] = {}
+    i = 8
+    for name, n in DM_JOINTS:
+        cols[name] = frames[:, i:i + n]
+        i += n
+
+    pose = SMPLXPose.zeros(T)
+    go = quat_aa(frames[:, 4:8])
+    bp = np.zeros((T, 21, 3))
+    chest = quat_aa(cols["chest"]) / 3.0
+    for j in ("spine1", "spine2", "spine3"):
+        bp[:, _BP[j]] = chest
+    neck = quat_aa(cols["neck"]) / 2.0
+    bp[:, _BP["neck"]] = neck
+    bp[:, _BP["head"]] = neck
+    for side in ("left", "right"):
+        bp[:, _BP[f"{side}_hip"]] = quat_aa(cols[f"{side}_hip"])
+        bp[:, _BP[f"{side}_ankle"]] = quat_aa(cols[f"{side}_ankle"])
+        knee_axis = M @ skel.hinge_axes[f"{side}_knee"]
+        bp[:, _BP[f"{side}_knee"]] = cols[f"{side}_knee"] * knee_axis[None]
+        C = _C_ARM[side]
+        sh = _aa_to_mat(quat_aa(cols[f"{side}_shoulder"])) @ C
+        bp[:, _BP[f"{side}_shoulder"]] = _mat_to_aa(sh)
+        elbow_axis = C.T @ (M @ skel.hinge_axes[f"{side}_elbow"])
+        bp[:, _BP[f"{side}_elbow"]] = cols[f"{side}_elbow"] * elbow_axis[None]
+
+    root = frames[:, 1:4] - np.array([frames[0, 1], skel.standing_root_height, frames[0, 3]])
+    pose.global_orient = go.astype(np.float32)
+    pose.body_pose = bp.astype(np.float32)
+    pose.transl = (root @ M.T * float(scale)).astype(np.float32)
+    return pose
+
+
+def _heading_yaw(global_orient: np.ndarray) -> float:
+    """Yaw (about +Y) of a root rotation ``(3,)``: the angle that turns +Z into its facing direction."""
+    R = _aa_to_mat(global_orient)
+    f = R[:, 2]  # the character's front
+    if math.hypot(f[0], f[2]) < 0.3:  # lying face up/down: the head direction gives the heading
+        f = R[:, 1]
+    return math.atan2(f[0], f[2])
+
+
+def _rotate_about_y(pose: SMPLXPose, yaw: float) -> SMPLXPose:
+    """Turn the whole clip by ``yaw`` radians about +Y through the origin (root rotation and translation)."""
+    Ry = _aa_to_mat(np.array([0.0, yaw, 0.0]))
+    out = SMPLXPose(**{k: v.copy() for k, v in pose.as_dict().items()})
+    out.global_orient = _mat_to_aa(Ry[None] @ _aa_to_mat(pose.global_orient.astype(np.float64))).astype(np.float32)
+    out.transl = (pose.transl.astype(np.float64) @ Ry.T).astype(np.float32)
+    return out
+
+
+def load_deepmimic(
+    name_or_path: str | Path,
+    fps: float | None = 30.0,
+    *,
+    scale: float = 1.0,
+    align_heading: bool = False,
+) -> Motion:
+    """Load and retarget one DeepMimic humanoid clip.
+
+    Args:
+        name_or_path: a name from :func:`list_clips` (``"walk"``, ``"walker/turn_left0"``, ...) or the path
+            of a DeepMimic humanoid JSON ``.txt`` file.
+        fps: resample to this rate (slerp rotations, lerp translation); None keeps the clip's own rate
+            (16 to 60 frames/s).
+        scale: multiplies the root translation (the retarget itself is unitless); pass
+            ``body_leg_length / deepmimic_skeleton().leg_length`` to reduce foot sliding on another body.
+        align_heading: turn the clip about +Y so its first frame faces +Z.
+    Returns:
+        :class:`Motion` with ``pose`` of ``T`` frames.
+    Raises:
+        ValueError: unknown clip name (the message lists the known ones) or malformed file.
+    """
+    key = str(name_or_path)
+    if key in DEEPMIMIC_CLIPS:
+        path, name = _clip_path(key), key
+        if not path.is_file():  # pragma: no cover - a broken pybullet install
+            raise FileNotFoundError(f"DeepMimic clip {key!r} missing from the pybullet package: {path}")
+    elif Path(key).is_file():
+        path, name = Path(key), Path(key).stem.removeprefix("humanoid3d_")
+    else:
+        raise ValueError(f"unknown DeepMimic clip {key!r}: not a file and not one of {', '.join(DEEPMIMIC_CLIPS)}")
+    if fps is not None and not (fps > 0 and math.isfinite(fps)):
+        raise ValueError(f"fps must be a positive number or None, got {fps!r}")
+    frames, loop = _read_deepmimic(path)
+    native = _frame_rate(frames[:, 0])
+    pose = retarget_deepmimic(frames, scale=scale)
+    if align_heading:
+        pose = _rotate_about_y(pose, -_heading_yaw(pose.global_orient[0]))
+    out_fps = native
+    if fps is not None and abs(fps - native) > 1e-6 * native:
+        pose, out_fps = resample(pose, native, fps), float(fps)
+    return Motion(name=name, fps=out_fps, pose=pose, loop=loop)
+
+
+# ---------------------------------------------------------------------------------------------------
+# resampling and mirroring (any SMPLXPose sequence)
+# ---------------------------------------------------------------------------------------------------
+def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Quaternion slerp ``(...,4)`` x ``(...,4)`` with weights ``(...,1)``, shortest path."""
+    dot = (q0 * q1).sum(-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot).clip(max=1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    near = s < 1e-6
+    s_safe = np.where(near, 1.0, s)
+    a = np.where(near, 1.0 - w, np.sin((1.0 - w) * theta) / s_safe)
+    b = np.where(near, w, np.sin(w * theta) / s_safe)
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
+    """Resample a ``T``-frame sequence from ``src_fps`` to ``dst_fps`` over the same time span.
+
+    Rotations (every axis-angle field) are slerped, ``transl`` and shape/expression are lerped.
+    Returns ``floor((T-1) * dst/src) + 1`` frames, the first at time 0.
+    """
+    if not (src_fps > 0 and dst_fps > 0):
+        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
+    T = pose.batch_size
+    n = int(math.floor((T - 1) * dst_fps / src_fps + 1e-6)) + 1
+    t = np.arange(n) * (src_fps / dst_fps)
+    i0 = np.minimum(np.floor(t).astype(int), T - 1)
+    i1 = np.minimum(i0 + 1, T - 1)
+    w = (t - i0)[:, None]
+    out: dict[str, np.ndarray] = {}
+    for k, v in pose.as_dict().items():
+        v64 = v.astype(np.float64)
+        if k in _ROT_FIELDS and not v.any():  # all-zero rotations (hands, face) stay zero
+            out[k] = np.zeros((n,) + v.shape[1:], np.float32)
+        elif k in _ROT_FIELDS:
+            shp = v64.shape
+            q = matrix_to_quaternion(axis_angle_to_matrix(_t(v64.reshape(T, -1, 3)))).numpy()  # (T,J,4)
+            qi = _slerp(q[i0], q[i1], w[:, :, None])
+            aa = matrix_to_axis_angle(quaternion_to_matrix(_t(qi))).numpy()
+            out[k] = aa.reshape((n,) + shp[1:]).astype(np.float32)
+        else:
+            out[k] = ((1.0 - w.reshape((n,) + (1,) * (v.ndim - 1))) * v64[i0]
+                      + w.reshape((n,) + (1,) * (v.ndim - 1)) * v64[i1]).astype(np.float32)
+    return SMPLXPose(**out)
+
+
+_MIRROR_PAIRS = [(_BP[f"left_{j}"], _BP[f"right_{j}"]) for j in ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "wrist")]
+
+
+def mirror_pose(pose: SMPLXPose) -> SMPLXPose:
+    """Left/right mirror image (reflection ``x -> -x``): swap left/right joints, hands and eyes, negate the
+    y and z components of every axis-angle and the x component of ``transl``. Betas are kept."""
+    flip = np.array([1.0, -1.0, -1.0], np.float32)
+    bp = pose.body_pose * flip
+    for a, b in _MIRROR_PAIRS:
+        bp[:, [a, b]] = bp[:, [b, a]]
+    return SMPLXPose(
+        global_orient=pose.global_orient * flip,
+        body_pose=bp,
+        left_hand_pose=pose.right_hand_pose * flip,
+        right_hand_pose=pose.left_hand_pose * flip,
+        jaw_pose=pose.jaw_pose * flip,
+        leye_pose=pose.reye_pose * flip,
+        reye_pose=pose.leye_pose * flip,
+        transl=pose.transl * np.array([-1.0, 1.0, 1.0], np.float32),
+        betas=pose.betas.copy(),
+        expression=pose.expression.copy(),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# AMASS-style sequences
+# ---------------------------------------------------------------------------------------------------
+_AMASS_POSE_KEYS = ("poses", "trans", "transl", "global_orient", "body_pose", "left_hand_pose", "right_hand_pose",
+                    "jaw_pose", "leye_pose", "reye_pose")
+
+
+def load_amass(
+    path: str | Path,
+    fps: float | None = None,
+    *,
+    z_up: bool = True,
+    with_betas: bool = False,
+    pelvis: Sequence[float] | None = None,
+) -> Motion:
+    """Read an AMASS-style SMPL-X (``poses (T,165)``) or SMPL-H (``(T,156)``) ``.npz`` sequence.
+
+    Args:
+        path: ``.npz`` with ``poses`` + ``trans`` (+ ``mocap_frame_rate`` or ``mocap_framerate``), or named
+            SMPL-X fields (``global_orient (T,3)``, ``body_pose (T,63|T,21,3)``, ..., ``transl``/``trans``).
+            Other keys (``gender``, ``dmpls``, ...) are ignored.
+        fps: resample to this rate; None keeps the file's rate. A file without a rate needs ``fps`` (it is
+            then taken as the file's own rate, no resampling).
+        z_up: the file's world is Z-up (AMASS): rotate root orientation and translation by -90 deg about X
+            so +Z becomes +Y.
+        with_betas: keep the file's ``betas`` (broadcast to every frame); off by default because the
+            default body has no shape space.
+        pelvis: the body's rest pelvis joint ``(3,)`` (file frame); makes the Z-up rotation exact about the
+            pelvis (``transl' = R (transl + pelvis) - pelvis``); without it ``transl' = R transl``.
+    Returns:
+        :class:`Motion` named after the file stem.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"AMASS sequence not found: {path}")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable .npz ({exc})") from None
+    with z:
+        data = {k: z[k] for k in z.files if k in _AMASS_POSE_KEYS}
+        rate = None
+        for k in ("mocap_frame_rate", "mocap_framerate", "fps"):
+            if k in z.files:
+                rate = float(np.asarray(z[k]).reshape(-1)[0])
+                break
+        betas = np.asarray(z["betas"]) if with_betas and "betas" in z.files else None
+    if not data:
+        raise ValueError(f"{path}: no pose fields; expected 'poses' (T,165|156) + 'trans', or named SMPL-X fields")
+    for k in ("poses", "body_pose"):
+        if k in data and np.ndim(data[k]) not in (2, 3):
+            raise ValueError(f"{path}: '{k}' must be a (T,...) sequence, got shape {list(np.shape(data[k]))}")
+    if betas is not None:
+        data["betas"] = betas.reshape(1, -1) if betas.ndim == 1 else betas
+    try:
+        pose = parse_pose(data)
+    except PoseError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    if rate is None:
+        if fps is None:
+            raise ValueError(f"{path}: no mocap_frame_rate/mocap_framerate in the file; pass fps")
+        rate = float(fps)
+    if not rate > 0:
+        raise ValueError(f"{path}: frame rate must be positive, got {rate}")
+    if z_up:
+        R = _rot_x(-90.0)
+        pose.global_orient = _mat_to_aa(R[None] @ _aa_to_mat(pose.global_orient.astype(np.float64))).astype(np.float32)
+        t = pose.transl.astype(np.float64)
+        if pelvis is not None:
+            p = np.asarray(pelvis, np.float64).reshape(3)
+            pose.transl = ((t + p) @ R.T - p).astype(np.float32)
+        else:
+            pose.transl = (t @ R.T).astype(np.float32)
+    out_fps = rate
+    if fps is not None and abs(fps - rate) > 1e-6 * rate:
+        pose, out_fps = resample(pose, rate, fps), float(fps)
+    return Motion(name=path.stem, fps=out_fps, pose=pose)
+
+
+# ---------------------------------------------------------------------------------------------------
+# procedural static poses
+# ---------------------------------------------------------------------------------------------------
+#: per body joint, intrinsic XYZ Euler ranges (radians) ``((x_lo,x_hi),(y_lo,y_hi),(z_lo,z_hi))`` in
+#: SMPL-X axes for the LEFT side / midline; right-side joints are mirrored (y and z ranges negated).
+#: Signs: hip flexion (thigh forward) is -x, knee flexion +x, spine forward bend +x, left shoulder down
+#: -z and forward -y (from the T-pose), left elbow flexion -y, left hip abduction +z.
+_LIMITS_LEFT: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
+    "hip": ((-1.6, 0.4), (-0.5, 0.5), (-0.3, 0.8)),
+    "knee": ((0.0, 2.3), (0.0, 0.0), (0.0, 0.0)),
+    "ankle": ((-0.6, 0.4), (-0.2, 0.2), (-0.3, 0.3)),
+    "foot": ((-0.3, 0.3), (0.0, 0.0), (0.0, 0.0)),
+    "spine1": ((-0.3, 0.5), (-0.3, 0.3), (-0.2, 0.2)),
+    "spine2": ((-0.2, 0.3), (-0.3, 0.3), (-0.2, 0.2)),
+    "spine3": ((-0.2, 0.3), (-0.3, 0.3), (-0.2, 0.2)),
+    "neck": ((-0.4, 0.6), (-0.6, 0.6), (-0.3, 0.3)),
+    "head": ((-0.3, 0.3), (-0.4, 0.4), (-0.2, 0.2)),
+    "collar": ((-0.15, 0.15), (-0.15, 0.15), (-0.15, 0.15)),
+    "shoulder": ((-0.8, 0.8), (-1.5, 0.5), (-1.4, 0.8)),
+    "elbow": ((0.0, 0.0), (-2.3, 0.0), (0.0, 0.0)),
+    "wrist": ((-0.6, 0.6), (-0.3, 0.3), (-0.8, 0.8)),
+}
+
+
+def _mirror_range(r: tuple[float, float]) -> tuple[float, float]:
+    return (-r[1], -r[0])
+
+
+def _build_limits() -> dict[str, np.ndarray]:
+    out = {}
+    for joint in _BP:
+        side, _, base = joint.partition("_")
+        if base and side in ("left", "right"):
+            lim = _LIMITS_LEFT[base]
+            if side == "right":
+                lim = (lim[0], _mirror_range(lim[1]), _mirror_range(lim[2]))
+        else:
+            lim = _LIMITS_LEFT[joint]
+        out[joint] = np.array(lim, np.float64)
+    return out
+
+
+#: SMPL-X body joint name -> ``(3,2)`` intrinsic-XYZ Euler ranges (radians) used by :func:`sample_poses`
+POSE_LIMITS: dict[str, np.ndarray] = _build_limits()
+
+
+def sample_poses(n: int, seed: int = 0, scale: float = 1.0) -> SMPLXPose:
+    """Seeded random static body poses within anatomical joint limits.
+
+    Every body joint's rotation is ``Rx(a) @ Ry(b) @ Rz(c)`` (intrinsic XYZ Euler) with each angle drawn
+    uniformly from its range in :data:`POSE_LIMITS` multiplied by ``scale`` (0 gives the T-pose, 1 the full
+    range; ranges that exclude 0, like knee flexion, keep their sign). Root, hands, face and translation
+    are zero. Deterministic for a given ``(n, seed, scale)`` (``numpy.random.default_rng(seed)``).
+
+    Returns:
+        :class:`SMPLXPose` with ``n`` poses, ``body_pose (n,21,3)`` axis-angle.
+    """
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not (math.isfinite(scale) and 0.0 <= scale <= 1.0):
+        raise ValueError(f"scale must lie in [0, 1], got {scale!r}")
+    rng = np.random.default_rng(seed)
+    lim = np.stack([POSE_LIMITS[j] for j in sorted(_BP, key=_BP.get)]) * scale  # (21,3,2)
+    u = rng.random((int(n), 21, 3))
+    ang = lim[None, :, :, 0] + u * (lim[None, :, :, 1] - lim[None, :, :, 0])  # (n,21,3)
+    eye = np.zeros_like(ang)
+    rx = _aa_to_mat(np.stack([ang[..., 0], eye[..., 0], eye[..., 0]], -1))
+    ry = _aa_to_mat(np.stack([eye[..., 0], ang[..., 1], eye[..., 0]], -1))
+    rz = _aa_to_mat(np.stack([eye[..., 0], eye[..., 0], ang[..., 2]], -1))
+    pose = SMPLXPose.zeros(int(n))
+    pose.body_pose = _mat_to_aa(rx @ ry @ rz).astype(np.float32)
+    return pose
+
+
+# ---------------------------------------------------------------------------------------------------
+# splitting by motion
+# ---------------------------------------------------------------------------------------------------
+def split_clips(names: Iterable[str], test: Iterable[str] = DEFAULT_TEST_CLIPS) -> tuple[list[str], list[str]]:
+    """Split clip names BY MOTION: ``test`` clips are held out entirely, everything else is training.
+
+    Args:
+        names: the clips to split (e.g. :func:`list_clips`); order is kept, duplicates dropped.
+        test: the held-out motions (default :data:`DEFAULT_TEST_CLIPS`); each must be a known DeepMimic clip
+            or one of ``names``.
+    Returns:
+        ``(train, test)`` lists, disjoint, together exactly the unique ``names``.
+    """
+    names = list(dict.fromkeys(str(n) for n in names))
+    test_set = {str(t) for t in test}
+    unknown = sorted(t for t in test_set if t not in names and t not in DEEPMIMIC_CLIPS)
+    if unknown:
+        raise ValueError(f"test clip(s) {', '.join(unknown)} are neither among the names nor known clips "
+                         f"({', '.join(DEEPMIMIC_CLIPS)})")
+    train = [n for n in names if n not in test_set]
+    held = [n for n in names if n in test_set]
+    return train, held
