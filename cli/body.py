@@ -32,6 +32,7 @@ def render(
     """Render a posed body to PNG (frames side by side)."""
     import numpy as np
     import torch
+
     from closet.model.body import load_body_model
     from closet.model.body.pose import PoseError, load_pose_file, parse_pose_batch, preset_poses
     from closet.model.viz.render import frame_bounds, render_mesh, save_png

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from closet.model.body import load_body_model
 from closet.model.body.pose import preset_poses
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from closet.model.body import SMPLFamilyBody, load_body_model
 from conftest import make_smplx_npz
 from scipy.spatial.transform import Rotation
+
+from closet.model.body import SMPLFamilyBody, load_body_model
 
 
 def slow_smplx(path, full_pose, betas, expr, transl, num_betas, num_expr):

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from scipy.spatial.transform import Rotation
+
 from closet.model.ops import rotation as rot
 from closet.model.ops.frames import recover_joint_transforms
 from closet.model.ops.lbs import skin
 from closet.model.ops.mesh import face_areas, vertex_normals
 from closet.model.ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random, surface_points
-from scipy.spatial.transform import Rotation
 
 
 def test_rotations_against_scipy():

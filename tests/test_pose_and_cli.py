@@ -6,9 +6,10 @@ import json
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from closet.cli.main import app
 from closet.model.body.pose import PoseError, load_pose_file, parse_pose, parse_pose_batch
-from typer.testing import CliRunner
 
 
 def test_parse_fills_zeros_and_reshapes():

@@ -9,14 +9,13 @@ parameters (the wire format) and maps them onto its joints. Both go through the 
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from ..ops.lbs import forward_kinematics, rigid_matrix, skin, vertex_rotations
 from ..ops.rotation import axis_angle_to_matrix
+from .frozen_format import topology_sha256
 
 
 @dataclass
@@ -59,11 +58,7 @@ class BodyModel(torch.nn.Module):
     def topology_hash(self) -> str:
         """sha256 over the vertex count, the faces and the joint tree: two models with the same hash can
         share a trained network's template indices."""
-        h = hashlib.sha256()
-        h.update(np.int64(self.num_vertices).tobytes())
-        h.update(self.faces.cpu().numpy().astype(np.int64).tobytes())
-        h.update(np.asarray(self.parents, np.int64).tobytes())
-        return h.hexdigest()
+        return topology_sha256(self.num_vertices, self.faces.cpu().numpy(), self.parents)
 
     # ---- posing --------------------------------------------------------------------------------
     def shaped(self, betas: torch.Tensor | None = None, expression: torch.Tensor | None = None):

@@ -8,12 +8,23 @@ licence, phenotype, frame).
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
 FORMAT = "closet-frozen-body/1"
+
+
+def topology_sha256(num_vertices: int, faces: np.ndarray, parents) -> str:
+    """sha256 over the vertex count, the faces and the joint tree: bodies with the same hash can share a
+    trained network (its cached template indices) and an exported bundle."""
+    h = hashlib.sha256()
+    h.update(np.int64(num_vertices).tobytes())
+    h.update(np.asarray(faces).astype(np.int64).tobytes())
+    h.update(np.asarray(parents, np.int64).tobytes())
+    return h.hexdigest()
 
 
 def read_frozen(path: str | Path) -> dict:

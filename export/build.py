@@ -1,0 +1,251 @@
+"""Exporting a trained outfit to a bundle (TorchScript + ONNX, garment branch baked in).
+
+What is baked: for one outfit, the query points (a fixed stratified set on the body surface in a seeded
+random order, so every prefix is an even subset), the garment features ``phi_g`` and the template
+displacements/normals ``r_g, n_g`` at those points, the PointNet++ FPS / ball-query / 3-NN indices
+(buffers of the network) and the body's skinning weights. What runs per request: the pose encoder and
+the pose decoder (:meth:`ClosetModel.pose_branch`).
+
+Graphs (batch and point count dynamic):
+
+* ``clothe``: ``body_vertices (B,V,3)``, ``joint_transforms (B,J,4,4)``, ``point_index (n,) int64`` ->
+  ``points (B,n,3)``, ``normals (B,n,3)``;
+* ``body``: ``global_orient (B,3)``, ``body_pose (B,Jb,3)``, ``left_hand_pose``/``right_hand_pose (B,15,3)``,
+  ``transl (B,3)`` [, ``betas (B,S)``] -> ``vertices (B,V,3)``, ``joint_transforms (B,J,4,4)``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..model.body.frozen_format import save_frozen
+from ..model.ops.lbs import vertex_rotations
+from ..model.ops.sampling import sample_fixed
+from .bundle import BODY_INPUTS, BUNDLE_FORMAT, load_bundle, sha256_file, write_ply_points
+
+OPSET = 17
+
+
+class ClotheGraph(nn.Module):
+    """The per-pose graph with the garment branch baked as constants."""
+
+    def __init__(self, model, weights: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor, baked: dict):
+        super().__init__()
+        self.model = model
+        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("face_idx", face_idx.long().clone())
+        self.register_buffer("bary", bary.float().clone())
+        self.register_buffer("phi_g", baked["phi_g"].float().clone())
+        self.register_buffer("r_g", baked["r_g"].float().clone())
+        self.register_buffer("n_g", baked["n_g"].float().clone())
+
+    def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor, point_index: torch.Tensor):
+        vtransf = vertex_rotations(self.weights, joint_transforms)
+        fi = self.face_idx.index_select(0, point_index)
+        b = self.bary.index_select(0, point_index)
+        out = self.model.pose_branch(
+            body_vertices, vtransf, self.phi_g.index_select(1, point_index), self.r_g.index_select(1, point_index),
+            self.n_g.index_select(1, point_index), fi, b,
+        )
+        return out["points"], out["normals"]
+
+
+class UnbakedGraph(nn.Module):
+    """The same computation with the garment branch recomputed every call (for the baked-vs-unbaked bench)."""
+
+    def __init__(self, model, weights, face_idx, bary, outfit_idx: int):
+        super().__init__()
+        self.model = model
+        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("face_idx", face_idx.long().clone())
+        self.register_buffer("bary", bary.float().clone())
+        self.outfit = int(outfit_idx)
+
+    def forward(self, body_vertices, joint_transforms, point_index):
+        fi, b = self.face_idx.index_select(0, point_index), self.bary.index_select(0, point_index)
+        g = self.model.garment_branch(torch.tensor([self.outfit]), fi, b)
+        out = self.model.pose_branch(body_vertices, vertex_rotations(self.weights, joint_transforms),
+                                     g["phi_g"], g["r_g"], g["n_g"], fi, b)
+        return out["points"], out["normals"]
+
+
+class BodyGraph(nn.Module):
+    """SMPL-X parameters -> posed vertices and joint transforms, for any body model."""
+
+    def __init__(self, body):
+        super().__init__()
+        self.body = body
+        self.with_betas = body.num_betas > 0
+
+    def forward(self, global_orient, body_pose, left_hand_pose, right_hand_pose, transl, betas: torch.Tensor | None = None):
+        out = self.body.forward_smplx(global_orient, body_pose, left_hand_pose, right_hand_pose, transl,
+                                      betas if self.with_betas else None)
+        return out.vertices, out.joint_transforms
+
+
+def query_points(template: torch.Tensor, faces: torch.Tensor, num_points: int, seed: int = 0):
+    """The baked query set: ``sample_fixed`` in a seeded random order. Returns face_idx ``(M,)``, bary ``(M,3)``."""
+    fi, b = sample_fixed(template, faces, num_points)
+    perm = torch.randperm(num_points, generator=torch.Generator().manual_seed(seed))
+    return fi[perm], b[perm]
+
+
+def body_example(body, batch: int = 2, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    jb = 23 if getattr(body, "kind", "") == "smpl" else 21
+    ex = (torch.randn(batch, 3, generator=g) * 0.3, torch.randn(batch, jb, 3, generator=g) * 0.3,
+          torch.randn(batch, 15, 3, generator=g) * 0.2, torch.randn(batch, 15, 3, generator=g) * 0.2,
+          torch.randn(batch, 3, generator=g) * 0.1)
+    if body.num_betas:
+        ex = ex + (torch.randn(batch, body.num_betas, generator=g),)
+    return ex
+
+
+def _export_onnx(module, args, path, input_names, output_names, dynamic):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, str(path), input_names=input_names, output_names=output_names,
+                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+
+
+def _export_torchscript(module, args, path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(module, args, check_trace=False)
+    traced.save(str(path))
+
+
+def _body_frozen(body, path):
+    w = body.weights.detach().double().cpu().numpy()
+    K = int(min(w.shape[1], max(1, (w > 0).sum(1).max())))
+    idx = np.argsort(-w, 1)[:, :K]
+    frames = getattr(body, "rest_joint_frames", None)
+    J = body.num_joints
+    save_frozen(
+        path, rest_vertices=body.rest_vertices.detach().cpu().numpy(), faces=body.faces.cpu().numpy(),
+        skin_indices=idx, skin_weights=np.take_along_axis(w, idx, 1), parents=body.parents,
+        joint_names=body.joint_names, rest_joints=body.rest_joints.detach().cpu().numpy(),
+        rest_joint_frames=(frames.cpu().numpy() if frames is not None else np.repeat(np.eye(3)[None], J, 0)),
+        meta={"name": body.name, **{k: v for k, v in body.info.items() if isinstance(v, (str, int, float, dict))}},
+    )
+
+
+def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int = 0, num_points: int = 50_000,
+                  seed: int = 0, metrics: dict | None = None, training: dict | None = None,
+                  torchscript: bool = True) -> Path:
+    """Write a bundle folder for one outfit of a trained :class:`ClosetModel` on ``body``.
+
+    Args:
+        model: the trained network (its template must be ``body``'s rest mesh).
+        body: the body model it was trained with.
+        out_dir: the bundle folder (replaced atomically).
+        outfit: outfit name; ``outfit_idx`` its garment-code index.
+        num_points: the baked maximum query count M.
+    """
+    if model.num_vertices != body.num_vertices:
+        raise ValueError(f"model template has {model.num_vertices} vertices, body {body.name} has {body.num_vertices}")
+    out_dir = Path(out_dir)
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    model = model.eval()
+    if hasattr(model, "fuse_batchnorm_"):
+        import copy
+
+        model = copy.deepcopy(model).fuse_batchnorm_()
+    body = body.float().eval()
+    fi, b = query_points(model.template, model.faces, num_points, seed)
+    with torch.no_grad():
+        baked = model.garment_branch(torch.tensor([outfit_idx]), fi, b)
+        template_pts = model.rest_points(fi, b) + model.config.frame_scale * baked["r_g"][0]
+        tn = baked["n_g"][0]
+        tn = tn / tn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    clothe = ClotheGraph(model, body.weights, fi, b, baked).eval()
+    body_graph = BodyGraph(body).eval()
+
+    ex_body = body_example(body)
+    with torch.no_grad():
+        verts, transforms = body_graph(*ex_body)
+    ex_clothe = (verts, transforms, torch.arange(min(num_points, 257)))
+    body_in = list(BODY_INPUTS) + (["betas"] if body.num_betas else [])
+    dyn_body = {k: {0: "batch"} for k in body_in + ["vertices", "joint_transforms"]}
+    dyn_clothe = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "point_index": {0: "points"},
+                  "points": {0: "batch", 1: "points"}, "normals": {0: "batch", 1: "points"}}
+    with torch.no_grad():
+        _export_onnx(body_graph, ex_body, tmp / "body.onnx", body_in, ["vertices", "joint_transforms"], dyn_body)
+        _export_onnx(clothe, ex_clothe, tmp / "clothe.onnx", ["body_vertices", "joint_transforms", "point_index"],
+                     ["points", "normals"], dyn_clothe)
+        if torchscript:
+            _export_torchscript(body_graph, ex_body, tmp / "body.pt")
+            _export_torchscript(clothe, ex_clothe, tmp / "clothe.pt")
+    _body_frozen(body, tmp / "body.npz")
+    write_ply_points(tmp / "template.ply", template_pts.numpy(), tn.numpy())
+
+    import onnxruntime
+
+    manifest = {
+        "format": BUNDLE_FORMAT,
+        "outfit": outfit,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "body": {"name": body.name, "topology_sha256": body.topology_hash(), "num_vertices": body.num_vertices,
+                 "num_joints": body.num_joints, "body_joints": 23 if getattr(body, "kind", "") == "smpl" else 21,
+                 "num_betas": int(body.num_betas), "joint_names": body.joint_names},
+        "query": {"max_points": int(num_points), "seed": seed,
+                  "order": "fixed stratified surface samples in a seeded random order: any prefix is an even subset"},
+        "units": "metres",
+        "frame": "SMPL-X axes: Y up, +Z front (the body model's frame)",
+        "network": {"config": model.config.to_dict() if hasattr(model.config, "to_dict") else {},
+                    "parameters": model.parameter_summary() if hasattr(model, "parameter_summary") else {}},
+        "graphs": {
+            "body": {"onnx": "body.onnx", "torchscript": "body.pt" if torchscript else None, "inputs": body_in,
+                     "outputs": ["vertices", "joint_transforms"], "opset": OPSET},
+            "clothe": {"onnx": "clothe.onnx", "torchscript": "clothe.pt" if torchscript else None,
+                       "inputs": ["body_vertices", "joint_transforms", "point_index"], "outputs": ["points", "normals"],
+                       "opset": OPSET},
+        },
+        "training": training or {},
+        "metrics": metrics or {},
+        "versions": {"closet": _version(), "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+    }
+    manifest["files"] = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    load_bundle(out_dir)  # verify what was written
+    return out_dir
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("closet")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: int = 2000, seed: int = 0,
+                      outfit: str = "test") -> Path:
+    """A small real bundle from an untrained (seeded random) reduced network, for tests: seconds to build."""
+    from ..model.body import load_body_model
+    from ..model.network.closet import ClosetConfig, ClosetModel
+
+    torch.manual_seed(seed)
+    bm = load_body_model(body)
+    model = ClosetModel(ClosetConfig.small(), bm.rest_vertices, bm.faces)
+    # give the untrained decoders visible, smooth outputs (random BN statistics would be meaningless)
+    model.eval()
+    return export_bundle(model, bm, out_dir, outfit=outfit, num_points=num_points, seed=seed,
+                         training={"note": "untrained test bundle (random weights)"}, torchscript=True)

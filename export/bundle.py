@@ -1,0 +1,206 @@
+"""Loading an exported outfit bundle for inference: onnxruntime + numpy only (no torch import).
+
+A bundle is one folder per outfit::
+
+    manifest.json      format, outfit, body model id + topology hash, counts, units, metrics, versions,
+                       and the sha256 of every other file
+    body.onnx          SMPL-X parameters -> posed body vertices (B,V,3), joint transforms (B,J,4,4)
+    clothe.onnx        posed vertices (B,V,3), joint transforms (B,J,4,4), point_index (n,) int64
+                       -> clothed points (B,n,3), unit normals (B,n,3)   [garment branch baked in]
+    body.pt, clothe.pt the same graphs as TorchScript (weights only, no pickled Python objects)
+    body.npz           the body in the frozen format (rest mesh, skinning weights, joint tree), for
+                       recovering joint transforms from posed vertices
+    template.ply       the garment template point cloud in rest space, with normals
+
+The baked query points are stored in a seeded random order, so the first ``n`` of them are an evenly
+spread subset: ``num_points=n`` asks for ``point_index = arange(n)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..model.body.frozen_format import read_frozen, topology_sha256
+from ..model.body.pose import SMPLXPose
+from ..model.ops.frames import recover_joint_transforms
+
+BUNDLE_FORMAT = "closet-bundle/1"
+REQUIRED_FILES = ("body.onnx", "clothe.onnx", "body.npz", "template.ply")
+BODY_INPUTS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
+
+
+class BundleError(ValueError):
+    """A bundle that must not be served: the message says which file and what is wrong."""
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a binary little-endian PLY point cloud (x y z [nx ny nz] float32) as written by ``write_ply_points``."""
+    with open(path, "rb") as fh:
+        header = []
+        while True:
+            line = fh.readline()
+            if not line:
+                raise BundleError(f"{path}: truncated PLY header")
+            header.append(line.decode("ascii").strip())
+            if header[-1] == "end_header":
+                break
+        if "format binary_little_endian 1.0" not in header:
+            raise BundleError(f"{path}: not a binary little-endian PLY")
+        n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+        props = [h.split()[2] for h in header if h.startswith("property float")]
+        data = np.frombuffer(fh.read(), dtype="<f4")
+    if data.size != n * len(props):
+        raise BundleError(f"{path}: expected {n} x {len(props)} floats, found {data.size}")
+    data = data.reshape(n, len(props))
+    pts = data[:, [props.index(c) for c in "xyz"]]
+    nrm = data[:, [props.index(c) for c in ("nx", "ny", "nz")]] if "nx" in props else None
+    return np.ascontiguousarray(pts), (None if nrm is None else np.ascontiguousarray(nrm))
+
+
+def write_ply_points(path_or_file, points: np.ndarray, normals: np.ndarray | None = None) -> bytes:
+    """Binary PLY with x y z (+ nx ny nz) float32; returns the bytes (and writes them when given a path)."""
+    p = np.asarray(points, "<f4").reshape(-1, 3)
+    cols = [p] if normals is None else [p, np.asarray(normals, "<f4").reshape(-1, 3)]
+    names = ["x", "y", "z"] + ([] if normals is None else ["nx", "ny", "nz"])
+    header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {len(p)}\n"
+    header += "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    blob = header.encode("ascii") + np.ascontiguousarray(np.concatenate(cols, 1)).tobytes()
+    if path_or_file is not None:
+        Path(path_or_file).write_bytes(blob)
+    return blob
+
+
+@dataclass
+class BodyInfo:
+    name: str
+    num_vertices: int
+    num_joints: int
+    body_joints: int  # 21 (SMPL-X/H) or 23 (SMPL) entries in body_pose
+    num_betas: int
+    topology_sha256: str
+
+
+class Bundle:
+    """A verified bundle with onnxruntime sessions. Thread-safe for concurrent ``run`` calls (onnxruntime)."""
+
+    def __init__(self, path: str | Path, verify: bool = True, threads: int = 0):
+        self.path = Path(path)
+        mpath = self.path / "manifest.json"
+        if not mpath.is_file():
+            raise BundleError(f"{self.path}: no manifest.json (not a closet bundle)")
+        try:
+            self.manifest = json.loads(mpath.read_text())
+        except json.JSONDecodeError as exc:
+            raise BundleError(f"{mpath}: not valid JSON ({exc})") from None
+        if self.manifest.get("format") != BUNDLE_FORMAT:
+            raise BundleError(f"{mpath}: format {self.manifest.get('format')!r}, expected {BUNDLE_FORMAT!r}")
+        files = self.manifest.get("files", {})
+        for name in REQUIRED_FILES:
+            if name not in files:
+                raise BundleError(f"{mpath}: lists no {name}")
+        for name, digest in files.items():
+            f = self.path / name
+            if not f.is_file():
+                raise BundleError(f"{self.path}: missing file {name}")
+            if verify and sha256_file(f) != digest:
+                raise BundleError(f"{f}: sha256 mismatch (corrupt or modified file)")
+        b = self.manifest["body"]
+        self.body = BodyInfo(b["name"], int(b["num_vertices"]), int(b["num_joints"]), int(b.get("body_joints", 21)),
+                             int(b.get("num_betas", 0)), b["topology_sha256"])
+        frozen = read_frozen(self.path / "body.npz")
+        topo = topology_sha256(frozen["rest_vertices"].shape[0], frozen["faces"], frozen["parents"])
+        if topo != self.body.topology_sha256 or frozen["rest_vertices"].shape[0] != self.body.num_vertices:
+            raise BundleError(f"{self.path}: body.npz topology does not match the manifest (hash {topo[:12]} vs "
+                              f"{self.body.topology_sha256[:12]})")
+        self.rest_vertices = frozen["rest_vertices"].astype(np.float64)
+        self.weights = frozen["weights"]
+        self.parents = frozen["parents"].astype(np.int64).tolist()
+        self.faces = frozen["faces"].astype(np.int64)
+        self.max_points = int(self.manifest["query"]["max_points"])
+        self.name = self.manifest["outfit"]
+        self.threads = threads
+        self._sessions: dict = {}
+        self._template = None
+
+    # ---- graphs --------------------------------------------------------------------------------
+    def session(self, graph: str):
+        if graph not in self._sessions:
+            import onnxruntime as ort
+
+            opts = ort.SessionOptions()
+            if self.threads:
+                opts.intra_op_num_threads = self.threads
+            self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
+                                                         providers=["CPUExecutionProvider"])
+        return self._sessions[graph]
+
+    def pose_to_body(self, pose: SMPLXPose) -> tuple[np.ndarray, np.ndarray]:
+        """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32)."""
+        feed = {k: np.ascontiguousarray(getattr(pose, k), np.float32) for k in BODY_INPUTS}
+        if feed["body_pose"].shape[1] != self.body.body_joints:
+            raise ValueError(f"body_pose has {feed['body_pose'].shape[1]} joints; body {self.body.name} takes "
+                             f"{self.body.body_joints}")
+        names = {i.name for i in self.session("body").get_inputs()}
+        if pose.betas.shape[1]:
+            if "betas" not in names:
+                raise ValueError(f"body model {self.body.name!r} has no shape parameters (betas)")
+            if pose.betas.shape[1] > self.body.num_betas:
+                raise ValueError(f"betas: {pose.betas.shape[1]} given, body {self.body.name} has {self.body.num_betas}")
+        if "betas" in names:
+            betas = np.zeros((pose.batch_size, self.body.num_betas), np.float32)
+            betas[:, : pose.betas.shape[1]] = pose.betas
+            feed["betas"] = betas
+        if pose.expression.shape[1]:
+            raise ValueError(f"body model {self.body.name!r}: expression parameters are not exported")
+        verts, transforms = self.session("body").run(["vertices", "joint_transforms"], feed)
+        return verts, transforms
+
+    def transforms_from_vertices(self, vertices: np.ndarray) -> np.ndarray:
+        """Posed vertices ``(B,V,3)`` -> joint transforms ``(B,J,4,4)`` float32 (see ``ops.frames``)."""
+        return recover_joint_transforms(vertices, self.rest_vertices, self.weights, self.parents).astype(np.float32)
+
+    def point_index(self, num_points: int | None) -> np.ndarray:
+        n = self.max_points if num_points is None else int(num_points)
+        if not 1 <= n <= self.max_points:
+            raise ValueError(f"num_points must be in [1, {self.max_points}], got {n}")
+        return np.arange(n, dtype=np.int64)
+
+    def clothe(self, vertices: np.ndarray, joint_transforms: np.ndarray, num_points: int | None = None):
+        """Posed body ``(B,V,3)`` + ``(B,J,4,4)`` -> points ``(B,n,3)``, unit normals ``(B,n,3)`` (float32)."""
+        v = np.ascontiguousarray(vertices, np.float32)
+        if v.ndim != 3 or v.shape[1:] != (self.body.num_vertices, 3):
+            raise ValueError(f"vertices must be (B,{self.body.num_vertices},3), got {v.shape}")
+        feed = {"body_vertices": v, "joint_transforms": np.ascontiguousarray(joint_transforms, np.float32),
+                "point_index": self.point_index(num_points)}
+        pts, nrm = self.session("clothe").run(["points", "normals"], feed)
+        return pts, nrm
+
+    def template(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The garment template in rest space: points ``(M,3)``, normals ``(M,3)``."""
+        if self._template is None:
+            self._template = read_ply_points(self.path / "template.ply")
+        return self._template
+
+    def describe(self) -> dict:
+        m = self.manifest
+        return {"name": self.name, "format": m["format"], "body": m["body"], "query": m["query"], "units": m.get("units"),
+                "frame": m.get("frame"), "metrics": m.get("metrics", {}), "training": m.get("training", {}),
+                "versions": m.get("versions", {}), "created": m.get("created")}
+
+
+def load_bundle(path: str | Path, verify: bool = True, threads: int = 0) -> Bundle:
+    """Open and verify a bundle folder (raises :class:`BundleError`)."""
+    return Bundle(path, verify=verify, threads=threads)
