@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # the CI box has 2 cores; KD-tree workers and BLAS would oversubscribe
 
 #: SMPL-X kinematic tree, body + jaw + eyes (joints 0-24); hands 25-54 follow in smplx_parents()
 SMPLX_BODY_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 15, 15, 15]

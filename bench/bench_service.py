@@ -1,0 +1,245 @@
+"""Benchmark of the REST service against the bare bundle, measured side by side in one run.
+
+    python bench/bench_service.py [--bundle DIR | --body anny-10pc --points 2000] [--reps 30] [--clients 8]
+
+1. Overhead: one pose, sequential, HTTP end to end (binary in or small JSON in, binary out) over the bare
+   ``Bundle`` calls for the same input (target <= 1.15x). Three request kinds: SMPL-X pose JSON -> npz,
+   raw float32 vertices -> npz, v2 binary-extension vertices -> binary points/normals.
+2. Throughput: ``--clients`` concurrent clients, each sending pose requests back to back, against a server
+   without micro-batching (``--max-batch 1``) and one with it (``--max-batch 8 --max-wait-ms 5``);
+   requests per second and the ratio (target >= 1.3x). The bare bundle at batch 1 and batch 8 is shown
+   for the ceiling.
+
+The servers run as ``python -m closet.cli.serve`` subprocesses (torch-free, as in production); this
+process never imports torch either (a bundle is built in a subprocess when none is given). The clients
+share the machine's cores with the server, as a co-located load generator would.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+
+def build_bundle(out: Path, body: str, points: int) -> Path:
+    code = ("import sys; from closet.export.build import build_test_bundle; "
+            f"build_test_bundle({str(out)!r}, body={body!r}, num_points={points}, outfit='bench')")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, bundle: Path, *args: str):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [sys.executable, "-m", "closet.cli.serve", "--bundle", str(bundle), "--port", str(self.port),
+               "--log-level", "warning", *args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def __enter__(self) -> Server:
+        t0 = time.time()
+        while time.time() - t0 < 300:
+            if self.proc.poll() is not None:
+                raise RuntimeError(self.proc.stderr.read())
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError("server not ready")
+
+    def __exit__(self, *exc) -> None:
+        self.proc.terminate()
+        self.proc.wait(60)
+
+
+def pose_dict(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"global_orient": (rng.normal(size=3) * 0.2).tolist(), "body_pose": (rng.normal(size=63) * 0.2).tolist(),
+            "transl": (rng.normal(size=3) * 0.05).tolist()}
+
+
+def throughput(url: str, outfit: str, clients: int, per_client: int) -> tuple[float, float]:
+    """Requests/s and mean batch size seen by clients sending pose requests back to back."""
+    start = threading.Barrier(clients + 1)
+    sizes: list[int] = []
+    errors: list[str] = []
+
+    def client(k: int) -> None:
+        with httpx.Client(base_url=url, timeout=120) as c:
+            bodies = [json.dumps({"pose": pose_dict(1000 * k + i)}).encode() for i in range(per_client)]
+            c.get("/healthz")
+            start.wait()
+            for b in bodies:
+                r = c.post(f"/v1/outfits/{outfit}/clothe", content=b, headers={"content-type": "application/json"})
+                if r.status_code != 200:
+                    errors.append(f"{r.status_code} {r.text[:200]}")
+                else:
+                    sizes.append(int(r.headers["x-batch-size"]))
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    dt = time.perf_counter() - t0
+    if errors:
+        raise RuntimeError(f"{len(errors)} failed requests, e.g. {errors[0]}")
+    return clients * per_client / dt, float(np.mean(sizes))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bundle", type=Path, default=None, help="a bundle folder (default: build a test bundle)")
+    ap.add_argument("--body", default="anny-10pc", help="body of the built test bundle: anny-10pc or anny")
+    ap.add_argument("--points", type=int, default=2000, help="points of the built test bundle")
+    ap.add_argument("--reps", type=int, default=20, help="timed repetitions per sequential measurement")
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--per-client", type=int, default=10, help="requests per client in one throughput run")
+    ap.add_argument("--rounds", type=int, default=3, help="throughput runs per configuration (alternating)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args()
+
+    tmp = tempfile.TemporaryDirectory()
+    bundle_dir = args.bundle or build_bundle(Path(tmp.name) / "bench", args.body, args.points)
+
+    from closet.export.bundle import load_bundle
+    from closet.model.body.pose import parse_pose, parse_pose_batch
+
+    bundle = load_bundle(bundle_dir)
+    name, n = bundle.name, bundle.max_points
+    pose = pose_dict(0)
+    sp = parse_pose(pose)
+    verts, transforms = bundle.pose_to_body(sp)
+    raw = np.ascontiguousarray(verts, "<f4").tobytes()
+    rows: list[tuple[str, float, str, str]] = []
+    out: dict = {"bundle": str(bundle_dir), "body": bundle.body.name, "vertices": bundle.body.num_vertices,
+                 "points": n, "cpus": os.cpu_count()}
+
+    # ---- bare bundle and HTTP, one pose, sequential, interleaved ------------------------------------
+    def bare_pose():
+        v, t = bundle.pose_to_body(parse_pose(pose))
+        return bundle.clothe(v, t)
+
+    def bare_vertices():
+        v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
+        return bundle.clothe(v, bundle.transforms_from_vertices(v))
+
+    batch8 = parse_pose_batch([pose_dict(i) for i in range(8)])
+
+    def bare_batch8():
+        v, t = bundle.pose_to_body(batch8)
+        return bundle.clothe(v, t)
+
+    with Server(bundle_dir) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        url = f"/v1/outfits/{name}/clothe"
+        body = json.dumps({"pose": pose}).encode()
+
+        def http_pose():
+            r = c.post(url, content=body, headers={"content-type": "application/json"})
+            assert r.status_code == 200, r.text
+            np.load(io.BytesIO(r.content))["points"]
+
+        def http_vertices():
+            r = c.post(url, content=raw, headers={"content-type": "application/octet-stream"})
+            assert r.status_code == 200, r.text
+            np.load(io.BytesIO(r.content))["points"]
+
+        hdr = json.dumps({"parameters": {"binary_data_output": True}, "inputs": [
+            {"name": "body_vertices", "shape": [1, bundle.body.num_vertices, 3], "datatype": "FP32",
+             "parameters": {"binary_data_size": len(raw)}}]}).encode()
+
+        def http_v2():
+            r = c.post(f"/v2/models/{name}/infer", content=hdr + raw,
+                       headers={"Inference-Header-Content-Length": str(len(hdr)), "content-type": "application/octet-stream"})
+            assert r.status_code == 200, r.text
+            h = int(r.headers["inference-header-content-length"])
+            np.frombuffer(r.content[h:], "<f4")
+
+        fns = {"bare_pose": bare_pose, "http_pose": http_pose, "bare_vertices": bare_vertices,
+               "http_vertices": http_vertices, "http_v2": http_v2, "bare_batch8": bare_batch8}
+        for f in fns.values():  # warm-up
+            f()
+            f()
+        samples: dict[str, list[float]] = {k: [] for k in fns}
+        for _ in range(args.reps):  # interleaved, so that load drift on a shared machine hits all alike
+            for k, f in fns.items():
+                t = time.perf_counter()
+                f()
+                samples[k].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in samples.items()}
+    bare_p, http_p, bare_v = med["bare_pose"], med["http_pose"], med["bare_vertices"]
+    http_v, http_2, bare_b8 = med["http_vertices"], med["http_v2"], med["bare_batch8"]
+
+    rows += [
+        ("bare bundle: pose -> points (ms)", bare_p * 1e3, "", ""),
+        ("HTTP: pose JSON -> npz (ms)", http_p * 1e3, f"{http_p / bare_p:.3f}x", "<= 1.15x"),
+        ("bare bundle: vertices -> points (ms)", bare_v * 1e3, "", ""),
+        ("HTTP: raw float32 vertices -> npz (ms)", http_v * 1e3, f"{http_v / bare_v:.3f}x", "<= 1.15x"),
+        ("HTTP v2: binary vertices -> binary (ms)", http_2 * 1e3, f"{http_2 / bare_v:.3f}x", "<= 1.15x"),
+    ]
+    out.update(bare_pose_ms=bare_p * 1e3, http_pose_ms=http_p * 1e3, bare_vertices_ms=bare_v * 1e3,
+               http_vertices_ms=http_v * 1e3, http_v2_ms=http_2 * 1e3)
+
+    # ---- throughput, concurrent clients -------------------------------------------------------------
+    configs = {"no batching": ["--max-batch", "1"], "batching": ["--max-batch", "8", "--max-wait-ms", "5"]}
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in configs}
+    servers = {k: Server(bundle_dir, *extra) for k, extra in configs.items()}
+    try:
+        for s_ in servers.values():
+            s_.__enter__()
+        for s_ in servers.values():
+            throughput(s_.url, name, args.clients, 2)  # warm the connections and the batch shapes
+        for _ in range(args.rounds):  # alternate, so that load drift hits both alike
+            for k, s_ in servers.items():
+                runs[k].append(throughput(s_.url, name, args.clients, args.per_client))
+    finally:
+        for s_ in servers.values():
+            s_.__exit__()
+    res = {k: (statistics.median(r for r, _ in v), statistics.mean(b for _, b in v)) for k, v in runs.items()}
+    (rps1, b1), (rps8, b8) = res["no batching"], res["batching"]
+    rows += [
+        ("bare bundle: batch 1 (poses/s)", 1 / bare_p, "", ""),
+        ("bare bundle: batch 8 (poses/s)", 8 / bare_b8, f"{(8 / bare_b8) * bare_p:.3f}x", ""),
+        (f"HTTP {args.clients} clients, max_batch 1 (req/s)", rps1, f"mean batch {b1:.1f}", ""),
+        (f"HTTP {args.clients} clients, max_batch 8 (req/s)", rps8, f"{rps8 / rps1:.3f}x (mean batch {b8:.1f})",
+         ">= 1.3x"),
+    ]
+    out.update(bare_b1_pps=1 / bare_p, bare_b8_pps=8 / bare_b8, rps_no_batching=rps1, rps_batching=rps8,
+               batching_ratio=rps8 / rps1, overhead_pose=http_p / bare_p, overhead_vertices=http_v / bare_v,
+               overhead_v2=http_2 / bare_v, mean_batch=b8)
+
+    print(f"\nbundle {bundle_dir} ({bundle.body.name}, {bundle.body.num_vertices} vertices, {n} points), "
+          f"{os.cpu_count()} CPUs, onnxruntime default threads\n")
+    w = max(len(r[0]) for r in rows)
+    print(f"{'measurement':<{w}}  {'value':>10}  {'ratio':<28} target")
+    for label, value, ratio, target in rows:
+        print(f"{label:<{w}}  {value:>10.2f}  {ratio:<28} {target}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

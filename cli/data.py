@@ -1,0 +1,140 @@
+"""``closet data``: generate synthetic packed datasets and look at packed folders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(help="Synthetic clothed-body data in the POP/ReSynth packed format: generate, inspect, render.",
+                  no_args_is_help=True)
+
+BODY_HELP = "Body model: 'anny' (default, 13,718 vertices) or 'anny-10pc' (1,229, for quick runs)."
+
+
+@app.command()
+def synth(
+    outfit: str = typer.Option("skirt", help="Garment: skirt, tshirt or trousers; or 'all' for the three."),
+    out: Path = typer.Option(Path("data/synth"), help="Dataset root: frames go to OUT/OUTFIT/{train,test}/."),
+    body: str = typer.Option("anny", help=BODY_HELP),
+    clips: str = typer.Option("all", help="'all' (every DeepMimic clip) or comma-separated names (walk,run,...) or AMASS .npz paths."),
+    test_clips: str = typer.Option(None, help="Comma-separated held-out motions (default: motions.DEFAULT_TEST_CLIPS)."),
+    fps: float = typer.Option(30.0, help="Resample the motions to this frame rate."),
+    max_frames_per_clip: int = typer.Option(None, help="Keep at most this many frames of each clip."),
+    points: int = typer.Option(40000, help="Points per scan."),
+    garment_verts: int = typer.Option(6000, help="Target garment vertex count."),
+    seed: int = typer.Option(0, help="Seed of the scan sampling."),
+    workers: int = typer.Option(1, help="Worker processes (clips are spread over them; each uses one thread)."),
+    compress: bool = typer.Option(False, help="np.savez_compressed instead of np.savez."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Generate (or resume) a synthetic dataset: motion clips -> quasi-static cloth -> scans -> packed .npz."""
+    from closet.model.data.garments import GARMENT_NAMES
+    from closet.model.data.synth import SynthConfig, run_synth
+
+    outfits = list(GARMENT_NAMES) if outfit == "all" else [o.strip() for o in outfit.split(",")]
+    for o in outfits:
+        if o not in GARMENT_NAMES:
+            raise typer.BadParameter(f"unknown outfit {o!r}; known: {', '.join(GARMENT_NAMES)}", param_hint="--outfit")
+    for o in outfits:
+        cfg = SynthConfig(outfit=o, out=str(out), body=body, clips=clips, test_clips=test_clips, fps=fps,
+                          max_frames_per_clip=max_frames_per_clip, points=points, garment_verts=garment_verts, seed=seed,
+                          workers=workers, compress=compress)
+        meta = run_synth(cfg, progress=progress)
+        pd = meta["pose_dependence"]
+        typer.echo(json.dumps({
+            "outfit": o,
+            "frames": meta["frames"],
+            "written": meta["last_run"]["written"],
+            "already_present": meta["last_run"]["already_present"],
+            "seconds": round(meta["last_run"]["seconds"], 1),
+            "dist_to_skinned_mean_m": round(pd.get("dist_mean", 0.0), 4),
+            "dist_to_skinned_p95_m": round(pd.get("dist_p95", 0.0), 4),
+            "stretch_mean": round(pd.get("stretch_mean", 0.0), 4),
+            "inside_fraction": round(pd.get("inside", 0.0), 5),
+            "meta": str(out / o / "meta.json"),
+        }))
+
+
+@app.command()
+def info(root: Path = typer.Option(..., help="Dataset root (holding OUTFIT/{train,test}/ folders).")) -> None:
+    """Frame counts per outfit and split, as JSON."""
+    from closet.model.data.packed import dataset_info
+
+    typer.echo(json.dumps(dataset_info(root), indent=2))
+
+
+def _label_colors(labels):
+    import numpy as np
+
+    from closet.model.viz.render import PALETTE
+
+    cols = np.empty((len(labels), 3))
+    cols[:] = PALETTE["skin"]
+    garment_cols = [PALETTE["garment"], (0.75, 0.55, 0.25), (0.45, 0.65, 0.35)]
+    for k in range(1, int(labels.max(initial=0)) + 1):
+        cols[labels == k] = garment_cols[(k - 1) % len(garment_cols)]
+    return cols
+
+
+@app.command()
+def render(
+    root: Path = typer.Option(..., help="Dataset root."),
+    outfit: str = typer.Option(..., help="Outfit folder."),
+    split: str = typer.Option("test", help="train, test or val."),
+    frames: int = typer.Option(4, help="Frames to show, spread evenly over the split."),
+    view: str = typer.Option("front", help="front, side, back or an azimuth in degrees."),
+    size: int = typer.Option(384, help="Image height per panel (pixels)."),
+    out: Path = typer.Option(Path("preview.png"), help="Output PNG."),
+) -> None:
+    """A PNG of a few frames side by side: body + garment (meshes) and the scan (points by label)."""
+    import numpy as np
+
+    from closet.model.data.garments import Garment
+    from closet.model.data.packed import read_frame, scan_names
+    from closet.model.viz.render import frame_bounds, mesh_samples, render_points, render_scene, save_png
+
+    names = scan_names(root, outfit, split)
+    if not names:
+        raise typer.BadParameter(f"no frames under {root / outfit / split}", param_hint="--root")
+    sel = np.unique(np.linspace(0, len(names) - 1, min(frames, len(names))).round().astype(int))
+    gpath = root / outfit / "garment.npz"
+    garment = Garment.load(gpath) if gpath.is_file() else None
+    body_faces: dict = {}
+    v = float(view) if view.lstrip("-").replace(".", "").isdigit() else view
+    W, H = int(size * 0.75), int(size)
+    images, titles = [], []
+    for i in sel:
+        fr = read_frame(root / outfit / split / f"{names[i]}.npz")
+        bv = fr["body_verts"]
+        spec = fr.get("body_model")
+        faces = None
+        if spec:
+            if spec not in body_faces:
+                try:
+                    from closet.model.body import load_body_model
+
+                    bm = load_body_model(spec)
+                    body_faces[spec] = bm.faces.numpy() if bm.num_vertices == len(bv) else None
+                except (FileNotFoundError, ValueError, KeyError):
+                    body_faces[spec] = None
+            faces = body_faces[spec]
+        parts = []
+        if faces is not None:
+            p, n = mesh_samples(bv, faces, 120_000)
+            parts.append((p, n, "skin"))
+        else:
+            parts.append((bv, None, "skin"))
+        if garment is not None and "garment_verts" in fr and len(fr["garment_verts"]) == garment.num_vertices:
+            p, n = mesh_samples(fr["garment_verts"], garment.faces, 80_000)
+            parts.append((p, n, "garment"))
+        if any(n is None for _, n, _ in parts):
+            parts = [(p, None, c) for p, _, c in parts]
+        bounds = frame_bounds(bv, fr["scan_pc"], view=v)
+        images.append(render_scene(parts, view=v, size=(W, H), bounds=bounds))
+        labels = fr.get("scan_labels", np.ones(len(fr["scan_pc"]), np.int16))
+        images.append(render_points(fr["scan_pc"], _label_colors(np.asarray(labels)), fr["scan_n"], view=v, size=(W, H), bounds=bounds))
+        titles += [f"{names[i]} mesh", f"{names[i]} scan ({len(fr['scan_pc'])} pts)"]
+    path = save_png(images, out, titles=titles)
+    typer.echo(str(path))

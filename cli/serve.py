@@ -1,0 +1,64 @@
+"""``closet serve``: the REST service under uvicorn (onnxruntime + numpy; no torch is imported)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def serve(
+    host: str = typer.Option(None, help="Bind address (default: 127.0.0.1; use 0.0.0.0 inside a container)."),
+    port: int = typer.Option(None, help="Port (default: 8000)."),
+    bundle: list[Path] = typer.Option(
+        None, "--bundle", "-b", metavar="PATH",
+        help="A bundle folder, or a folder of bundle folders; repeatable. Default: every bundle under "
+             "closet/export/default (the committed default outfit)."),
+    config: Path = typer.Option(None, "--config", "-c", exists=True, dir_okay=False,
+                                help="Settings file (.json or .toml, field names as in closet.service.settings). "
+                                     "Precedence: config < CLOSET_* environment < options."),
+    workers_threads: int = typer.Option(None, help="Batches computed concurrently (threads) (default: 1)."),
+    max_batch: int = typer.Option(None, help="Poses per onnxruntime call (micro-batching) (default: 8); 1 disables."),
+    max_wait_ms: float = typer.Option(None, help="How long an idle worker waits to fill a batch (default: 5)."),
+    queue_size: int = typer.Option(None, help="Requests waiting for a worker; beyond it: 429 + Retry-After "
+                                              "(default: 64)."),
+    request_timeout_s: float = typer.Option(None, help="Deadline per request from arrival; beyond it: 504 "
+                                                       "(default: 30)."),
+    onnx_threads: int = typer.Option(None, help="onnxruntime intra-op threads (default: 0 = onnxruntime's choice)."),
+    poisson_depth: int = typer.Option(None, help="Default Poisson depth for output=mesh, 6..10 (default: 8)."),
+    api_key: list[str] = typer.Option(
+        None, "--api-key", metavar="KEY[:SCOPES]",
+        help="Require bearer API keys: KEY or KEY:scope+scope (scopes: infer, read, metrics, admin; default "
+             "infer+read+metrics), or sha256:HEX[:scopes]; repeatable. Command lines are visible to other users: "
+             "prefer CLOSET_API_KEYS or hashed keys in --config."),
+    drain_delay_s: float = typer.Option(None, help="After SIGTERM stay up (not ready) this long before stopping "
+                                                   "(default: 0)."),
+    shutdown_timeout_s: float = typer.Option(None, help="Budget for finishing in-flight requests at shutdown "
+                                                        "(default: 30)."),
+    warmup: bool = typer.Option(None, "--warmup/--no-warmup", help="Run each outfit once before reporting ready "
+                                                                  "(default: on)."),
+    log_level: str = typer.Option(None, help="uvicorn/closet log level (default: info)."),
+) -> None:
+    """Serve the outfit bundles over HTTP: POST /v1/outfits/{name}/clothe, the KServe/Triton v2 subset under
+    /v2, /healthz, /readyz, /metrics; OpenAPI docs at /docs."""
+    from closet.service.server import run
+    from closet.service.settings import load_settings, parse_api_key
+
+    keys = [parse_api_key(k, i) for i, k in enumerate(api_key)] if api_key else None
+    try:
+        settings = load_settings(
+            config, host=host, port=port, bundles=list(bundle) if bundle else None, workers_threads=workers_threads,
+            max_batch=max_batch, max_wait_ms=max_wait_ms, queue_size=queue_size, request_timeout_s=request_timeout_s,
+            onnx_threads=onnx_threads, poisson_depth=poisson_depth, api_keys=keys, drain_delay_s=drain_delay_s,
+            shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level)
+    except ValueError as exc:  # pydantic.ValidationError is a ValueError
+        raise typer.BadParameter(str(exc)) from None
+    try:
+        run(settings)
+    except (FileNotFoundError, ValueError) as exc:  # missing bundles, corrupt bundle (BundleError)
+        typer.echo(f"closet serve: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m closet.cli.serve`
+    typer.run(serve)

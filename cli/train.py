@@ -1,0 +1,121 @@
+"""``closet train``, ``closet eval`` and ``closet export``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+BODY_HELP = "Body model of the dataset: 'anny' (default), 'anny-10pc', 'smplx:PATH', ..."
+
+
+def train(
+    data: Path = typer.Option(Path("datasets/synth"), help="Packed dataset root (<root>/<outfit>/<train|test>/*.npz)."),
+    outfit: list[str] = typer.Option(["skirt"], help="Outfit(s) to train; several = one multi-outfit model."),
+    out: Path = typer.Option(Path("runs/skirt"), help="Run folder (config, log.csv, curves.png, checkpoints)."),
+    body: str = typer.Option("anny", help=BODY_HELP),
+    config: Path = typer.Option(None, help="JSON file of TrainConfig fields (flags given explicitly win)."),
+    network: str = typer.Option(None, help="'paper' (default sizes) or 'small'."),
+    epochs: int = typer.Option(None, help="Epochs (paper: 400)."),
+    batch_size: int = typer.Option(None, help="Frames per step (paper: 4)."),
+    lr: float = typer.Option(None, help="Network learning rate (paper: 3e-4)."),
+    query_points: int = typer.Option(None, help="Fresh random surface points per step."),
+    scan_points: int = typer.Option(None, help="Scan points per step."),
+    max_frames: int = typer.Option(None, help="Use only the first N training frames per outfit."),
+    seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
+) -> None:
+    """Train CloSET on a packed dataset, with a progress bar, CSV log, loss-curve PNG and checkpoints."""
+    from closet.model.train.trainer import TrainConfig, Trainer
+
+    d = json.loads(config.read_text()) if config else {}
+    cfg = TrainConfig.from_dict(d)
+    flags = dict(data_root=str(data), outfits=list(outfit), out_dir=str(out), body=body, network=network, epochs=epochs,
+                 batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
+                 seed=seed)
+    for k, v in flags.items():
+        if v is not None:
+            setattr(cfg, k, v)
+    try:
+        trainer = Trainer(cfg)
+    except (ValueError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if resume:
+        ck = Path(cfg.out_dir) / "last.pt"
+        if not ck.is_file():
+            raise typer.BadParameter(f"--resume: no checkpoint at {ck}")
+        trainer.resume(ck)
+    trainer.fit()
+    typer.echo(f"checkpoint: {Path(cfg.out_dir) / 'last.pt'}  curves: {Path(cfg.out_dir) / 'curves.png'}")
+
+
+def evaluate(
+    checkpoint: Path = typer.Option(..., help="A training checkpoint (last.pt)."),
+    data: Path = typer.Option(Path("datasets/synth"), help="Packed dataset root."),
+    out: Path = typer.Option(None, help="Output folder (default: <checkpoint folder>/eval)."),
+    points: int = typer.Option(50_000, help="Predicted points per frame (paper: 50K)."),
+    max_frames: int = typer.Option(None, help="Evaluate only the first N test frames per outfit."),
+    renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
+) -> None:
+    """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines."""
+    from closet.model.train.evaluate import evaluate as run_eval
+    from closet.model.train.evaluate import markdown_table, render_predictions, write_results
+    from closet.model.train.trainer import load_checkpoint_model, load_frames
+
+    model, ck, body = load_checkpoint_model(checkpoint)
+    outfits = list(ck["outfits"])
+    frames = load_frames(data, outfits, "test", body, max_frames)
+    garments, transforms = _baseline_inputs(data, outfits, frames, body)
+    res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms)
+    out = out or checkpoint.parent / "eval"
+    write_results(res, out)
+    if renders:
+        render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
+    typer.echo(markdown_table(res))
+    typer.echo(f"written to {out}")
+
+
+def _baseline_inputs(root, outfits, frames, body):
+    """Rest garments and joint transforms for the skinned-template baseline, when the dataset has them."""
+    try:
+        from closet.model.data.packed import load_garment, load_joint_transforms
+    except ImportError:
+        return None, None
+    garments = {}
+    for o in outfits:
+        g = load_garment(root, o)
+        if g is None:
+            return None, None
+        garments[o] = g
+    return garments, load_joint_transforms(root, frames["names"], body)
+
+
+def export(
+    checkpoint: Path = typer.Option(..., help="A training checkpoint (last.pt)."),
+    out: Path = typer.Option(..., help="Bundle folder to write (replaced)."),
+    outfit: str = typer.Option(None, help="Which outfit of a multi-outfit model (default: the first)."),
+    points: int = typer.Option(50_000, help="Baked maximum point count."),
+    metrics: Path = typer.Option(None, help="eval.json to record in the manifest."),
+    no_torchscript: bool = typer.Option(False, "--no-torchscript", help="Write only the ONNX graphs."),
+) -> None:
+    """Export one outfit to a bundle: ONNX + TorchScript graphs, manifest with hashes, template PLY."""
+    from closet.export.build import export_bundle
+    from closet.model.train.trainer import load_checkpoint_model
+
+    model, ck, body = load_checkpoint_model(checkpoint)
+    outfits = list(ck["outfits"])
+    name = outfit or outfits[0]
+    if name not in outfits:
+        raise typer.BadParameter(f"outfit {name!r} not in this model: {outfits}", param_hint="--outfit")
+    m = {}
+    if metrics:
+        res = json.loads(metrics.read_text())
+        m = {k: v["summary"] for k, v in res["methods"].items()}
+    tc = ck["train_config"]
+    training = {k: tc[k] for k in ("data_root", "epochs", "batch_size", "lr", "query_points", "scan_points", "max_frames",
+                                    "seed", "network") if k in tc}
+    training["epochs_done"] = int(ck["epoch"])
+    path = export_bundle(model, body, out, outfit=name, outfit_idx=outfits.index(name), num_points=points, metrics=m,
+                         training=training, torchscript=not no_torchscript)
+    typer.echo(str(path))

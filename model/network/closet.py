@@ -1,0 +1,358 @@
+"""The CloSET network (CVPR 2023): continuous surface features + explicit template decomposition.
+
+Data flow for one frame (paper Sec. 3; symbols as in SPEC §1):
+
+1. ``phi_g(v) = F_g(phi_gc)`` - garment features on the template vertices, from the learned per-outfit
+   garment code ``phi_gc (V, 64)`` through the smaller PointNet++ ``F_g``; pose independent.
+2. ``phi_p(v) = F_p(V^t, V^u)`` - pose features: PointNet++ on the constant rest template whose input
+   features are the posed vertices ``V^u`` (Eq. 1).
+3. A query point is ``(face_idx, bary)`` on the body mesh; its features are the barycentric blend of
+   its face's three vertex features (Eq. 2, :func:`closet.model.ops.sampling.interpolate`), and its rest
+   position ``p^t`` the blend of the template vertices.
+4. ETD (Eq. 3): garment decoder ``D_g(phi_g ++ p^t) -> (r_g, n_g)``; pose decoder
+   ``D_p(phi_g ++ phi_p ++ p^t) -> (r_p, n_p)``; ``r = r_g + r_p``.
+5. ``x = T (s r) + p^u`` with ``T`` the barycentric blend of the per-vertex frames ``vtransf`` (POP's
+   ``sum_j w_vj R_j``, not re-orthonormalised), ``p^u`` the point on the posed body and ``s = 0.02``
+   (POP's ``transf_scaling``: the decoders predict displacements in units of about 2 cm).
+
+Normals: the paper predicts a normal "together with r_i from D" (Sec. 3.2). With ETD we predict one
+unnormalised local normal per decoder and use ``n_local = n_g + n_p``, ``n = normalize(T n_local)``:
+the same additive decomposition as the displacement, so the garment branch (which is baked for a fixed
+outfit at export) carries the template's normal and the pose branch the wrinkle correction, and both
+normal heads receive gradient. Only the sum is supervised (no data term on the template, as in the
+paper), so ``n_g`` alone is not a calibrated template normal.
+
+``etd=False`` is the "w/o ETD" ablation: no garment decoder, a single decoder
+``D(phi_g ++ phi_p ++ p^t) -> (r, n)`` (reported as ``r_p``; ``r_g = 0``). ``encoder="pointnet"`` is the
+PointNet (global feature) backbone ablation. ``pose_decoder_garment=False`` is the Supp. ablation that
+feeds only ``phi_p`` to the pose decoder.
+
+Export: :meth:`ClosetModel.garment_branch` depends only on the outfit and the query points, so for a fixed
+outfit and a fixed query set it can be evaluated once and its outputs ``(phi_g, r_g, n_g)`` baked as
+constants; :meth:`ClosetModel.pose_branch` is the per-request part.
+
+Inference chunking: in eval mode the decoders run over the query points in chunks of
+``ClosetModel.decode_chunk`` (16,384) points. The result is identical (the decoders are per point once
+BatchNorm uses running statistics), but 50K x 256 fp32 activations (51 MB each) are no longer allocated
+and page-faulted afresh for every layer: measured here, a 50K-point decoder pass went from 0.8-1.5 s to
+0.4-0.6 s on 2 threads. Chunking is off in training mode (BatchNorm needs the whole batch) and while
+tracing/exporting (a traced loop would bake the point count in); set ``decode_chunk = 0`` to disable it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from ..ops.sampling import interpolate, interpolate_matrices
+from .decoder import PopDecoder, fuse_batchnorm_
+from .pointnet2 import (
+    DEFAULT_RADII,
+    PAPER_GARMENT_FP,
+    PAPER_GARMENT_SA,
+    PAPER_LEVEL_POINTS,
+    PAPER_POSE_FP,
+    PAPER_POSE_SA,
+    PointNet2,
+    PointNetEncoder,
+    TemplateIndex,
+    Widths,
+    count_parameters,
+)
+
+__all__ = ["ClosetConfig", "ClosetModel"]
+
+
+def _tracing() -> bool:
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.onnx.is_in_onnx_export():
+        return True
+    comp = getattr(torch, "compiler", None)
+    if comp is not None:
+        for name in ("is_compiling", "is_exporting", "is_dynamo_compiling"):
+            f = getattr(comp, name, None)
+            if f is not None and f():
+                return True
+    return False
+
+
+@dataclass
+class ClosetConfig:
+    """Network hyper-parameters; defaults are the paper's (Supp. "Architecture" / "Garment Code")."""
+
+    pose_dim: int = 64  #: C_p
+    garment_dim: int = 64  #: C_g
+    code_dim: int = 64  #: garment code channels per vertex (N x 64 per outfit)
+    num_outfits: int = 1
+    code_init_std: float = 0.01  #: garment codes ~ N(0, 0.01^2), as POP's geometric feature map
+    etd: bool = True  #: explicit template decomposition (garment + pose decoders)
+    pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
+    encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation)
+    pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
+    frame_scale: float = 0.02  #: POP's local-displacement scale (metres per unit)
+    level_points: tuple[int, ...] = PAPER_LEVEL_POINTS
+    level_policy: str = "clamp"  #: how level sizes adapt to a small template: "clamp" | "scale"
+    radii: tuple[float, ...] = DEFAULT_RADII
+    nsample: int = 32
+    ball_order: str = "nearest"  #: "nearest" | "index" (reference ball-query order)
+    pose_sa: Widths = PAPER_POSE_SA
+    pose_fp: Widths = PAPER_POSE_FP
+    garment_sa: Widths = PAPER_GARMENT_SA
+    garment_fp: Widths = PAPER_GARMENT_FP
+    norm: str = "bn"  #: encoder norm: "bn" | "gn" | "none"
+    decoder_hidden: int = 256
+    decoder_norm: str = "bn"
+    pointnet_widths: dict = field(default_factory=lambda: {"local": (64, 64), "global": (64, 128, 1024), "head": (512, 256, 128)})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ClosetConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown ClosetConfig fields: {sorted(unknown)}")
+        kw = {}
+        for k, v in d.items():
+            if k in ("pose_sa", "pose_fp", "garment_sa", "garment_fp"):
+                v = tuple(tuple(int(x) for x in row) for row in v)
+            elif k in ("level_points",):
+                v = tuple(int(x) for x in v)
+            elif k == "radii":
+                v = tuple(float(x) for x in v)
+            elif k == "pointnet_widths":
+                v = {kk: tuple(int(x) for x in vv) for kk, vv in v.items()}
+            kw[k] = v
+        return cls(**kw)
+
+    @classmethod
+    def small(cls, **overrides) -> ClosetConfig:
+        """A reduced network (about 0.6M parameters) for tests and quick CPU experiments: same structure,
+        levels 512..16, narrow encoders, 128-wide decoders."""
+        kw = dict(
+            level_points=(512, 256, 128, 64, 32, 16),
+            nsample=16,
+            pose_sa=((32, 32), (32, 64), (64, 64), (64, 128), (128, 128), (128, 128)),
+            pose_fp=((128,), (128,), (64,), (64,), (64,), (64, 64)),
+            garment_sa=((16, 32), (32, 32), (32, 64), (64, 64), (64, 64), (64, 64)),
+            garment_fp=((64,), (64,), (64,), (32,), (32,), (32, 64)),
+            decoder_hidden=128,
+            pointnet_widths={"local": (32, 32), "global": (64, 128), "head": (64,)},
+        )
+        kw.update(overrides)
+        return cls(**kw)
+
+
+class ClosetModel(nn.Module):
+    """CloSET. ``ClosetModel(config, template_vertices (V,3), faces (F,3))``.
+
+    Parameters: ``garment_codes (num_outfits, V, code_dim)``, the encoders ``pose_encoder`` (F_p) and
+    ``garment_encoder`` (F_g), the decoders ``garment_decoder`` (D_g; absent without ETD) and
+    ``pose_decoder`` (D_p). Buffers: ``template (V,3)``, ``faces (F,3)`` and the encoders' shared
+    :class:`~closet.model.network.pointnet2.TemplateIndex`.
+    """
+
+    #: eval-mode decoder chunk size in points (0 = no chunking); see the module docstring
+    decode_chunk: int = 16384
+
+    def __init__(self, config: ClosetConfig, template_vertices: torch.Tensor, faces: torch.Tensor):
+        super().__init__()
+        self.config = c = config
+        tv = torch.as_tensor(template_vertices).detach().float()
+        self.register_buffer("template", tv.clone())
+        self.register_buffer("faces", torch.as_tensor(faces).detach().long().clone())
+        V = tv.shape[0]
+        self.num_vertices = V
+        self.garment_codes = nn.Parameter(torch.randn(c.num_outfits, V, c.code_dim) * c.code_init_std)
+        pose_in = 6 if c.pose_input_rest else 3
+        if c.encoder == "pointnet2":
+            self.index = TemplateIndex(tv, c.level_points, c.radii, c.nsample, c.level_policy, c.ball_order)
+            self.pose_encoder: nn.Module = PointNet2(pose_in, c.pose_dim, c.pose_sa, c.pose_fp, self.index, c.norm)
+            self.garment_encoder: nn.Module = PointNet2(c.code_dim, c.garment_dim, c.garment_sa, c.garment_fp, self.index, c.norm)
+        elif c.encoder == "pointnet":
+            self.index = None
+            pw = c.pointnet_widths
+            self.pose_encoder = PointNetEncoder(pose_in, c.pose_dim, tv, pw["local"], pw["global"], pw["head"], c.norm)
+            self.garment_encoder = PointNetEncoder(c.code_dim, c.garment_dim, tv, pw["local"], pw["global"], pw["head"], c.norm)
+        else:
+            raise ValueError(f"unknown encoder {c.encoder!r} (pointnet2 | pointnet)")
+        if c.etd:
+            self.garment_decoder: PopDecoder | None = PopDecoder(c.garment_dim + 3, c.decoder_hidden, norm=c.decoder_norm)
+        else:
+            self.garment_decoder = None
+        pose_dec_in = c.pose_dim + 3 + (c.garment_dim if (c.pose_decoder_garment or not c.etd) else 0)
+        self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm)
+
+    # ---- encoders ------------------------------------------------------------------------------------
+    def encode_garment(self, outfit_idx: torch.Tensor | None = None, code: torch.Tensor | None = None) -> torch.Tensor:
+        """Garment features on the template vertices ``(B, V, C_g)``.
+
+        ``outfit_idx (B,)`` picks the learned codes; or pass ``code (B, V, code_dim)`` directly (e.g. a
+        code being fitted to an unseen outfit)."""
+        if code is None:
+            if outfit_idx is None:
+                raise ValueError("encode_garment needs outfit_idx or code")
+            code = self.garment_codes.index_select(0, outfit_idx.reshape(-1).long())
+        return self.garment_encoder(code)
+
+    def encode_pose(self, posed_verts: torch.Tensor) -> torch.Tensor:
+        """Pose features on the template vertices ``(B, V, C_p)`` from posed vertices ``(B, V, 3)`` (Eq. 1)."""
+        x = posed_verts
+        if self.config.pose_input_rest:
+            x = torch.cat([x, self.template.expand_as(posed_verts)], -1)
+        return self.pose_encoder(x)
+
+    # ---- decoders ------------------------------------------------------------------------------------
+    def _run_decoder(self, dec: PopDecoder, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        chunk = int(self.decode_chunk)
+        M = x.shape[1]
+        if _tracing() or self.training or chunk <= 0 or M <= chunk:
+            return dec(x)
+        parts = [dec(x[:, i : i + chunk]) for i in range(0, M, chunk)]
+        return torch.cat([p[0] for p in parts], 1), torch.cat([p[1] for p in parts], 1)
+
+    def rest_points(self, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+        """Query points on the rest template ``p^t (M, 3)``."""
+        return interpolate(self.template, self.faces, face_idx, bary)
+
+    def decode_garment(self, phi_g: torch.Tensor, p_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``D_g(phi_g ++ p^t)``: ``phi_g (B, M, C_g)``, ``p_t (M, 3)`` -> ``r_g, n_g (B, M, 3)`` (zeros without ETD)."""
+        if self.garment_decoder is None:
+            z = phi_g.new_zeros(phi_g.shape[:-1] + (3,))
+            return z, z
+        x = torch.cat([phi_g, p_t.expand(phi_g.shape[0], -1, -1)], -1)
+        return self._run_decoder(self.garment_decoder, x)
+
+    def decode_pose(self, phi_g: torch.Tensor, phi_p: torch.Tensor, p_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``D_p(phi_g ++ phi_p ++ p^t)`` -> ``r_p, n_p (B, M, 3)`` (the single decoder ``D`` without ETD)."""
+        parts = [phi_g, phi_p] if (self.config.pose_decoder_garment or not self.config.etd) else [phi_p]
+        x = torch.cat([*parts, p_t.expand(phi_p.shape[0], -1, -1)], -1)
+        return self._run_decoder(self.pose_decoder, x)
+
+    def decode(
+        self, phi_g_v: torch.Tensor, phi_p_v: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Vertex features ``(B, V, C)`` -> local predictions at the query points (Eq. 2 + Eq. 3).
+
+        Returns ``r_g, r_p, n_g, n_p, n_local = n_g + n_p`` (all ``(B, M, 3)``) and the point features
+        ``phi_g, phi_p``."""
+        p_t = self.rest_points(face_idx, bary)
+        phi_g = interpolate(phi_g_v, self.faces, face_idx, bary)
+        phi_p = interpolate(phi_p_v, self.faces, face_idx, bary)
+        r_g, n_g = self.decode_garment(phi_g, p_t)
+        r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
+        return {"r_g": r_g, "r_p": r_p, "n_g": n_g, "n_p": n_p, "n_local": n_g + n_p, "phi_g": phi_g, "phi_p": phi_p}
+
+    # ---- the two branches ----------------------------------------------------------------------------
+    def garment_branch(
+        self, outfit_idx: torch.Tensor | None, face_idx: torch.Tensor, bary: torch.Tensor, code: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Pose-independent part at the query points: ``phi_g (B, M, C_g)``, ``r_g``, ``n_g (B, M, 3)``.
+        Constant for a fixed outfit and query set (bake it for export)."""
+        phi_g = interpolate(self.encode_garment(outfit_idx, code), self.faces, face_idx, bary)
+        r_g, n_g = self.decode_garment(phi_g, self.rest_points(face_idx, bary))
+        return {"phi_g": phi_g, "r_g": r_g, "n_g": n_g}
+
+    def pose_branch(
+        self,
+        posed_verts: torch.Tensor,
+        vtransf: torch.Tensor,
+        phi_g: torch.Tensor,
+        r_g: torch.Tensor,
+        n_g: torch.Tensor,
+        face_idx: torch.Tensor,
+        bary: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Per-pose part, given the garment branch's outputs at the same query points.
+
+        Args:
+            posed_verts: ``(B, V, 3)`` posed body vertices ``V^u``.
+            vtransf: ``(B, V, 3, 3)`` per-vertex local frames (``body.vertex_frames``).
+            phi_g, r_g, n_g: from :meth:`garment_branch` (``(B, M, .)``; batch 1 broadcasts).
+            face_idx ``(M,)``, bary ``(M, 3)``: the query points.
+        Returns:
+            ``points (B, M, 3)``, ``normals (B, M, 3)`` unit, ``r_g``, ``r_p``, ``r = r_g + r_p`` (local
+            units), ``n_local``, ``offset = x - p^u`` and ``offset_p = T s r_p`` (metres, world axes; the
+            regulariser's ``r`` and ``r^p``), ``template_points (B, M, 3) = p^t + s r_g`` (rest space:
+            the learned garment template), ``body_points = p^u``.
+        """
+        B = posed_verts.shape[0]
+        s = self.config.frame_scale
+        p_t = self.rest_points(face_idx, bary)
+        phi_p = interpolate(self.encode_pose(posed_verts), self.faces, face_idx, bary)
+        phi_g = phi_g.expand(B, -1, -1)
+        r_g = r_g.expand(B, -1, -1)
+        n_g = n_g.expand(B, -1, -1)
+        r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
+        r = r_g + r_p
+        n_local = n_g + n_p
+        T = interpolate_matrices(vtransf, self.faces, face_idx, bary)  # (B, M, 3, 3), not re-orthonormalised
+        p_u = interpolate(posed_verts, self.faces, face_idx, bary)
+        offset = torch.einsum("bmij,bmj->bmi", T, r) * s
+        offset_p = torch.einsum("bmij,bmj->bmi", T, r_p) * s
+        n = torch.einsum("bmij,bmj->bmi", T, n_local)
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return {
+            "points": p_u + offset,
+            "normals": n,
+            "r_g": r_g,
+            "r_p": r_p,
+            "r": r,
+            "n_local": n_local,
+            "offset": offset,
+            "offset_p": offset_p,
+            "template_points": p_t + s * r_g,
+            "body_points": p_u,
+        }
+
+    def forward(
+        self,
+        posed_verts: torch.Tensor,
+        vtransf: torch.Tensor,
+        outfit_idx: torch.Tensor,
+        face_idx: torch.Tensor,
+        bary: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Full model: ``posed_verts (B,V,3)``, ``vtransf (B,V,3,3)``, ``outfit_idx (B,)``, query points
+        ``face_idx (M,)``, ``bary (M,3)`` -> the dict of :meth:`pose_branch`."""
+        g = self.garment_branch(outfit_idx, face_idx, bary)
+        return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary)
+
+    # ---- utilities -------------------------------------------------------------------------------------
+    def garment_code(self, outfit_idx: torch.Tensor) -> torch.Tensor:
+        """The batch's garment codes ``(B, V, code_dim)`` (for the regulariser)."""
+        return self.garment_codes.index_select(0, outfit_idx.reshape(-1).long())
+
+    def network_parameters(self):
+        """All parameters except the garment codes (POP trains codes with their own learning rate)."""
+        return [p for n, p in self.named_parameters() if n != "garment_codes"]
+
+    def parameter_summary(self) -> dict[str, int]:
+        """Parameter counts per part; ``network`` excludes the garment codes (the paper's 11.76M is a
+        network size: codes scale with the template and the outfit count)."""
+        parts = {
+            "pose_encoder": count_parameters(self.pose_encoder),
+            "garment_encoder": count_parameters(self.garment_encoder),
+            "garment_decoder": count_parameters(self.garment_decoder) if self.garment_decoder is not None else 0,
+            "pose_decoder": count_parameters(self.pose_decoder),
+        }
+        parts["network"] = sum(parts.values())
+        parts["garment_codes"] = self.garment_codes.numel()
+        parts["total"] = parts["network"] + parts["garment_codes"]
+        return parts
+
+    def fuse_batchnorm_(self) -> ClosetModel:
+        """Fold BatchNorm into the Linears (eval mode only; for inference and export)."""
+        fuse_batchnorm_(self)
+        return self
+
+    @torch.no_grad()
+    def zero_decoders_(self) -> ClosetModel:
+        """Zero the decoders' output layers, so that points sit on the posed body (tests; a possible init)."""
+        for d in (self.garment_decoder, self.pose_decoder):
+            if d is not None:
+                d.zero_output_()
+        return self

@@ -1,0 +1,144 @@
+"""POP's point decoder (re-implemented from its published description), and the shared MLP block.
+
+Architecture (POP, ICCV 2021, ``ShapeDecoder``; facts from SPEC §3, code not copied):
+
+* a per-point MLP; every hidden layer is ``Linear -> BatchNorm -> Softplus``;
+* trunk: ``C_in -> 256 -> 256 -> 256 -> 256``, then the *input* is concatenated again with the trunk
+  output (DeepSDF-style skip) for layer 5: ``256 + C_in -> 256``;
+* two branches of ``256 -> 256 -> 256 -> 3`` each: the local displacement ``r`` and the unnormalised
+  local normal ``n`` (last layer linear: no norm, no activation).
+
+About 0.6M parameters for ``C_in = 132`` (POP's input). Here ``C_in`` is the surface feature plus the
+query point's *rest-template position* ``p^t`` (3, in metres, raw: the first layer's BatchNorm takes care
+of scale), as in the paper's Eq. 3 ``D(phi(p^t), p^t)``.
+
+Implementation: ``Linear`` on ``(B, M, C)`` - one GEMM per layer, which is the fastest spelling on CPU
+(measured here, 50K x 256 -> 256 on 2 threads: ``Linear`` 73 ms, ``Conv1d(k=1)`` on ``(1, C, M)`` 179 ms)
+and exports to ONNX as ``MatMul``/``Gemm``. Softplus costs about as much as a 256-wide layer's GEMM on
+this CPU (43 ms vs 25 ms for ReLU on the same tensor), so it is ~40% of the decoder's time. :func:`fuse_batchnorm_` folds every eval-mode
+BatchNorm into the preceding ``Linear`` for inference/export.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["LinearBlock", "PopDecoder", "fold_batchnorm", "fuse_batchnorm_", "make_norm"]
+
+
+def make_norm(kind: str, channels: int) -> nn.Module:
+    """``"bn"`` -> BatchNorm1d, ``"gn"`` -> GroupNorm (8 groups or fewer), ``"none"`` -> Identity."""
+    if kind == "bn":
+        return nn.BatchNorm1d(channels)
+    if kind == "gn":
+        g = next(g for g in (8, 4, 2, 1) if channels % g == 0)
+        return nn.GroupNorm(g, channels)
+    if kind == "none":
+        return nn.Identity()
+    raise ValueError(f"unknown norm {kind!r} (bn | gn | none)")
+
+
+class LinearBlock(nn.Module):
+    """``Linear -> norm -> activation`` on the last dimension of a ``(..., C)`` tensor.
+
+    The norm sees the flattened ``(N, C)`` matrix, so BatchNorm statistics are over all points of the
+    batch (POP's and PointNet++'s convention). ``act``: ``"relu"``, ``"softplus"`` or ``"none"``.
+    """
+
+    def __init__(self, c_in: int, c_out: int, norm: str = "bn", act: str = "relu"):
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out, bias=True)
+        self.norm = make_norm(norm, c_out)
+        if act == "relu":
+            self.act: nn.Module = nn.ReLU(inplace=True)
+        elif act == "softplus":
+            self.act = nn.Softplus()
+        elif act == "none":
+            self.act = nn.Identity()
+        else:
+            raise ValueError(f"unknown activation {act!r}")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.linear(x)
+        if not isinstance(self.norm, nn.Identity):
+            shape = y.shape
+            y = self.norm(y.reshape(-1, shape[-1])).reshape(shape)
+        return self.act(y)
+
+    def fuse_(self) -> None:
+        """Fold an eval-mode BatchNorm into the Linear (inference only; idempotent)."""
+        self.norm = fold_batchnorm(self.linear, self.norm)
+
+
+@torch.no_grad()
+def fold_batchnorm(linear: nn.Linear, norm: nn.Module) -> nn.Module:
+    """Fold ``norm`` (if an eval BatchNorm1d) into ``linear`` in place; returns the norm to keep
+    (``Identity`` after folding, else ``norm`` unchanged)."""
+    if not isinstance(norm, nn.BatchNorm1d):
+        return norm
+    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+    linear.weight.mul_(scale[:, None])
+    linear.bias.copy_((linear.bias - norm.running_mean) * scale + norm.bias)
+    return nn.Identity()
+
+
+def fuse_batchnorm_(module: nn.Module) -> nn.Module:
+    """Fold every BatchNorm of the blocks in ``module`` (anything with a ``fuse_()`` method: decoder and
+    PointNet++ layers) into the preceding Linear, in place. The module must be in eval mode (the folded
+    model has no batch statistics). Returns the module; outputs are unchanged up to fp32 rounding."""
+    if module.training:
+        raise RuntimeError("fuse_batchnorm_ needs an eval-mode module (call .eval() first)")
+    for m in list(module.modules()):
+        if hasattr(m, "fuse_"):
+            m.fuse_()
+    return module
+
+
+class PopDecoder(nn.Module):
+    """POP's decoder: ``x (..., C_in) -> (r (..., 3), n (..., 3))`` (local displacement, unnormalised normal).
+
+    Args:
+        in_channels: ``C_in`` (feature channels + 3 for the rest position).
+        hidden: trunk/branch width (256 in POP).
+        trunk_layers: hidden layers before the skip (4 in POP); the skip layer is one more.
+        branch_layers: hidden layers per branch after the trunk (2 in POP), then the linear output layer.
+        norm: ``"bn"`` (POP) | ``"gn"`` | ``"none"``.
+        out_dims: output widths of the two branches.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        hidden: int = 256,
+        trunk_layers: int = 4,
+        branch_layers: int = 2,
+        norm: str = "bn",
+        out_dims: tuple[int, int] = (3, 3),
+    ):
+        super().__init__()
+        self.in_channels = in_channels
+        act = "softplus"
+        trunk = [LinearBlock(in_channels, hidden, norm, act)]
+        trunk += [LinearBlock(hidden, hidden, norm, act) for _ in range(trunk_layers - 1)]
+        self.trunk = nn.Sequential(*trunk)
+        self.skip = LinearBlock(hidden + in_channels, hidden, norm, act)
+        self.branch_r = nn.Sequential(*[LinearBlock(hidden, hidden, norm, act) for _ in range(branch_layers)])
+        self.out_r = nn.Linear(hidden, out_dims[0])
+        self.branch_n = nn.Sequential(*[LinearBlock(hidden, hidden, norm, act) for _ in range(branch_layers)])
+        self.out_n = nn.Linear(hidden, out_dims[1])
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(x)
+        h = self.skip(torch.cat([h, x], -1))
+        r = self.out_r(self.branch_r(h))
+        n = self.out_n(self.branch_n(h))
+        return r, n
+
+    @torch.no_grad()
+    def zero_output_(self) -> None:
+        """Zero both output layers (the decoder then predicts ``r = n = 0``); used by tests and as an
+        optional 'start at the body' initialisation."""
+        for lin in (self.out_r, self.out_n):
+            lin.weight.zero_()
+            lin.bias.zero_()

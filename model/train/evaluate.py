@@ -1,0 +1,124 @@
+"""Evaluation on unseen motions: the model and two trivial baselines, in the paper's units.
+
+* **CloSET** - the trained model at a fixed set of 50K query points (``sample_fixed``);
+* **body** - the posed unclothed body surface at the same points (what you get with no garment at all);
+* **skinned template** - the rest garment mesh skinned to the pose by LBS with weights borrowed from the
+  body (what you get with no network and no cloth solve), sampled with 50K points.
+
+Metrics are :mod:`closet.model.train.metrics` (POP's Chamfer and normal discrepancy), reported as
+mean and max over the test frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..ops.lbs import skin
+from ..ops.sampling import sample_fixed, sample_random, surface_points
+from .metrics import chamfer_pop, summarize
+
+
+@torch.no_grad()
+def predict(model, verts: torch.Tensor, vtransf: torch.Tensor, outfit_idx: int, face_idx, bary, chunk: int = 2):
+    """Model points/normals for frames ``(N,V,3)`` at fixed query points, in small batches: ``(N,M,3)`` x2."""
+    pts, nrm = [], []
+    for s in range(0, len(verts), chunk):
+        v = verts[s: s + chunk]
+        out = model(v, vtransf[s: s + chunk], torch.full((len(v),), outfit_idx, dtype=torch.long), face_idx, bary)
+        pts.append(out["points"])
+        nrm.append(out["normals"])
+    return torch.cat(pts).numpy(), torch.cat(nrm).numpy()
+
+
+def body_surface(body, verts: torch.Tensor, face_idx, bary):
+    """The posed body at the query points: ``(N,M,3)`` points and normals."""
+    p, n = surface_points(verts, body.faces, face_idx, bary)
+    return p.numpy(), n.numpy()
+
+
+def skinned_template(garment_rest: np.ndarray, garment_faces: np.ndarray, garment_weights: np.ndarray,
+                     joint_transforms: torch.Tensor, n_points: int, seed: int = 0):
+    """The rest garment skinned by LBS, sampled: ``(N,M,3)`` points and normals."""
+    rest = torch.as_tensor(garment_rest, dtype=torch.float32)
+    faces = torch.as_tensor(np.asarray(garment_faces, np.int64))
+    posed = skin(rest, torch.as_tensor(garment_weights, dtype=torch.float32), joint_transforms.float())
+    fi, b = sample_random(rest, faces, n_points, seed)
+    p, n = surface_points(posed, faces, fi, b)
+    return p.numpy(), n.numpy()
+
+
+def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
+             garments: dict | None = None, joint_transforms: torch.Tensor | None = None) -> dict:
+    """Per-frame metrics and summaries for the model and the baselines.
+
+    Args:
+        frames: from :func:`closet.model.train.trainer.load_frames` (test split).
+        garments: optional ``{outfit: (rest_verts, faces, weights)}`` for the skinned-template baseline,
+            which also needs ``joint_transforms (N,J,4,4)`` of the frames.
+    Returns:
+        ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "n_points": M, "frames": names}``.
+    """
+    fi, b = sample_fixed(model.template, model.faces, n_points)
+    methods: dict[str, list] = {"closet": [], "body": []}
+    if garments and joint_transforms is not None:
+        methods["skinned_template"] = []
+    for i in range(len(frames["outfit"])):
+        sl = slice(i, i + 1)
+        oid = int(frames["outfit"][i])
+        gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b)
+        methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn))
+        p, n = body_surface(body, frames["verts"][sl], fi, b)
+        methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn))
+        if "skinned_template" in methods:
+            rest, faces, w = garments[outfit_names[oid]]
+            p, n = skinned_template(rest, faces, w, joint_transforms[sl], n_points)
+            methods["skinned_template"].append(chamfer_pop(p[0], n[0], gt, gtn))
+    return {
+        "methods": {k: {"summary": summarize(v), "per_frame": v} for k, v in methods.items()},
+        "n_points": n_points,
+        "frames": list(frames["names"]),
+    }
+
+
+def markdown_table(result: dict) -> str:
+    """The summary as a markdown table (paper units)."""
+    rows = ["| method | Chamfer mean (1e-4 m^2) | Chamfer max | normal mean (1e-1) | normal max |",
+            "|---|---|---|---|---|"]
+    for name, r in result["methods"].items():
+        s = r["summary"]
+        rows.append(f"| {name} | {s['mean']['chamfer']:.3f} | {s['max']['chamfer']:.3f} | "
+                    f"{s['mean']['normal_l1']:.3f} | {s['max']['normal_l1']:.3f} |")
+    return "\n".join(rows) + f"\n\n{len(result['frames'])} unseen-motion frames, {result['n_points']} predicted points.\n"
+
+
+def write_results(result: dict, out_dir: str | Path) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(result, indent=2))
+    (out / "eval.md").write_text(markdown_table(result))
+    return out / "eval.json", out / "eval.md"
+
+
+def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames: int = 3, n_points: int = 50_000) -> Path:
+    """PNG: for a few frames, prediction (red) next to the ground-truth scan (green), front and side."""
+    from ..viz.render import frame_bounds, render_points, save_png
+
+    fi, b = sample_fixed(model.template, model.faces, n_points)
+    N = len(frames["outfit"])
+    sel = np.unique(np.linspace(0, N - 1, min(n_frames, N)).round().astype(int))
+    images, titles = [], []
+    for i in sel:
+        sl = slice(int(i), int(i) + 1)
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
+        gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
+        for view in ("front", "side"):
+            bounds = frame_bounds(p[0], gt, view=view)
+            images += [render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds),
+                       render_points(gt, "gt", gtn, view=view, size=(300, 400), bounds=bounds)]
+            titles += [f"{frames['names'][i]} pred {view}", f"scan {view}"]
+    return save_png(images, out_path, titles)

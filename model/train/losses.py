@@ -1,0 +1,173 @@
+"""CloSET's training loss (paper Sec. 3.3 and Supp. "Training"), on CPU-friendly nearest neighbours.
+
+``L = lambda_p L_p + lambda_n L_n + lambda_rgl L_rgl`` with
+
+* ``L_p`` - the Chamfer distance of Eq. 4: squared L2 from each predicted point to its nearest scan point,
+  averaged, plus the same from each scan point to its nearest predicted point (point-to-point both ways;
+  note POP's *metric* uses point-to-plane for the prediction-to-scan side, see :mod:`.metrics`);
+* ``L_n`` - L1 between each predicted unit normal and the normal of its nearest scan point (Eq. 5),
+  averaged over points *and components* (POP's ``F.l1_loss`` convention, identical to the metric's
+  ``normal_l1``); switched on from epoch 250 of 400 (``LossWeights.normal_start_epoch``);
+* ``L_rgl = mean ||r||^2 + lambda_pd mean ||r^p||^2 + lambda_gc mean_v ||phi_gc(v)||^2`` with ``r`` the
+  total and ``r^p`` the pose-dependent displacement *in metres* (world axes, ``T s r``; this is POP's
+  ``rgl_len`` on the transformed residual, which is what the weight 2e3 is calibrated for), and the
+  garment-code term the mean over vertices of the squared L2 norm over channels. No data term on the
+  garment template (the paper found it makes templates noisy).
+
+Weights are the paper's: ``lambda_p = 2e4, lambda_n = 0.1, lambda_rgl = 2e3, lambda_pd = 1, lambda_gc = 5e-4``.
+
+Nearest neighbours: exact ``scipy.spatial.cKDTree`` queries on detached float64 copies give the indices
+(no gradient needed for an argmin); the distances are then recomputed in torch with a gather, so
+gradients flow to both point sets. 50K <-> 50K forward + backward takes about 45 ms on this machine.
+
+Point subsampling for speed: the trainer need not use all points every step. Typical: ``M`` predicted
+points drawn fresh each step with :func:`closet.model.ops.sampling.sample_random` (e.g. 10K-20K instead
+of the 50K used for evaluation) and ``K`` scan points drawn at random from the 40K of the frame with
+:func:`subsample_scan` (e.g. 10K-20K). Both Chamfer directions are means, so their scale does not depend
+on ``M`` and ``K``; only the variance does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "LossWeights",
+    "nn_indices",
+    "chamfer_loss",
+    "normal_loss",
+    "regularization",
+    "closet_loss",
+    "subsample_scan",
+]
+
+
+@dataclass
+class LossWeights:
+    """The paper's loss weights (Supp. "Training") and the normal-loss schedule."""
+
+    lambda_p: float = 2e4
+    lambda_n: float = 0.1
+    lambda_rgl: float = 2e3
+    lambda_pd: float = 1.0
+    lambda_gc: float = 5e-4
+    normal_start_epoch: int = 250  #: L_n is used from this epoch on (of 400), as in POP
+
+    def normal_on(self, epoch: int) -> bool:
+        return epoch >= self.normal_start_epoch
+
+
+def _np64(x: torch.Tensor) -> np.ndarray:
+    return x.detach().to("cpu", torch.float64).numpy()
+
+
+@torch.no_grad()
+def nn_indices(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """For every point of ``a (B, N, 3)`` the index of its nearest point in ``b (B, K, 3)``: ``(B, N)`` long
+    (exact KD-tree search, no gradient)."""
+    if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0]:
+        raise ValueError(f"expected (B,N,3) and (B,K,3), got {tuple(a.shape)} and {tuple(b.shape)}")
+    A, Bn = _np64(a), _np64(b)
+    out = np.empty(a.shape[:2], dtype=np.int64)
+    for i in range(a.shape[0]):
+        _, out[i] = cKDTree(Bn[i]).query(A[i], k=1, workers=-1)
+    return torch.from_numpy(out).to(a.device)
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x (B, K, C)``, ``idx (B, N)`` -> ``(B, N, C)``."""
+    return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def chamfer_loss(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``L_p`` (Eq. 4): mean squared distance pred -> nearest gt plus gt -> nearest pred, averaged over
+    the batch.
+
+    Args:
+        pred: ``(B, M, 3)`` predicted points (differentiable); gt: ``(B, K, 3)`` scan points.
+    Returns:
+        ``(loss, idx_p2g (B, M), idx_g2p (B, K))``; ``idx_p2g`` is what :func:`normal_loss` needs.
+    """
+    idx_p2g = nn_indices(pred, gt)
+    idx_g2p = nn_indices(gt, pred)
+    d_p2g = ((pred - _gather(gt, idx_p2g)) ** 2).sum(-1).mean(-1)
+    d_g2p = ((gt - _gather(pred, idx_g2p)) ** 2).sum(-1).mean(-1)
+    return (d_p2g + d_g2p).mean(), idx_p2g, idx_g2p
+
+
+def normal_loss(pred_n: torch.Tensor, gt_n: torch.Tensor, nn_idx: torch.Tensor) -> torch.Tensor:
+    """``L_n`` (Eq. 5): mean over points and components of ``|n_i - n_gt[nn(i)]|``.
+
+    ``pred_n (B, M, 3)`` unit normals, ``gt_n (B, K, 3)``, ``nn_idx (B, M)`` (pred -> nearest gt)."""
+    return (pred_n - _gather(gt_n, nn_idx)).abs().mean()
+
+
+def regularization(
+    r: torch.Tensor, r_p: torch.Tensor | None, garment_code: torch.Tensor | None, lambda_pd: float = 1.0, lambda_gc: float = 5e-4
+) -> torch.Tensor:
+    """``L_rgl = mean_i ||r_i||^2 + lambda_pd mean_i ||r^p_i||^2 + lambda_gc mean_v ||phi_gc(v)||^2``.
+
+    ``r, r_p (B, M, 3)`` (metres; pass ``r_p=None`` to drop the pose term, e.g. without ETD);
+    ``garment_code (B, V, C)`` the batch's codes (or None)."""
+    out = (r**2).sum(-1).mean()
+    if r_p is not None and lambda_pd:
+        out = out + lambda_pd * (r_p**2).sum(-1).mean()
+    if garment_code is not None and lambda_gc:
+        out = out + lambda_gc * (garment_code**2).sum(-1).mean()
+    return out
+
+
+def closet_loss(
+    out: dict[str, torch.Tensor],
+    gt_points: torch.Tensor,
+    gt_normals: torch.Tensor | None,
+    garment_code: torch.Tensor | None,
+    weights: LossWeights | None = None,
+    use_normal: bool = False,
+    pose_reg: bool = True,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The full loss on one batch.
+
+    Args:
+        out: the model's output dict (``points``, ``normals``, ``offset``, ``offset_p``; see
+            :meth:`closet.model.network.closet.ClosetModel.pose_branch`).
+        gt_points, gt_normals: ``(B, K, 3)`` scan points and unit normals (normals only needed with
+            ``use_normal``).
+        garment_code: ``(B, V, C)`` the batch's garment codes (``model.garment_code(outfit_idx)``).
+        weights: :class:`LossWeights` (paper defaults).
+        use_normal: include ``lambda_n L_n`` (the trainer switches it on at ``weights.normal_start_epoch``).
+        pose_reg: include the ``lambda_pd`` term (pass ``model.config.etd``: without ETD ``r^p = r``).
+    Returns:
+        ``(total, terms)`` with detached ``terms``: ``chamfer`` (L_p, m^2), ``normal`` (L_n, 0 when off),
+        ``rgl`` (L_rgl), ``total``.
+    """
+    w = weights or LossWeights()
+    lp, idx_p2g, _ = chamfer_loss(out["points"], gt_points)
+    total = w.lambda_p * lp
+    if use_normal:
+        if gt_normals is None:
+            raise ValueError("use_normal needs gt_normals")
+        ln = normal_loss(out["normals"], gt_normals, idx_p2g)
+        total = total + w.lambda_n * ln
+    else:
+        ln = lp.new_zeros(())
+    rgl = regularization(out["offset"], out["offset_p"] if pose_reg else None, garment_code, w.lambda_pd, w.lambda_gc)
+    total = total + w.lambda_rgl * rgl
+    terms = {"chamfer": lp.detach(), "normal": ln.detach(), "rgl": rgl.detach(), "total": total.detach()}
+    return total, terms
+
+
+def subsample_scan(
+    points: torch.Tensor, normals: torch.Tensor | None, k: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A random subset of ``k`` scan points (the same subset for every batch item): ``(B, N, 3)`` ->
+    ``(B, k, 3)`` (returned unchanged when ``k >= N``)."""
+    n = points.shape[-2]
+    if k >= n:
+        return points, normals
+    sel = torch.randperm(n, generator=generator)[:k].to(points.device)
+    return points.index_select(-2, sel), (None if normals is None else normals.index_select(-2, sel))

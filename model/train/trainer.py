@@ -1,0 +1,256 @@
+"""Training CloSET on packed datasets (the synthetic default or a user's ReSynth/CAPE-style data).
+
+One step: a batch of frames ``(posed body, vtransf, scan)``; fresh random query points on the body
+surface (a benefit of the continuous surface: every step sees new points); a random subset of the scan;
+the paper's loss (:func:`closet.model.train.losses.closet_loss`). Adam with lr 3e-4 for the network and
+5e-4 for the garment codes (POP), batch 4, the normal term from 250/400 of the schedule.
+
+Point counts per step (``TrainConfig.query_points``, ``scan_points``) are below the 50K used for
+evaluation to keep a CPU step fast; Chamfer terms are means, so their scale does not depend on them.
+
+Outputs in ``out_dir``: ``config.json``, ``log.csv`` (one row per epoch), ``curves.png``, checkpoints
+``last.pt`` (and ``epoch_XXXX.pt`` every ``save_every``), loadable with ``torch.load(weights_only=True)``.
+Deterministic for a fixed seed (seeded init, data order, query points, scan subsets); ``--resume``
+continues from ``last.pt`` with the same random streams.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..ops.sampling import sample_random
+from .losses import LossWeights, closet_loss, subsample_scan
+
+
+@dataclass
+class TrainConfig:
+    """Training settings; defaults are the paper's where it gives them."""
+
+    data_root: str = "datasets/synth"
+    outfits: list[str] = field(default_factory=lambda: ["skirt"])
+    body: str = "anny"  #: body model spec (closet.model.body.load_body_model)
+    out_dir: str = "runs/skirt"
+    network: str = "paper"  #: "paper" (ClosetConfig defaults) or "small" (ClosetConfig.small())
+    network_overrides: dict = field(default_factory=dict)  #: ClosetConfig fields to override
+    epochs: int = 400
+    batch_size: int = 4
+    lr: float = 3e-4
+    lr_codes: float = 5e-4  #: POP's garment-code learning rate
+    normal_start: float = 250 / 400  #: fraction of the epochs after which L_n is on
+    query_points: int = 10_000  #: fresh random surface points per step (evaluation uses 50K)
+    scan_points: int = 10_000  #: scan points per step (random subset of the ~40K)
+    max_frames: int | None = None  #: use only the first N training frames (quick runs)
+    seed: int = 0
+    save_every: int = 50
+    threads: int = 2
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown training settings: {', '.join(sorted(unknown))}")
+        if "loss" in d and isinstance(d["loss"], dict):
+            d["loss"] = LossWeights(**d["loss"])
+        return cls(**d)
+
+    def normal_start_epoch(self) -> int:
+        return int(round(self.epochs * self.normal_start))
+
+
+def build_network(cfg: TrainConfig, body, num_outfits: int):
+    from ..network.closet import ClosetConfig, ClosetModel
+
+    base = ClosetConfig.small if cfg.network == "small" else ClosetConfig
+    if cfg.network not in ("small", "paper"):
+        raise ValueError(f"network must be 'paper' or 'small', got {cfg.network!r}")
+    ncfg = base(num_outfits=num_outfits, **cfg.network_overrides)
+    return ClosetModel(ncfg, body.rest_vertices, body.faces)
+
+
+def load_frames(root, outfits, split, body, max_frames=None):
+    """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
+    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. Scans are cut to the smallest K."""
+    from ..data.packed import PackedDataset
+
+    verts, frames, pts, nrm, oid, names = [], [], [], [], [], []
+    for i, outfit in enumerate(outfits):
+        ds = PackedDataset(root, outfit, split, body_model=body)
+        n = len(ds) if max_frames is None else min(len(ds), max_frames)
+        for k in range(n):
+            item = ds[k]
+            verts.append(np.asarray(item["body_verts"], np.float32))
+            frames.append(np.asarray(item["vtransf"], np.float32))
+            pts.append(np.asarray(item["scan_pc"], np.float32))
+            nrm.append(np.asarray(item["scan_n"], np.float32))
+            oid.append(i)
+            names.append(f"{outfit}/{item['scan_name']}")
+    if not verts:
+        raise ValueError(f"no {split} frames for outfits {outfits} under {root}")
+    K = min(len(p) for p in pts)
+    return {
+        "verts": torch.as_tensor(np.stack(verts)),
+        "vtransf": torch.as_tensor(np.stack(frames)),
+        "scan": torch.as_tensor(np.stack([p[:K] for p in pts])),
+        "scan_n": torch.as_tensor(np.stack([n[:K] for n in nrm])),
+        "outfit": torch.as_tensor(oid, dtype=torch.long),
+        "names": names,
+    }
+
+
+class Trainer:
+    """``Trainer(config).fit()``; also usable on in-memory frames (``frames=`` from :func:`load_frames`)."""
+
+    def __init__(self, cfg: TrainConfig, frames: dict | None = None, body=None, progress: bool = True):
+        from ..body import load_body_model
+
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.body = body if body is not None else load_body_model(cfg.body)
+        self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body, cfg.max_frames)
+        self.model = build_network(cfg, self.body, len(cfg.outfits))
+        self.optim = torch.optim.Adam([
+            {"params": self.model.network_parameters(), "lr": cfg.lr},
+            {"params": [self.model.garment_codes], "lr": cfg.lr_codes},
+        ])
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)  # data order, query points, scan subsets
+        self.epoch = 0
+        self.history: list[dict] = []
+        self.progress = progress
+        self.out = Path(cfg.out_dir)
+
+    # ---- checkpoints ---------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "epoch": self.epoch,
+                "generator": self.gen.get_state(), "torch_rng": torch.get_rng_state(), "history": self.history,
+                "train_config": self.cfg.to_dict(), "network_config": self.model.config.to_dict(),
+                "outfits": list(self.cfg.outfits), "body": self.body.name, "topology": self.body.topology_hash()}
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state(), tmp)
+        tmp.replace(path)
+
+    def resume(self, path: Path) -> None:
+        ck = torch.load(path, weights_only=True)
+        if ck["topology"] != self.body.topology_hash():
+            raise ValueError(f"{path}: checkpoint was trained on another body topology ({ck['body']})")
+        self.model.load_state_dict(ck["model"])
+        self.optim.load_state_dict(ck["optim"])
+        self.epoch = int(ck["epoch"])
+        self.gen.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        self.history = list(ck["history"])
+
+    # ---- training ------------------------------------------------------------------------------
+    def step(self, idx: torch.Tensor, use_normal: bool) -> dict[str, float]:
+        f, c = self.frames, self.cfg
+        fi, b = sample_random(self.model.template, self.model.faces, c.query_points, self.gen)
+        scan, scan_n = subsample_scan(f["scan"][idx], f["scan_n"][idx], c.scan_points, self.gen)
+        oid = f["outfit"][idx]
+        out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b)
+        loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
+                                  pose_reg=self.model.config.etd)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        return {k: float(v) for k, v in terms.items()}
+
+    def fit(self, epochs: int | None = None) -> list[dict]:
+        from tqdm.auto import tqdm
+
+        c = self.cfg
+        total = c.epochs if epochs is None else epochs
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps(c.to_dict(), indent=2))
+        N = len(self.frames["outfit"])
+        bar = tqdm(total=total, initial=self.epoch, desc="train", unit="epoch", disable=not self.progress)
+        self.model.train()
+        while self.epoch < total:
+            t0 = time.perf_counter()
+            use_normal = self.epoch >= c.normal_start_epoch()
+            order = torch.randperm(N, generator=self.gen)
+            sums: dict[str, float] = {}
+            steps = 0
+            for s in range(0, N, c.batch_size):
+                idx = order[s: s + c.batch_size]
+                if len(idx) < 2 and N >= 2:  # BatchNorm needs more than one frame per batch
+                    continue
+                terms = self.step(idx, use_normal)
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                steps += 1
+            self.epoch += 1
+            row = {"epoch": self.epoch, **{k: v / max(steps, 1) for k, v in sums.items()},
+                   "normal_on": int(use_normal), "seconds": time.perf_counter() - t0}
+            self.history.append(row)
+            bar.update(1)
+            bar.set_postfix(chamfer=f"{row.get('chamfer', 0) * 1e4:.3f}e-4", total=f"{row.get('total', 0):.3f}")
+            if self.epoch % c.save_every == 0 or self.epoch == total:
+                self.save(self.out / "last.pt")
+                if self.epoch % c.save_every == 0:
+                    self.save(self.out / f"epoch_{self.epoch:04d}.pt")
+                self.write_log()
+        bar.close()
+        self.write_log()
+        return self.history
+
+    def write_log(self) -> None:
+        if not self.history:
+            return
+        keys = list(self.history[-1])
+        with open(self.out / "log.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(self.history)
+        plot_curves(self.history, self.out / "curves.png")
+
+
+def plot_curves(history: list[dict], path: Path) -> None:
+    """Loss curves (log scale) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, key, label in zip(axes, ("chamfer", "normal", "rgl"), ("Chamfer L_p (m^2)", "normal L_n", "regulariser L_rgl")):
+        vals = [h.get(key, np.nan) for h in history]
+        ax.plot(ep, vals)
+        if all(v > 0 for v in vals if v == v):
+            ax.set_yscale("log")
+        ax.set_title(label)
+        ax.set_xlabel("epoch")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def load_checkpoint_model(path: str | Path, body=None):
+    """A trained model (eval mode) and its checkpoint dict from ``last.pt``-style checkpoints."""
+    from ..body import load_body_model
+    from ..network.closet import ClosetConfig, ClosetModel
+
+    ck = torch.load(path, weights_only=True)
+    body = body if body is not None else load_body_model(ck["train_config"]["body"])
+    if ck["topology"] != body.topology_hash():
+        raise ValueError(f"{path}: trained on body {ck['body']}, which is not {body.name}")
+    model = ClosetModel(ClosetConfig.from_dict(ck["network_config"]), body.rest_vertices, body.faces)
+    model.load_state_dict(ck["model"])
+    return model.eval(), ck, body

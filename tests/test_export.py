@@ -1,0 +1,123 @@
+"""Export: eager vs TorchScript vs ONNX parity, dynamic batch and point count, bundle verification."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from closet.export.build import export_bundle, query_points
+from closet.export.bundle import BundleError, load_bundle, read_ply_points
+from closet.model.body import load_body_model
+from closet.model.body.pose import SMPLXPose, parse_pose
+from closet.model.network.closet import ClosetConfig, ClosetModel
+
+# the issue asks for fresh random poses every run; the seed is printed in every failure message
+SEED = int(os.environ.get("CLOSET_TEST_SEED", int(time.time()) % 100_000))
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    body = load_body_model("anny-10pc")
+    model = ClosetModel(ClosetConfig.small(), body.rest_vertices, body.faces).eval()
+    with torch.no_grad():  # non-trivial decoder outputs, so the parity check means something
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    path = export_bundle(model, body, tmp_path_factory.mktemp("b") / "skirt", outfit="skirt", num_points=3000, seed=1)
+    return model, body, path
+
+
+def _random_pose(body, batch, seed):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(batch, 3, generator=g) * 0.4, torch.randn(batch, 21, 3, generator=g) * 0.4,
+            torch.randn(batch, 15, 3, generator=g) * 0.3, torch.randn(batch, 15, 3, generator=g) * 0.3,
+            torch.randn(batch, 3, generator=g) * 0.2)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_eager_torchscript_onnx_parity(exported, batch):
+    model, body, path = exported
+    bundle = load_bundle(path)
+    args = _random_pose(body, batch, SEED + batch)
+    with torch.no_grad():
+        out = body.forward_smplx(*args)
+        fi, b = query_points(model.template, model.faces, 3000, seed=1)
+        eager = model(out.vertices, body.vertex_frames(out.joint_transforms), torch.zeros(batch, dtype=torch.long), fi, b)
+    pose = parse_pose({k: a.numpy() for k, a in zip(
+        ["global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl"], args)})
+    v, A = bundle.pose_to_body(pose)
+    assert np.abs(v - out.vertices.numpy()).max() < 1e-5, f"seed {SEED}"
+    pts, nrm = bundle.clothe(v, A)
+    assert pts.shape == (batch, 3000, 3)
+    assert np.abs(pts - eager["points"].numpy()).max() <= 1e-4, f"seed {SEED}"
+    assert np.abs(nrm - eager["normals"].numpy()).max() <= 1e-3, f"seed {SEED}"
+    ts = torch.jit.load(str(path / "clothe.pt"))
+    with torch.no_grad():
+        tp, tn = ts(torch.as_tensor(v), torch.as_tensor(A), torch.arange(3000))
+    assert np.abs(tp.numpy() - pts).max() <= 1e-4 and np.abs(tn.numpy() - nrm).max() <= 1e-3, f"seed {SEED}"
+    tsb = torch.jit.load(str(path / "body.pt"))
+    with torch.no_grad():
+        tv, _ = tsb(*args)
+    assert np.abs(tv.numpy() - v).max() < 1e-5
+
+
+def test_point_subset_is_a_prefix_and_even(exported):
+    model, body, path = exported
+    bundle = load_bundle(path)
+    v, A = bundle.pose_to_body(SMPLXPose.zeros(2))
+    full, _ = bundle.clothe(v, A)
+    part, _ = bundle.clothe(v, A, num_points=500)
+    assert part.shape == (2, 500, 3) and np.abs(part - full[:, :500]).max() < 1e-6
+    with pytest.raises(ValueError, match="num_points must be in"):
+        bundle.clothe(v, A, num_points=3001)
+    with pytest.raises(ValueError, match="vertices must be"):
+        bundle.clothe(v[:, :10], A)
+
+
+def test_template_and_manifest(exported):
+    model, body, path = exported
+    bundle = load_bundle(path)
+    pts, nrm = read_ply_points(path / "template.ply")
+    assert pts.shape == (3000, 3) and np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
+    m = bundle.manifest
+    assert m["body"]["topology_sha256"] == body.topology_hash() and m["query"]["max_points"] == 3000
+    assert set(m["files"]) >= {"body.onnx", "clothe.onnx", "body.pt", "clothe.pt", "body.npz", "template.ply"}
+    assert m["versions"]["torch"] == torch.__version__
+
+
+def test_corrupt_or_mismatched_bundles_are_refused(exported, tmp_path):
+    _, _, path = exported
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    blob = bytearray((bad / "clothe.onnx").read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (bad / "clothe.onnx").write_bytes(bytes(blob))
+    with pytest.raises(BundleError, match="clothe.onnx: sha256 mismatch"):
+        load_bundle(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(path, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["body"]["topology_sha256"] = "0" * 64
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="topology does not match"):
+        load_bundle(bad)
+    (bad / "template.ply").unlink()
+    with pytest.raises(BundleError, match="missing file template.ply"):
+        load_bundle(bad)
+    (bad / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="not valid JSON"):
+        load_bundle(bad)
+    with pytest.raises(BundleError, match="no manifest.json"):
+        load_bundle(tmp_path)
+
+
+def test_mismatched_body_refused_at_export(exported, tmp_path):
+    model, _, _ = exported
+    with pytest.raises(ValueError, match="vertices"):
+        export_bundle(model, load_body_model("anny"), tmp_path / "x", outfit="x", num_points=10)

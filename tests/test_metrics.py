@@ -1,0 +1,196 @@
+"""POP-style metrics and the CloSET loss against brute-force references."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from closet.model.train.losses import (
+    LossWeights,
+    chamfer_loss,
+    closet_loss,
+    nn_indices,
+    normal_loss,
+    regularization,
+    subsample_scan,
+)
+from closet.model.train.metrics import CHAMFER_SCALE, NORMAL_SCALE, chamfer_pop, evaluate_frames, nearest, summarize
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _clouds(seed, m=300, k=250):
+    rng = np.random.default_rng(seed)
+    pred = rng.normal(size=(m, 3)) * 0.3
+    gt = rng.normal(size=(k, 3)) * 0.3
+    return pred, _unit(rng.normal(size=(m, 3))), gt, _unit(rng.normal(size=(k, 3)))
+
+
+def _brute(pred, pred_n, gt, gt_n):
+    D = ((gt[:, None, :] - pred[None, :, :]) ** 2).sum(-1)  # (K, M)
+    s2m = D.min(1).mean()
+    j = D.argmin(0)  # nearest scan point of each prediction
+    e = gt[j] - pred
+    m2s = (((e * gt_n[j]).sum(1)) ** 2).mean()
+    nl1 = np.mean([np.abs(pred_n[i] - gt_n[j[i]]).sum() / 3 for i in range(len(pred))])
+    return {"s2m": s2m, "m2s": m2s, "chamfer": s2m + m2s, "normal_l1": nl1, "m2s_p2p": (e**2).sum(1).mean()}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_chamfer_pop_matches_brute_force(seed):
+    pred, pn, gt, gn = _clouds(seed)
+    got = chamfer_pop(pred, pn, gt, gn)
+    ref = _brute(pred, pn, gt, gn)
+    for k, v in ref.items():
+        assert abs(got[k] - v) <= 1e-12 * max(1.0, abs(v)), (k, got[k], v)
+    # float32 inputs are promoted; results stay close to the float64 ones
+    got32 = chamfer_pop(pred.astype(np.float32), pn.astype(np.float32), gt.astype(np.float32), gn.astype(np.float32))
+    assert abs(got32["chamfer"] - ref["chamfer"]) < 1e-6 * ref["chamfer"]
+
+
+def test_chamfer_pop_definitions():
+    # identical clouds -> zero everything
+    pred, pn, _, _ = _clouds(3)
+    z = chamfer_pop(pred, pn, pred, pn)
+    assert z["chamfer"] == 0.0 and z["normal_l1"] == 0.0
+    # one scan point on a plane z=0 with normal +z, predictions offset in-plane and off-plane
+    gt = np.array([[0.0, 0.0, 0.0]])
+    gn = np.array([[0.0, 0.0, 1.0]])
+    pred = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.2]])
+    pn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    r = chamfer_pop(pred, pn, gt, gn)
+    assert math.isclose(r["s2m"], 0.04)  # nearest prediction is the 0.2 one
+    assert math.isclose(r["m2s"], (0.0 + 0.04) / 2)  # point-to-plane: in-plane offset costs nothing
+    assert math.isclose(r["m2s_p2p"], (0.09 + 0.04) / 2)
+    assert math.isclose(r["chamfer"], 0.04 + 0.02)
+    # normal L1 is averaged over the 3 components: |(1,0,-1)| / 3 for the first, 0 for the second
+    assert math.isclose(r["normal_l1"], (2 / 3) / 2)
+    assert math.isnan(chamfer_pop(pred, None, gt, gn)["normal_l1"])
+    with pytest.raises(ValueError):
+        chamfer_pop(pred, pn, gt, gn[:, :2])
+    with pytest.raises(ValueError):
+        chamfer_pop(np.full((2, 3), np.nan), None, gt, gn)
+
+
+def test_summarize_units_and_max():
+    frames = [
+        {"s2m": 1e-4, "m2s": 2e-4, "chamfer": 3e-4, "normal_l1": 0.1, "m2s_p2p": 2e-4},
+        {"s2m": 3e-4, "m2s": 4e-4, "chamfer": 7e-4, "normal_l1": 0.3, "m2s_p2p": 5e-4},
+    ]
+    s = summarize(frames)
+    assert s["n_frames"] == 2
+    assert math.isclose(s["mean"]["chamfer"], 5e-4 * CHAMFER_SCALE) and math.isclose(s["mean"]["chamfer"], 5.0)
+    assert math.isclose(s["max"]["chamfer"], 7.0) and math.isclose(s["max"]["s2m"], 3.0)
+    assert math.isclose(s["mean"]["normal_l1"], 0.2 * NORMAL_SCALE) and math.isclose(s["max"]["normal_l1"], 3.0)
+    assert s["units"]["chamfer"] == "1e-4 m^2" and s["units"]["normal_l1"] == "1e-1"
+    raw = summarize(frames, scaled=False)
+    assert math.isclose(raw["mean"]["chamfer"], 5e-4) and raw["units"]["chamfer"] == "m^2"
+    with pytest.raises(ValueError):
+        summarize([])
+
+
+def test_evaluate_frames_and_nearest():
+    a = [_clouds(s) for s in range(3)]
+    res = evaluate_frames([x[0] for x in a], [x[1] for x in a], [x[2] for x in a], [x[3] for x in a])
+    assert len(res) == 3 and all(math.isclose(r["chamfer"], _brute(*x)["chamfer"], rel_tol=1e-12) for r, x in zip(res, a))
+    pred, _, gt, _ = a[0]
+    d, i = nearest(pred, gt)
+    D = ((pred[:, None] - gt[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(i, D.argmin(1))
+    np.testing.assert_allclose(d**2, D.min(1), rtol=1e-12, atol=0)
+
+
+def test_chamfer_pop_speed_50k():
+    rng = np.random.default_rng(0)
+    p = rng.random((50000, 3)).astype(np.float32)
+    g = rng.random((40000, 3)).astype(np.float32)
+    n = _unit(rng.normal(size=(40000, 3))).astype(np.float32)
+    t = time.perf_counter()
+    r = chamfer_pop(p, _unit(rng.normal(size=(50000, 3))), g, n)
+    assert time.perf_counter() - t < 3.0  # ~0.1 s quiet; generous for a shared 2-core machine
+    assert np.isfinite(r["chamfer"])
+
+
+# ---- losses -------------------------------------------------------------------------------------------
+def _brute_chamfer_torch(pred, gt):
+    D = ((pred[:, :, None, :] - gt[:, None, :, :]) ** 2).sum(-1)  # (B, M, K)
+    return (D.min(2).values.mean(1) + D.min(1).values.mean(1)).mean()
+
+
+def test_chamfer_loss_value_and_gradient_match_brute_force():
+    g = torch.Generator().manual_seed(0)
+    pred = (torch.randn(2, 200, 3, generator=g, dtype=torch.float64) * 0.3).requires_grad_(True)
+    gt = (torch.randn(2, 150, 3, generator=g, dtype=torch.float64) * 0.3).requires_grad_(True)
+    loss, i_p2g, i_g2p = chamfer_loss(pred, gt)
+    ref = _brute_chamfer_torch(pred, gt)
+    assert abs(float(loss) - float(ref)) < 1e-12
+    D = ((pred[:, :, None] - gt[:, None]) ** 2).sum(-1)
+    assert torch.equal(i_p2g, D.argmin(2)) and torch.equal(i_g2p, D.argmin(1))
+    ga, gb = torch.autograd.grad(loss, (pred, gt))
+    ra, rb = torch.autograd.grad(ref, (pred, gt))
+    torch.testing.assert_close(ga, ra, atol=1e-12, rtol=0)
+    torch.testing.assert_close(gb, rb, atol=1e-12, rtol=0)
+    assert torch.equal(nn_indices(pred, gt), i_p2g)
+
+
+def test_normal_and_regularization_terms():
+    g = torch.Generator().manual_seed(1)
+    pn = torch.nn.functional.normalize(torch.randn(2, 50, 3, generator=g), dim=-1).requires_grad_(True)
+    gn = torch.nn.functional.normalize(torch.randn(2, 40, 3, generator=g), dim=-1)
+    idx = torch.randint(0, 40, (2, 50), generator=g)
+    ln = normal_loss(pn, gn, idx)
+    ref = torch.stack([(pn[b] - gn[b, idx[b]]).abs().mean() for b in range(2)]).mean()
+    torch.testing.assert_close(ln, ref)
+    (gp,) = torch.autograd.grad(ln, pn)
+    assert torch.isfinite(gp).all() and gp.abs().sum() > 0
+    r = torch.randn(2, 30, 3, generator=g)
+    rp = torch.randn(2, 30, 3, generator=g)
+    code = torch.randn(2, 100, 64, generator=g)
+    val = regularization(r, rp, code, lambda_pd=1.0, lambda_gc=5e-4)
+    expect = (r**2).sum(-1).mean() + (rp**2).sum(-1).mean() + 5e-4 * (code**2).sum(-1).mean()
+    torch.testing.assert_close(val, expect)
+    torch.testing.assert_close(regularization(r, None, None), (r**2).sum(-1).mean())
+
+
+def test_closet_loss_weights_schedule_and_finite_grads():
+    w = LossWeights()
+    assert (w.lambda_p, w.lambda_n, w.lambda_rgl, w.lambda_pd, w.lambda_gc) == (2e4, 0.1, 2e3, 1.0, 5e-4)
+    assert not w.normal_on(249) and w.normal_on(250)
+    g = torch.Generator().manual_seed(2)
+    pts = (torch.randn(2, 300, 3, generator=g) * 0.3).requires_grad_(True)
+    nrm = torch.nn.functional.normalize(torch.randn(2, 300, 3, generator=g), dim=-1).requires_grad_(True)
+    off = (torch.randn(2, 300, 3, generator=g) * 0.02).requires_grad_(True)
+    offp = (torch.randn(2, 300, 3, generator=g) * 0.01).requires_grad_(True)
+    code = (torch.randn(2, 64, 64, generator=g) * 0.01).requires_grad_(True)
+    gt = torch.randn(2, 250, 3, generator=g) * 0.3
+    gtn = torch.nn.functional.normalize(torch.randn(2, 250, 3, generator=g), dim=-1)
+    out = {"points": pts, "normals": nrm, "offset": off, "offset_p": offp}
+    total, t = closet_loss(out, gt, gtn, code, w, use_normal=True)
+    lp, idx, _ = chamfer_loss(pts, gt)
+    expect = 2e4 * lp + 0.1 * normal_loss(nrm, gtn, idx) + 2e3 * regularization(off, offp, code, 1.0, 5e-4)
+    torch.testing.assert_close(total, expect)
+    total.backward()
+    for x in (pts, nrm, off, offp, code):
+        assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    # normal off -> no normal term; pose_reg off -> no r_p term
+    t_off, terms = closet_loss(out, gt, None, code, w, use_normal=False, pose_reg=False)
+    assert float(terms["normal"]) == 0.0
+    torch.testing.assert_close(t_off.detach(), (2e4 * lp + 2e3 * regularization(off, None, code, 1.0, 5e-4)).detach())
+    with pytest.raises(ValueError):
+        closet_loss(out, gt, None, code, w, use_normal=True)
+
+
+def test_subsample_scan():
+    pts = torch.arange(30.0).reshape(1, 10, 3)
+    nrm = -pts
+    p, n = subsample_scan(pts, nrm, 4, torch.Generator().manual_seed(0))
+    assert p.shape == (1, 4, 3) and torch.equal(n, -p)
+    assert len({tuple(x) for x in p[0].tolist()}) == 4
+    p2, _ = subsample_scan(pts, nrm, 20)
+    assert p2 is pts

@@ -1,0 +1,75 @@
+"""Trainer: loss falls on a tiny fixture, determinism, resume, evaluation with baselines."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from closet.model.ops.sampling import sample_random, surface_points
+from closet.model.train.evaluate import evaluate, markdown_table, render_predictions, write_results
+from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model
+
+
+def tiny_frames(body, n_frames=4, seed=0, offset=0.03):
+    """Posed bodies and 'scans' = the body surface pushed out by ``offset`` along the normals
+    (a loose, pose-following garment: a real learnable target with a known answer)."""
+    g = torch.Generator().manual_seed(seed)
+    pose = torch.zeros(n_frames, body.num_joints, 3)
+    pose[:, 1:] = torch.randn(n_frames, body.num_joints - 1, 3, generator=g) * 0.15
+    with torch.no_grad():
+        out = body(pose)
+        fi, b = sample_random(body.rest_vertices, body.faces, 3000, g)
+        p, n = surface_points(out.vertices, body.faces, fi, b)
+    return {"verts": out.vertices, "vtransf": body.vertex_frames(out.joint_transforms), "scan": p + offset * n,
+            "scan_n": n, "outfit": torch.zeros(n_frames, dtype=torch.long), "names": [f"f{i}" for i in range(n_frames)]}
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(out_dir=str(tmp_path / "run"), network="small", epochs=30, batch_size=2, lr=3e-3, lr_codes=3e-3,
+                query_points=1500, scan_points=1500, save_every=10, seed=0, body="anny-10pc")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_loss_falls_and_outputs_written(tmp_path, small_body):
+    frames = tiny_frames(small_body)
+    tr = Trainer(_cfg(tmp_path, epochs=20), frames=frames, body=small_body, progress=False)
+    hist = tr.fit()
+    first, last = hist[0]["chamfer"], min(h["chamfer"] for h in hist[-3:])
+    assert last < first / 2, (first, last)
+    run = tmp_path / "run"
+    assert (run / "log.csv").is_file() and (run / "curves.png").stat().st_size > 1000
+    assert (run / "last.pt").is_file() and (run / "epoch_0010.pt").is_file()
+    assert hist[-1]["normal_on"] == 1 and hist[0]["normal_on"] == 0
+    model, ck, _ = load_checkpoint_model(run / "last.pt", body=small_body)
+    res = evaluate(model, small_body, frames, ["test"], n_points=2000)
+    s = {k: v["summary"]["mean"]["chamfer"] for k, v in res["methods"].items()}
+    assert s["closet"] < s["body"], s  # the network has learnt the 3 cm offset the body lacks
+    j, md = write_results(res, tmp_path / "eval")
+    assert "| closet |" in md.read_text()
+    assert "closet" in markdown_table(res)
+    png = render_predictions(model, small_body, frames, tmp_path / "eval" / "pred.png", n_frames=1, n_points=1000)
+    assert png.stat().st_size > 1000
+
+
+def test_training_is_deterministic_and_resumable(tmp_path, small_body):
+    frames = tiny_frames(small_body)
+    a = Trainer(_cfg(tmp_path / "a", epochs=4, save_every=2), frames=frames, body=small_body, progress=False).fit()
+    b = Trainer(_cfg(tmp_path / "b", epochs=4, save_every=2), frames=frames, body=small_body, progress=False).fit()
+    assert [h["total"] for h in a] == [h["total"] for h in b]
+    c = Trainer(_cfg(tmp_path / "c", epochs=4, save_every=2), frames=frames, body=small_body, progress=False)
+    c.fit(epochs=2)
+    d = Trainer(_cfg(tmp_path / "c", epochs=4, save_every=2), frames=frames, body=small_body, progress=False)
+    d.resume(tmp_path / "c" / "run" / "last.pt")
+    assert d.epoch == 2
+    hist = d.fit()
+    np.testing.assert_allclose([h["total"] for h in hist], [h["total"] for h in a], rtol=1e-5)
+
+
+def test_config_round_trip_and_errors():
+    cfg = TrainConfig(epochs=7)
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.normal_start_epoch() == 4
+    with pytest.raises(ValueError, match="unknown training settings"):
+        TrainConfig.from_dict({"epochz": 3})
