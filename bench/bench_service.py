@@ -3,14 +3,17 @@
     python bench/bench_service.py [--bundle DIR | --body anny-10pc --points 2000] [--reps 30] [--clients 8]
 
 1. Overhead: one pose, sequential, HTTP end to end (binary in or small JSON in, binary out) over the bare
-   ``Bundle`` calls for the same input (target <= 1.15x). Three request kinds: SMPL-X pose JSON -> npz,
+   ``Bundle`` calls for the same input (target <= 1.15x); the ratio is the median of per-round ratios, each
+   HTTP request paired with the bare call just before it (robust to load drift on a shared machine). Three request kinds: SMPL-X pose JSON -> npz,
    raw float32 vertices -> npz, v2 binary-extension vertices -> binary points/normals.
 2. Throughput: ``--clients`` concurrent clients, each sending pose requests back to back, against a server
    without micro-batching (``--max-batch 1``) and one with it (``--max-batch 8 --max-wait-ms 5``);
    requests per second and the ratio (target >= 1.3x). The bare bundle at batch 1 and batch 8 is shown
    for the ceiling.
 
-The servers run as ``python -m closet.cli.serve`` subprocesses (torch-free, as in production); this
+The bare calls use the server's runtime options (onnxruntime without spinning, one BLAS thread), so the
+ratio is the HTTP layer alone; the bundle with its own defaults is shown too. The servers run as
+``python -m closet.cli.serve`` subprocesses (torch-free, as in production); this
 process never imports torch either (a bundle is built in a subprocess when none is given). The clients
 share the machine's cores with the server, as a co-located load generator would.
 """
@@ -127,8 +130,13 @@ def main() -> None:
 
     from closet.export.bundle import load_bundle
     from closet.model.body.pose import parse_pose, parse_pose_batch
+    from closet.service.state import BlasLimit, configure_sessions
 
+    # the bare bundle with the bundle's own defaults (onnxruntime spinning, multi-threaded BLAS) ...
+    holder = {"default": load_bundle(bundle_dir)}
+    # ... and with the runtime options the server uses, for the HTTP-overhead comparison
     bundle = load_bundle(bundle_dir)
+    configure_sessions(bundle, 0, False)
     name, n = bundle.name, bundle.max_points
     pose = pose_dict(0)
     sp = parse_pose(pose)
@@ -143,6 +151,16 @@ def main() -> None:
         v, t = bundle.pose_to_body(parse_pose(pose))
         return bundle.clothe(v, t)
 
+    def default_pose():
+        b = holder["default"]
+        v, t = b.pose_to_body(parse_pose(pose))
+        return b.clothe(v, t)
+
+    def default_vertices():
+        b = holder["default"]
+        v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
+        return b.clothe(v, b.transforms_from_vertices(v))
+
     def bare_vertices():
         v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
         return bundle.clothe(v, bundle.transforms_from_vertices(v))
@@ -152,6 +170,18 @@ def main() -> None:
     def bare_batch8():
         v, t = bundle.pose_to_body(batch8)
         return bundle.clothe(v, t)
+
+    # the bundle's defaults first, on their own: their spinning threads would slow whatever runs next
+    default_samples: dict[str, list[float]] = {"default_pose": [], "default_vertices": []}
+    for f in (default_pose, default_vertices):
+        f()
+    for _ in range(max(5, args.reps // 3)):
+        for k, f in (("default_pose", default_pose), ("default_vertices", default_vertices)):
+            t = time.perf_counter()
+            f()
+            default_samples[k].append(time.perf_counter() - t)
+    holder.clear()  # its sessions (and spinning threads) go away
+    time.sleep(0.5)
 
     with Server(bundle_dir) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         url = f"/v1/outfits/{name}/clothe"
@@ -179,26 +209,39 @@ def main() -> None:
             np.frombuffer(r.content[h:], "<f4")
 
         fns = {"bare_pose": bare_pose, "http_pose": http_pose, "bare_vertices": bare_vertices,
-               "http_vertices": http_vertices, "http_v2": http_v2, "bare_batch8": bare_batch8}
+               "http_vertices": http_vertices, "http_v2": http_v2, "bare_batch8": bare_batch8}  # neighbours pair up
+        samples: dict[str, list[float]] = {k: [] for k in fns}
+        blas = BlasLimit(1)
         for f in fns.values():  # warm-up
             f()
             f()
-        samples: dict[str, list[float]] = {k: [] for k in fns}
         for _ in range(args.reps):  # interleaved, so that load drift on a shared machine hits all alike
             for k, f in fns.items():
+                blas.apply()  # the server's BLAS setting for the bare calls too
                 t = time.perf_counter()
                 f()
                 samples[k].append(time.perf_counter() - t)
+                blas.restore()
+
+    samples.update(default_samples)
     med = {k: statistics.median(v) for k, v in samples.items()}
+
+    def paired(a: str, b: str) -> float:  # median of per-round ratios: neighbours in time share the load
+        return statistics.median(x / y for x, y in zip(samples[a], samples[b]))
+
     bare_p, http_p, bare_v = med["bare_pose"], med["http_pose"], med["bare_vertices"]
     http_v, http_2, bare_b8 = med["http_vertices"], med["http_v2"], med["bare_batch8"]
 
     rows += [
+        ("bare bundle, its default runtime: pose (ms)", med["default_pose"] * 1e3, "", ""),
+        ("bare bundle, its default runtime: vertices (ms)", med["default_vertices"] * 1e3, "", ""),
         ("bare bundle: pose -> points (ms)", bare_p * 1e3, "", ""),
-        ("HTTP: pose JSON -> npz (ms)", http_p * 1e3, f"{http_p / bare_p:.3f}x", "<= 1.15x"),
+        ("HTTP: pose JSON -> npz (ms)", http_p * 1e3, f"{paired('http_pose', 'bare_pose'):.3f}x", "<= 1.15x"),
         ("bare bundle: vertices -> points (ms)", bare_v * 1e3, "", ""),
-        ("HTTP: raw float32 vertices -> npz (ms)", http_v * 1e3, f"{http_v / bare_v:.3f}x", "<= 1.15x"),
-        ("HTTP v2: binary vertices -> binary (ms)", http_2 * 1e3, f"{http_2 / bare_v:.3f}x", "<= 1.15x"),
+        ("HTTP: raw float32 vertices -> npz (ms)", http_v * 1e3, f"{paired('http_vertices', 'bare_vertices'):.3f}x",
+         "<= 1.15x"),
+        ("HTTP v2: binary vertices -> binary (ms)", http_2 * 1e3, f"{paired('http_v2', 'bare_vertices'):.3f}x",
+         "<= 1.15x"),
     ]
     out.update(bare_pose_ms=bare_p * 1e3, http_pose_ms=http_p * 1e3, bare_vertices_ms=bare_v * 1e3,
                http_vertices_ms=http_v * 1e3, http_v2_ms=http_2 * 1e3)
@@ -228,8 +271,9 @@ def main() -> None:
          ">= 1.3x"),
     ]
     out.update(bare_b1_pps=1 / bare_p, bare_b8_pps=8 / bare_b8, rps_no_batching=rps1, rps_batching=rps8,
-               batching_ratio=rps8 / rps1, overhead_pose=http_p / bare_p, overhead_vertices=http_v / bare_v,
-               overhead_v2=http_2 / bare_v, mean_batch=b8)
+               batching_ratio=rps8 / rps1, overhead_pose=paired("http_pose", "bare_pose"),
+               overhead_vertices=paired("http_vertices", "bare_vertices"), overhead_v2=paired("http_v2", "bare_vertices"),
+               mean_batch=b8)
 
     print(f"\nbundle {bundle_dir} ({bundle.body.name}, {bundle.body.num_vertices} vertices, {n} points), "
           f"{os.cpu_count()} CPUs, onnxruntime default threads\n")

@@ -6,6 +6,7 @@ import typer
 
 from . import train as train_cmd
 from .body import app as body_app
+from .serve import serve
 
 app = typer.Typer(help="CloSET: clothed humans as point clouds on a body surface (train, export, serve).",
                   no_args_is_help=True, add_completion=False)
@@ -13,6 +14,7 @@ app.add_typer(body_app, name="body")
 app.command(name="train")(train_cmd.train)
 app.command(name="eval")(train_cmd.evaluate)
 app.command(name="export")(train_cmd.export)
+app.command(name="serve")(serve)
 
 try:  # sub-apps that arrive with later parts of the pipeline
     from .data import app as data_app

@@ -25,6 +25,11 @@ def serve(
     request_timeout_s: float = typer.Option(None, help="Deadline per request from arrival; beyond it: 504 "
                                                        "(default: 30)."),
     onnx_threads: int = typer.Option(None, help="onnxruntime intra-op threads (default: 0 = onnxruntime's choice)."),
+    onnx_spinning: bool = typer.Option(None, "--onnx-spinning/--no-onnx-spinning",
+                                       help="Let onnxruntime's idle threads spin: faster on a dedicated machine, "
+                                            "much slower when other work shares the cores (default: off)."),
+    blas_threads: int = typer.Option(None, help="numpy BLAS threads for the joint-transform recovery of vertex "
+                                                "inputs (default: 1; 0 = leave as is)."),
     poisson_depth: int = typer.Option(None, help="Default Poisson depth for output=mesh, 6..10 (default: 8)."),
     api_key: list[str] = typer.Option(
         None, "--api-key", metavar="KEY[:SCOPES]",
@@ -49,7 +54,8 @@ def serve(
         settings = load_settings(
             config, host=host, port=port, bundles=list(bundle) if bundle else None, workers_threads=workers_threads,
             max_batch=max_batch, max_wait_ms=max_wait_ms, queue_size=queue_size, request_timeout_s=request_timeout_s,
-            onnx_threads=onnx_threads, poisson_depth=poisson_depth, api_keys=keys, drain_delay_s=drain_delay_s,
+            onnx_threads=onnx_threads, onnx_spinning=onnx_spinning, blas_threads=blas_threads,
+            poisson_depth=poisson_depth, api_keys=keys, drain_delay_s=drain_delay_s,
             shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level)
     except ValueError as exc:  # pydantic.ValidationError is a ValueError
         raise typer.BadParameter(str(exc)) from None

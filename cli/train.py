@@ -11,10 +11,10 @@ BODY_HELP = "Body model of the dataset: 'anny' (default), 'anny-10pc', 'smplx:PA
 
 
 def train(
-    data: Path = typer.Option(Path("datasets/synth"), help="Packed dataset root (<root>/<outfit>/<train|test>/*.npz)."),
-    outfit: list[str] = typer.Option(["skirt"], help="Outfit(s) to train; several = one multi-outfit model."),
-    out: Path = typer.Option(Path("runs/skirt"), help="Run folder (config, log.csv, curves.png, checkpoints)."),
-    body: str = typer.Option("anny", help=BODY_HELP),
+    data: Path = typer.Option(None, help="Packed dataset root (<root>/<outfit>/<train|test>/*.npz) [datasets/synth]."),
+    outfit: list[str] = typer.Option(None, help="Outfit(s) to train; several = one multi-outfit model [skirt]."),
+    out: Path = typer.Option(None, help="Run folder (config, log.csv, curves.png, checkpoints) [runs/skirt]."),
+    body: str = typer.Option(None, help=BODY_HELP),
     config: Path = typer.Option(None, help="JSON file of TrainConfig fields (flags given explicitly win)."),
     network: str = typer.Option(None, help="'paper' (default sizes) or 'small'."),
     epochs: int = typer.Option(None, help="Epochs (paper: 400)."),
@@ -23,6 +23,8 @@ def train(
     query_points: int = typer.Option(None, help="Fresh random surface points per step."),
     scan_points: int = typer.Option(None, help="Scan points per step."),
     max_frames: int = typer.Option(None, help="Use only the first N training frames per outfit."),
+    frame_stride: int = typer.Option(None, help="Use every k-th training frame."),
+    lr_codes: float = typer.Option(None, help="Garment-code learning rate (POP: 5e-4)."),
     seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
 ) -> None:
@@ -31,9 +33,10 @@ def train(
 
     d = json.loads(config.read_text()) if config else {}
     cfg = TrainConfig.from_dict(d)
-    flags = dict(data_root=str(data), outfits=list(outfit), out_dir=str(out), body=body, network=network, epochs=epochs,
+    flags = dict(data_root=None if data is None else str(data), outfits=list(outfit) if outfit else None,
+                 out_dir=None if out is None else str(out), body=body, network=network, epochs=epochs,
                  batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
-                 seed=seed)
+                 frame_stride=frame_stride, lr_codes=lr_codes, seed=seed)
     for k, v in flags.items():
         if v is not None:
             setattr(cfg, k, v)
@@ -56,6 +59,7 @@ def evaluate(
     out: Path = typer.Option(None, help="Output folder (default: <checkpoint folder>/eval)."),
     points: int = typer.Option(50_000, help="Predicted points per frame (paper: 50K)."),
     max_frames: int = typer.Option(None, help="Evaluate only the first N test frames per outfit."),
+    frame_stride: int = typer.Option(1, help="Evaluate every k-th test frame."),
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
 ) -> None:
     """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines."""
@@ -65,7 +69,7 @@ def evaluate(
 
     model, ck, body = load_checkpoint_model(checkpoint)
     outfits = list(ck["outfits"])
-    frames = load_frames(data, outfits, "test", body, max_frames)
+    frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
     garments, transforms = _baseline_inputs(data, outfits, frames, body)
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms)
     out = out or checkpoint.parent / "eval"

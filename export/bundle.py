@@ -96,7 +96,7 @@ class BodyInfo:
 class Bundle:
     """A verified bundle with onnxruntime sessions. Thread-safe for concurrent ``run`` calls (onnxruntime)."""
 
-    def __init__(self, path: str | Path, verify: bool = True, threads: int = 0):
+    def __init__(self, path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None):
         self.path = Path(path)
         mpath = self.path / "manifest.json"
         if not mpath.is_file():
@@ -132,10 +132,16 @@ class Bundle:
         self.max_points = int(self.manifest["query"]["max_points"])
         self.name = self.manifest["outfit"]
         self.threads = threads
+        self.spinning = spinning
         self._sessions: dict = {}
         self._template = None
 
     # ---- graphs --------------------------------------------------------------------------------
+    def configure(self, threads: int = 0, spinning: bool | None = None) -> None:
+        """Set the onnxruntime session options; sessions are re-created on their next use."""
+        if (threads, spinning) != (self.threads, self.spinning):
+            self.threads, self.spinning, self._sessions = threads, spinning, {}
+
     def session(self, graph: str):
         if graph not in self._sessions:
             import onnxruntime as ort
@@ -143,6 +149,8 @@ class Bundle:
             opts = ort.SessionOptions()
             if self.threads:
                 opts.intra_op_num_threads = self.threads
+            if self.spinning is not None:  # busy-waiting worker threads: faster alone, slower on shared cores
+                opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
             self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
                                                          providers=["CPUExecutionProvider"])
         return self._sessions[graph]
@@ -201,6 +209,7 @@ class Bundle:
                 "versions": m.get("versions", {}), "created": m.get("created")}
 
 
-def load_bundle(path: str | Path, verify: bool = True, threads: int = 0) -> Bundle:
-    """Open and verify a bundle folder (raises :class:`BundleError`)."""
-    return Bundle(path, verify=verify, threads=threads)
+def load_bundle(path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None) -> Bundle:
+    """Open and verify a bundle folder (raises :class:`BundleError`). ``threads``/``spinning`` set the
+    onnxruntime sessions' intra-op thread count and spin policy (None: onnxruntime's default)."""
+    return Bundle(path, verify=verify, threads=threads, spinning=spinning)

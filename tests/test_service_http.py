@@ -156,7 +156,8 @@ def test_health_metadata_and_openapi(http, bundle):
     op = paths["/v1/outfits/{name}/clothe"]["post"]
     assert set(op["requestBody"]["content"]) == {"application/json", "application/octet-stream", "application/x-npy"}
     assert {"200", "400", "401", "403", "404", "406", "413", "415", "422", "429", "501", "503", "504"} <= set(op["responses"])
-    assert op["security"] == [{"bearer": []}] and spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    assert op["security"] == [{"bearer": []}, {}]  # documented, optional: this server has no keys
+    assert spec["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
     schemas = spec["components"]["schemas"]
     for name in ("ClothePoseRequest", "ClotheVerticesRequest", "ClotheJSONResponse", "ErrorBody", "V2InferRequest"):
         assert name in schemas
@@ -165,6 +166,13 @@ def test_health_metadata_and_openapi(http, bundle):
 
 
 # ---- inputs ----------------------------------------------------------------------------------------
+
+
+def test_sessions_use_service_options(srv, bundle):
+    """The service creates the bundle's onnxruntime sessions itself: no spinning (the default)."""
+    sess = srv.state.outfits[OUTFIT].bundle.session("clothe")
+    cfg = sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
+    assert cfg == "0"
 
 
 def test_pose_request_matches_bundle(http, bundle):
@@ -600,6 +608,9 @@ def test_api_keys(bundle_dir, bundle):
 
         for path in ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", "/openapi.json"):
             assert c.get(path).status_code == 200, path  # probes and docs stay open
+        spec = c.get("/openapi.json").json()
+        assert spec["paths"]["/v1/outfits/{name}/clothe"]["post"]["security"] == [{"bearer": []}]  # required here
+        assert "security" not in spec["paths"]["/healthz"]["get"]
         cases = [("post", CLOTHE), ("get", "/v1/outfits"), ("get", f"/v1/outfits/{OUTFIT}"),
                  ("get", f"/v1/outfits/{OUTFIT}/template"), ("get", "/metrics"), ("get", f"/v2/models/{OUTFIT}"),
                  ("get", f"/v2/models/{OUTFIT}/ready"), ("post", f"/v2/models/{OUTFIT}/infer")]

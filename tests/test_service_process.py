@@ -165,8 +165,8 @@ def test_sigterm_not_ready_then_drains_and_exits(bundle_dir):
 
 
 def test_schemathesis_no_server_errors(served, tmp_path):
-    """A bounded property-based run over every operation in /openapi.json: no 5xx, documented status codes
-    and content types, responses matching their schemas."""
+    """A bounded property-based run over every operation in /openapi.json: no 5xx, documented status codes,
+    content types and headers, responses matching their schemas, schema-violating requests refused."""
     st = shutil.which("st", path=os.path.dirname(sys.executable)) or shutil.which("st")
     if st is None:
         pytest.skip("schemathesis not installed (pip install schemathesis)")
@@ -174,7 +174,8 @@ def test_schemathesis_no_server_errors(served, tmp_path):
     cfg.write_text(f'[parameters]\n"path.name" = "{OUTFIT}"\n"path.model" = "{OUTFIT}"\n"path.version" = "1"\n')
     cmd = [st, "--config-file", str(cfg), "--no-color", "run", served + "/openapi.json", "--max-examples", "8",
            "--workers", "1", "--phases", "examples,coverage,fuzzing", "--seed", "1",
-           "-c", "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance"]
+           # every check but positive_data_acceptance: a schema-valid (V,3) of the wrong V is rightly refused
+           "-c", "all", "--exclude-checks", "positive_data_acceptance"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=170, cwd=tmp_path)  # its cache goes there
     assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
     assert "No issues found" in out.stdout or "passed" in out.stdout

@@ -317,6 +317,23 @@ def test_metrics_render():
     assert {"closet_batch_size", "closet_inference_seconds", "closet_queue_wait_seconds"} <= names
 
 
+def test_blas_limit_applies_and_restores():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from closet.service.state import BlasLimit
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas_threads()
+    lim = BlasLimit(1)
+    lim.apply()
+    assert all(n == 1 for n in blas_threads())
+    lim.restore()
+    assert blas_threads() == before
+    BlasLimit(0).apply()  # 0: leave alone
+    assert blas_threads() == before
+
+
 # ---- meshing ---------------------------------------------------------------------------------------
 
 

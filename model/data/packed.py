@@ -223,13 +223,13 @@ class PackedDataset(torch.utils.data.Dataset):
 
 
 def load_garment(root: str | Path, outfit: str):
-    """The rest garment of a synthetic outfit, ``(vertices (N,3), faces (F,3), weights (N,J))`` from
-    ``<root>/<outfit>/garment.npz``; None for datasets without one (real ReSynth/CAPE folders)."""
+    """The rest garment of a synthetic outfit, ``(vertices (N,3), faces (F,3), weights (N,J), cover_distance)``
+    from ``<root>/<outfit>/garment.npz``; None for datasets without one (real ReSynth/CAPE folders)."""
     path = Path(root) / outfit / "garment.npz"
     if not path.is_file():
         return None
     with np.load(path, allow_pickle=False) as z:
-        return z["vertices"], z["faces"], z["weights"]
+        return z["vertices"], z["faces"], z["weights"], float(z["cover_distance"])
 
 
 def load_joint_transforms(root: str | Path, names: list[str], body) -> torch.Tensor:

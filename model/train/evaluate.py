@@ -3,7 +3,8 @@
 * **CloSET** - the trained model at a fixed set of 50K query points (``sample_fixed``);
 * **body** - the posed unclothed body surface at the same points (what you get with no garment at all);
 * **skinned template** - the rest garment mesh skinned to the pose by LBS with weights borrowed from the
-  body (what you get with no network and no cloth solve), sampled with 50K points.
+  body (what you get with no network and no cloth solve), "scanned" exactly like the ground truth (the
+  exposed body plus the garment, covered skin dropped; :func:`closet.model.data.scan.make_scan`) with 50K points.
 
 Metrics are :mod:`closet.model.train.metrics` (POP's Chamfer and normal discrepancy), reported as
 mean and max over the test frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 
 from ..ops.lbs import skin
-from ..ops.sampling import sample_fixed, sample_random, surface_points
+from ..ops.sampling import sample_fixed, surface_points
 from .metrics import chamfer_pop, summarize
 
 
@@ -40,15 +41,23 @@ def body_surface(body, verts: torch.Tensor, face_idx, bary):
     return p.numpy(), n.numpy()
 
 
-def skinned_template(garment_rest: np.ndarray, garment_faces: np.ndarray, garment_weights: np.ndarray,
-                     joint_transforms: torch.Tensor, n_points: int, seed: int = 0):
-    """The rest garment skinned by LBS, sampled: ``(N,M,3)`` points and normals."""
-    rest = torch.as_tensor(garment_rest, dtype=torch.float32)
-    faces = torch.as_tensor(np.asarray(garment_faces, np.int64))
-    posed = skin(rest, torch.as_tensor(garment_weights, dtype=torch.float32), joint_transforms.float())
-    fi, b = sample_random(rest, faces, n_points, seed)
-    p, n = surface_points(posed, faces, fi, b)
-    return p.numpy(), n.numpy()
+def skinned_template(garment, body_verts: torch.Tensor, body_faces, joint_transforms: torch.Tensor, n_points: int,
+                     seed: int = 0):
+    """The rest garment skinned by LBS and scanned with the exposed body: ``(N,M,3)`` points and normals.
+
+    ``garment`` is ``(rest (G,3), faces, weights (G,J), cover_distance)`` (:func:`closet.model.data.packed.load_garment`)."""
+    from ..data.scan import ScanPart, make_scan
+
+    rest, faces, weights, cover = garment
+    posed = skin(torch.as_tensor(rest, dtype=torch.float32), torch.as_tensor(weights, dtype=torch.float32),
+                 joint_transforms.float()).numpy()
+    pts, nrm = [], []
+    for i in range(len(posed)):
+        sc = make_scan(body_verts[i].numpy(), np.asarray(body_faces), [ScanPart(posed[i], np.asarray(faces), 1, cover)],
+                       num_points=n_points, seed=seed)
+        pts.append(sc.points)
+        nrm.append(sc.normals)
+    return np.stack(pts), np.stack(nrm)
 
 
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
@@ -57,7 +66,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
 
     Args:
         frames: from :func:`closet.model.train.trainer.load_frames` (test split).
-        garments: optional ``{outfit: (rest_verts, faces, weights)}`` for the skinned-template baseline,
+        garments: optional ``{outfit: (rest_verts, faces, weights, cover_distance)}`` for the skinned-template baseline,
             which also needs ``joint_transforms (N,J,4,4)`` of the frames.
     Returns:
         ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "n_points": M, "frames": names}``.
@@ -75,8 +84,8 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         p, n = body_surface(body, frames["verts"][sl], fi, b)
         methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn))
         if "skinned_template" in methods:
-            rest, faces, w = garments[outfit_names[oid]]
-            p, n = skinned_template(rest, faces, w, joint_transforms[sl], n_points)
+            p, n = skinned_template(garments[outfit_names[oid]], frames["verts"][sl], body.faces.numpy(),
+                                    joint_transforms[sl], n_points)
             methods["skinned_template"].append(chamfer_pop(p[0], n[0], gt, gtn))
     return {
         "methods": {k: {"summary": summarize(v), "per_frame": v} for k, v in methods.items()},

@@ -48,6 +48,7 @@ class TrainConfig:
     query_points: int = 10_000  #: fresh random surface points per step (evaluation uses 50K)
     scan_points: int = 10_000  #: scan points per step (random subset of the ~40K)
     max_frames: int | None = None  #: use only the first N training frames (quick runs)
+    frame_stride: int = 1  #: use every k-th training frame (consecutive 30 fps frames are near duplicates)
     seed: int = 0
     save_every: int = 50
     threads: int = 2
@@ -81,16 +82,17 @@ def build_network(cfg: TrainConfig, body, num_outfits: int):
     return ClosetModel(ncfg, body.rest_vertices, body.faces)
 
 
-def load_frames(root, outfits, split, body, max_frames=None):
+def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
-    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. Scans are cut to the smallest K."""
+    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. Scans are cut to the smallest K.
+    ``stride`` keeps every k-th frame; ``max_frames`` caps the frames kept per outfit."""
     from ..data.packed import PackedDataset
 
     verts, frames, pts, nrm, oid, names = [], [], [], [], [], []
     for i, outfit in enumerate(outfits):
         ds = PackedDataset(root, outfit, split, body_model=body)
-        n = len(ds) if max_frames is None else min(len(ds), max_frames)
-        for k in range(n):
+        n = len(ds) if max_frames is None else min(len(ds), max_frames * stride)
+        for k in range(0, n, stride):
             item = ds[k]
             verts.append(np.asarray(item["body_verts"], np.float32))
             frames.append(np.asarray(item["vtransf"], np.float32))
@@ -121,7 +123,8 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.body = body if body is not None else load_body_model(cfg.body)
-        self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body, cfg.max_frames)
+        self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body,
+                                                                    cfg.max_frames, cfg.frame_stride)
         self.model = build_network(cfg, self.body, len(cfg.outfits))
         self.optim = torch.optim.Adam([
             {"params": self.model.network_parameters(), "lr": cfg.lr},
@@ -179,7 +182,9 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(c.to_dict(), indent=2))
         N = len(self.frames["outfit"])
-        bar = tqdm(total=total, initial=self.epoch, desc="train", unit="epoch", disable=not self.progress)
+        steps_per_epoch = max(1, N // c.batch_size)
+        bar = tqdm(total=total * steps_per_epoch, initial=self.epoch * steps_per_epoch, desc="train", unit="step",
+                   disable=not self.progress)
         self.model.train()
         while self.epoch < total:
             t0 = time.perf_counter()
@@ -195,12 +200,12 @@ class Trainer:
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v
                 steps += 1
+                bar.update(1)
+                bar.set_postfix(epoch=self.epoch + 1, chamfer=f"{terms['chamfer'] * 1e4:.2f}e-4", total=f"{terms['total']:.3f}")
             self.epoch += 1
             row = {"epoch": self.epoch, **{k: v / max(steps, 1) for k, v in sums.items()},
                    "normal_on": int(use_normal), "seconds": time.perf_counter() - t0}
             self.history.append(row)
-            bar.update(1)
-            bar.set_postfix(chamfer=f"{row.get('chamfer', 0) * 1e4:.3f}e-4", total=f"{row.get('total', 0):.3f}")
             if self.epoch % c.save_every == 0 or self.epoch == total:
                 self.save(self.out / "last.pt")
                 if self.epoch % c.save_every == 0:

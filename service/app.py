@@ -1,0 +1,100 @@
+"""The FastAPI app factory. Importing this module (and creating an app) imports no torch: the serving
+path is onnxruntime + numpy."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
+
+from . import routes_ops, routes_v1, routes_v2
+from .errors import install_error_handlers
+from .metrics import MetricsMiddleware
+from .schemas import EXTRA_SCHEMAS
+from .settings import Settings, load_settings
+from .state import ServiceState
+
+log = logging.getLogger("closet.service")
+
+DESCRIPTION = """
+Clothed-human point clouds from a posed body (CloSET). Each served **outfit** is an exported bundle
+(onnxruntime graphs + manifest).
+
+* **Input** (`POST /v1/outfits/{name}/clothe`): posed body vertices as JSON `{"vertices": [[x,y,z], ...]}`
+  ((V,3) or (B,V,3)), raw little-endian float32 (`application/octet-stream`, shape from `?batch=` or
+  `X-Shape`) or `.npy` (`application/x-npy`); or SMPL-X pose parameters as JSON `{"pose": {...}}` /
+  `{"poses": [...]}` (axis-angle, SMPL-X/AMASS field names, omitted fields zero).
+* **Output** by `Accept` (or `?format=`): `application/x-npz` (points, normals, body_vertices),
+  `application/x-ply` (binary, nx/ny/nz), `model/gltf-binary` (POINTS with NORMAL), `application/json`
+  (small results). `output=mesh`: Poisson reconstruction, PLY/GLB/OBJ.
+* **Errors**: `{"error": {"code", "message", "field"}}` with 400 (malformed), 401/403 (auth), 404, 406,
+  413 (body limit), 415 (content type), 422 (invalid values), 429 (queue full, `Retry-After`),
+  501 (mesh extra missing), 503 (draining), 504 (deadline). v2 routes use `{"error": "...", "code", "field"}`.
+* **Auth**: optional bearer API keys with scopes `infer`, `read`, `metrics`, `admin`.
+* **KServe / Triton v2** subset under `/v2` (JSON tensors and the binary-data extension).
+* Concurrent requests are micro-batched (`max_batch`, `max_wait_ms`); the queue is bounded.
+"""
+
+TAGS = [
+    {"name": "outfits", "description": "The native API"},
+    {"name": "v2 (KServe / Triton)", "description": "Open Inference Protocol subset"},
+    {"name": "operations", "description": "Health, readiness, metrics"},
+]
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("closet")
+    except Exception:  # pragma: no cover
+        return "0"
+
+
+def create_app(settings: Settings | None = None, *, bundles: list | None = None) -> FastAPI:
+    """Build the app: loads and verifies every bundle now (a bad bundle fails here, not at the first
+    request); warm-up starts with the server (``/readyz`` is 503 until it is done)."""
+    settings = settings if settings is not None else load_settings()
+    state = ServiceState(settings, bundles)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await state.startup()
+        log.info("serving outfits %s", ", ".join(state.outfits))
+        try:
+            yield
+        finally:
+            await state.shutdown()
+
+    app = FastAPI(title="CloSET service", version=_version(), description=DESCRIPTION, openapi_tags=TAGS,
+                  lifespan=lifespan)
+    app.state.closet = state
+    install_error_handlers(app)
+    app.include_router(routes_v1.make_router(settings))
+    app.include_router(routes_v2.make_router(settings))
+    app.include_router(routes_ops.make_router(settings))
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
+                             tags=TAGS)
+        _, defs = models_json_schema([(m, "validation") for m in EXTRA_SCHEMAS],
+                                     ref_template="#/components/schemas/{model}")
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        for k, v in defs.get("$defs", {}).items():
+            comps.setdefault(k, v)
+        if not state.keys.enabled:  # this deployment runs without keys: say so (an empty requirement = none)
+            for item in schema.get("paths", {}).values():
+                for op in item.values():
+                    if isinstance(op, dict) and op.get("security"):
+                        op["security"] = op["security"] + [{}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi
+    return app

@@ -1,0 +1,38 @@
+"""Operations: liveness, readiness, Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse, Response
+
+from .auth import require
+from .deps import get_state
+from .schemas import Health, Readiness, errors
+from .state import ServiceState
+
+
+def make_router(settings) -> APIRouter:
+    router = APIRouter(tags=["operations"])
+    metrics_deps = [] if settings.public_metrics else [Depends(require("metrics"))]
+
+    @router.get("/healthz", response_model=Health, summary="Liveness: the process serves HTTP")
+    async def healthz() -> dict:
+        return {"status": "ok"}
+
+    @router.get("/readyz", response_model=Readiness,
+                summary="Readiness: false (503) until warm-up is done, and again while draining",
+                responses={503: {"model": Readiness, "description": "not ready (warming up, draining, warm-up failed)"}})
+    async def readyz(state: ServiceState = Depends(get_state)):
+        body = {"ready": state.ready, "reason": state.not_ready_reason(),
+                "outfits": {n: o.warm for n, o in state.outfits.items()}}
+        return JSONResponse(body, status_code=200 if state.ready else 503)
+
+    @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+                dependencies=metrics_deps,
+                responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}},
+                                 "description": "Prometheus text exposition format"}, **errors(401, 403)})
+    async def metrics(state: ServiceState = Depends(get_state)) -> Response:
+        body, ctype = state.metrics.render()
+        return Response(body, media_type=ctype)
+
+    return router

@@ -1,0 +1,208 @@
+"""Service settings: one pydantic model, filled from a config file, ``CLOSET_*`` environment variables and
+command-line overrides (in that order, later wins).
+
+Config files are JSON (``.json``) or TOML (``.toml``) with the same field names, e.g.::
+
+    bundles = ["/srv/outfits"]
+    max_batch = 8
+    [[api_keys]]
+    key_sha256 = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"
+    scopes = ["infer", "read"]
+
+Environment: ``CLOSET_<FIELD>`` (upper case), e.g. ``CLOSET_MAX_BATCH=16``; list and dict fields take JSON
+(``CLOSET_MAX_BODY_BYTES='{"clothe": 1048576}'``), ``CLOSET_BUNDLES`` also a ``:``-separated list and
+``CLOSET_API_KEYS`` also ``KEY[:scope+scope],KEY2`` (see :func:`parse_api_key`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+
+#: every scope a key can hold; ``admin`` implies all of them
+SCOPES = ("infer", "read", "metrics", "admin")
+ENV_PREFIX = "CLOSET_"
+MIB = 1 << 20
+
+DEFAULT_BODY_LIMITS = {
+    "clothe": 32 * MIB,  # JSON vertices of the full 13,718-vertex body are ~0.8 MB per pose; binary 165 KB
+    "v2_infer": 32 * MIB,
+    "default": 64 * 1024,  # any other route (none of them reads a body)
+}
+
+
+def default_bundle_root() -> Path:
+    """``closet/export/default``: the committed default outfit bundle(s), one folder each."""
+    from .. import export
+
+    return Path(export.__file__).resolve().parent / "default"
+
+
+class ApiKey(BaseModel):
+    """One bearer API key. Give ``key`` (the secret itself) or ``key_sha256`` (hex sha256 of it, so that
+    config files need not hold secrets). Keys are held hashed in memory and never logged."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = "key"
+    key: SecretStr | None = None
+    key_sha256: str | None = Field(None, pattern=r"^[0-9a-fA-F]{64}$")
+    scopes: list[str] = Field(default_factory=lambda: ["infer", "read", "metrics"])
+
+    @field_validator("scopes")
+    @classmethod
+    def _known_scopes(cls, v: list[str]) -> list[str]:
+        bad = sorted(set(v) - set(SCOPES))
+        if bad:
+            raise ValueError(f"unknown scope(s) {bad}; known: {list(SCOPES)}")
+        return v
+
+    @model_validator(mode="after")
+    def _one_secret(self) -> ApiKey:
+        if (self.key is None) == (self.key_sha256 is None):
+            raise ValueError("give exactly one of 'key' and 'key_sha256'")
+        if self.key is not None and len(self.key.get_secret_value()) < 8:
+            raise ValueError("an API key must have at least 8 characters")
+        return self
+
+    def digest(self) -> bytes:
+        if self.key is not None:
+            return hashlib.sha256(self.key.get_secret_value().encode()).digest()
+        return bytes.fromhex(self.key_sha256)
+
+
+class Settings(BaseModel):
+    """Everything the service can be told. Defaults suit one CPU host."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    bundles: list[Path] = Field(default_factory=list, description="bundle folders, or folders of bundle folders; "
+                                "empty: every bundle under closet/export/default")
+    host: str = Field("127.0.0.1", description="bind address (0.0.0.0 only inside a container)")
+    port: int = Field(8000, ge=0, le=65535)
+    # micro-batching and back-pressure
+    max_batch: int = Field(8, ge=1, le=256, description="poses run together in one onnxruntime call")
+    max_wait_ms: float = Field(5.0, ge=0, le=1000, description="how long an idle worker waits to fill a batch")
+    queue_size: int = Field(64, ge=1, le=100_000, description="requests waiting for a worker; beyond: 429")
+    workers_threads: int = Field(1, ge=1, le=64, description="batches run concurrently (threads)")
+    request_timeout_s: float = Field(30.0, gt=0, le=3600, description="deadline from arrival; beyond: 504")
+    max_request_batch: int = Field(32, ge=1, le=1024, description="poses in one request")
+    onnx_threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: its default)")
+    onnx_spinning: bool = Field(False, description="let onnxruntime's idle threads spin (fast on a dedicated "
+                                "machine, costly when other work shares the cores)")
+    blas_threads: int = Field(1, ge=0, le=256, description="numpy BLAS threads (joint-transform recovery is many "
+                              "small solves; 0: leave as is)")
+    # inputs and outputs
+    max_body_bytes: dict[str, int] = Field(default_factory=lambda: dict(DEFAULT_BODY_LIMITS),
+                                           description="request body limit per route: clothe, v2_infer, default")
+    max_abs_coordinate: float = Field(10.0, gt=0, description="posed vertices beyond this many metres: 422")
+    json_max_points: int = Field(5000, ge=1, description="application/json only up to this many output points")
+    # meshing (optional extra)
+    poisson_depth: int = Field(8, ge=6, le=10, description="default Poisson octree depth")
+    poisson_max_depth: int = Field(10, ge=6, le=10, description="largest depth a request may ask for")
+    mesh_queue_size: int = Field(2, ge=1, le=64, description="mesh reconstructions waiting or running; beyond: 429")
+    # auth
+    api_keys: list[ApiKey] = Field(default_factory=list, description="empty: no authentication")
+    public_metrics: bool = Field(True, description="/metrics without a key even when keys are configured")
+    # lifecycle
+    warmup: bool = True
+    drain_delay_s: float = Field(0.0, ge=0, le=600, description="after SIGTERM: stay up, not ready, this long")
+    shutdown_timeout_s: float = Field(30.0, gt=0, le=3600, description="graceful-shutdown budget for in-flight work")
+    log_level: str = "info"
+
+    @field_validator("max_body_bytes")
+    @classmethod
+    def _limits(cls, v: dict[str, int]) -> dict[str, int]:
+        bad = sorted(set(v) - set(DEFAULT_BODY_LIMITS))
+        if bad:
+            raise ValueError(f"unknown route(s) {bad}; known: {list(DEFAULT_BODY_LIMITS)}")
+        if any(int(x) < 1 for x in v.values()):
+            raise ValueError("body limits must be positive")
+        return {**DEFAULT_BODY_LIMITS, **{k: int(x) for k, x in v.items()}}
+
+    @model_validator(mode="after")
+    def _depths(self) -> Settings:
+        if self.poisson_depth > self.poisson_max_depth:
+            raise ValueError("poisson_depth must not exceed poisson_max_depth")
+        return self
+
+    def body_limit(self, route: str) -> int:
+        return self.max_body_bytes.get(route, self.max_body_bytes["default"])
+
+
+def parse_api_key(spec: str, index: int = 0) -> dict:
+    """``KEY`` or ``KEY:scope+scope`` (``sha256:HEX[:scopes]`` for a hashed key) -> an :class:`ApiKey` dict."""
+    spec = spec.strip()
+    out: dict[str, Any] = {"name": f"key{index}"}
+    if spec.startswith("sha256:"):
+        rest = spec[len("sha256:"):]
+        digest, _, scopes = rest.partition(":")
+        out["key_sha256"] = digest
+    else:
+        key, _, scopes = spec.partition(":")
+        out["key"] = key
+    if scopes:
+        out["scopes"] = [s for s in scopes.replace(",", "+").split("+") if s]
+    return out
+
+
+def _env_value(field: str, raw: str):
+    if field == "bundles":
+        raw = raw.strip()
+        return json.loads(raw) if raw.startswith("[") else [p for p in raw.split(os.pathsep) if p]
+    if field == "api_keys":
+        raw = raw.strip()
+        if raw.startswith("["):
+            return json.loads(raw)
+        return [parse_api_key(s, i) for i, s in enumerate(raw.split(",")) if s.strip()]
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+def read_config_file(path: str | os.PathLike) -> dict:
+    p = Path(path)
+    text = p.read_text()
+    if p.suffix == ".toml":
+        return tomllib.loads(text)
+    return json.loads(text)
+
+
+def load_settings(config: str | os.PathLike | None = None, env: Mapping[str, str] | None = None,
+                  **overrides) -> Settings:
+    """Config file, then ``CLOSET_*`` environment, then keyword overrides (``None`` values are ignored)."""
+    data: dict[str, Any] = {}
+    if config is not None:
+        data.update(read_config_file(config))
+    env = os.environ if env is None else env
+    for name in Settings.model_fields:
+        key = ENV_PREFIX + name.upper()
+        if key in env:
+            data[name] = _env_value(name, env[key])
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    return Settings.model_validate(data)
+
+
+def resolve_bundle_dirs(entries: list[Path]) -> list[Path]:
+    """Bundle folders (holding ``manifest.json``) named directly or found one level below a named folder."""
+    roots = list(entries) or [default_bundle_root()]
+    out: list[Path] = []
+    for root in roots:
+        root = Path(root)
+        if (root / "manifest.json").is_file():
+            out.append(root)
+            continue
+        if not root.is_dir():
+            raise FileNotFoundError(f"bundle path {root} does not exist")
+        found = sorted(p for p in root.iterdir() if (p / "manifest.json").is_file())
+        if not found:
+            raise FileNotFoundError(f"{root} holds no bundle (no manifest.json in it or in its sub-folders)")
+        out.extend(found)
+    return out

@@ -1,0 +1,202 @@
+"""Request validation, all of it before anything is queued: content type, shape, byte length, dtype,
+finiteness after the float32 cast, plausible range, batch size, pose fields (through the one pose parser,
+``closet.model.body.pose``) and the point count."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..export.bundle import BodyInfo
+from ..model.body.pose import POSE_FIELDS, PoseError, SMPLXPose, parse_pose, parse_pose_batch
+from .codecs import JSON_TYPES, NPY_TYPES, RAW_TYPES, decode_json, decode_npy, decode_raw_float32
+from .errors import ApiError
+
+INPUT_TYPES = JSON_TYPES + RAW_TYPES + NPY_TYPES
+JSON_KEYS = ("vertices", "joint_transforms", "pose", "poses")
+
+
+@dataclass
+class ClotheInput:
+    """A validated request: posed vertices (optionally with joint transforms) or SMPL-X parameters."""
+
+    kind: str  # "vertices" | "pose"
+    batch: int
+    batched: bool  # the request had a batch dimension (outputs keep it)
+    vertices: np.ndarray | None = None  # (B,V,3) float32
+    joint_transforms: np.ndarray | None = None  # (B,J,4,4) float32
+    pose: SMPLXPose | None = None
+
+
+@dataclass
+class Limits:
+    max_request_batch: int = 32
+    max_abs_coordinate: float = 10.0
+
+
+def to_float32(arr, field: str) -> np.ndarray:
+    """Numbers -> float32, refusing non-numeric/ragged data and anything not finite *after* the cast
+    (float64 beyond float32's range becomes inf)."""
+    if isinstance(arr, np.ndarray):
+        if arr.dtype.kind not in "fiu" or arr.dtype.hasobject:
+            raise ApiError(422, f"{field}: dtype must be float32, got {arr.dtype.str}", field=field)
+        a = arr
+    else:
+        try:
+            a = np.asarray(arr)
+        except (TypeError, ValueError, OverflowError):
+            raise ApiError(422, f"{field}: must be a rectangular array of numbers", field=field) from None
+        if a.dtype.kind not in "fiub":
+            raise ApiError(422, f"{field}: must be a rectangular array of numbers", field=field)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = a.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise ApiError(422, f"{field}: contains NaN or infinite values (after conversion to float32; "
+                            "float32 ends at 3.4e38)", field=field)
+    return out
+
+
+def check_vertices(arr, body: BodyInfo, limits: Limits, field: str = "vertices") -> tuple[np.ndarray, bool]:
+    """``(V,3)`` or ``(B,V,3)`` -> float32 ``(B,V,3)`` and whether the input was batched."""
+    v = to_float32(arr, field)
+    V = body.num_vertices
+    if v.ndim not in (2, 3) or v.shape[-2:] != (V, 3):
+        raise ApiError(422, f"{field}: expected shape ({V},3) or (B,{V},3) for body {body.name!r}, got "
+                            f"{list(v.shape)}", field=field)
+    batched = v.ndim == 3
+    v = v if batched else v[None]
+    check_batch(v.shape[0], limits, field)
+    m = float(np.abs(v).max()) if v.size else 0.0
+    if m > limits.max_abs_coordinate:
+        raise ApiError(422, f"{field}: coordinates up to {m:.3g} m; posed bodies must lie within "
+                            f"{limits.max_abs_coordinate:g} m of the origin (units are metres)", field=field)
+    return np.ascontiguousarray(v), batched
+
+
+def check_batch(B: int, limits: Limits, field: str) -> None:
+    if B < 1:
+        raise ApiError(422, f"{field}: empty batch", field=field)
+    if B > limits.max_request_batch:
+        raise ApiError(422, f"{field}: batch of {B}; at most {limits.max_request_batch} poses per request",
+                       field=field)
+
+
+def check_transforms(arr, batch: int, body: BodyInfo, field: str = "joint_transforms") -> np.ndarray:
+    t = to_float32(arr, field)
+    J = body.num_joints
+    if t.ndim == 3:
+        t = t[None]
+    if t.shape != (batch, J, 4, 4):
+        raise ApiError(422, f"{field}: expected shape ({batch},{J},4,4) (or ({J},4,4) for one pose), got "
+                            f"{list(np.shape(arr))}", field=field)
+    if not np.allclose(t[..., 3, :], np.array([0, 0, 0, 1], np.float32), atol=1e-4):
+        raise ApiError(422, f"{field}: the last row of every transform must be [0,0,0,1]", field=field)
+    return np.ascontiguousarray(t)
+
+
+_FIELD_RE = re.compile(r"^(?:poses\[(\d+)\]: )?([a-z_]+):")
+
+
+def _pose_field(prefix: str, message: str) -> str:
+    m = _FIELD_RE.match(message)
+    if not m:
+        return prefix
+    idx, name = m.groups()
+    base = f"{prefix}.{idx}" if idx is not None else prefix
+    return f"{base}.{name}" if name in POSE_FIELDS or name in ("poses", "trans") else base
+
+
+def check_pose_for_body(pose: SMPLXPose, body: BodyInfo, field: str) -> None:
+    """What ``Bundle.pose_to_body`` would refuse, refused up front."""
+    if pose.betas.shape[1] > body.num_betas:
+        what = "has no shape parameters" if body.num_betas == 0 else f"takes at most {body.num_betas}"
+        raise ApiError(422, f"betas: {pose.betas.shape[1]} given; body {body.name!r} {what}", field=f"{field}.betas")
+    if pose.expression.shape[1]:
+        raise ApiError(422, f"expression: body {body.name!r} has no expression parameters in this bundle",
+                       field=f"{field}.expression")
+
+
+def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool) -> SMPLXPose:
+    field = "poses" if many else "pose"
+    try:
+        pose = parse_pose_batch(obj, body_joints=body.body_joints) if many else \
+            parse_pose(obj, body_joints=body.body_joints)
+    except PoseError as exc:
+        raise ApiError(422, f"{field}: {exc}", field=_pose_field(field, str(exc))) from None
+    check_batch(pose.batch_size, limits, field)
+    check_pose_for_body(pose, body, field)
+    return pose
+
+
+def parse_json_request(obj, body: BodyInfo, limits: Limits) -> ClotheInput:
+    if not isinstance(obj, dict):
+        raise ApiError(422, "body must be a JSON object with one of 'vertices', 'pose' or 'poses'", field="body")
+    unknown = sorted(set(obj) - set(JSON_KEYS))
+    if unknown:
+        raise ApiError(422, f"unknown field(s) {unknown[:5]}; known: {list(JSON_KEYS)}", field=str(unknown[0])[:64])
+    given = [k for k in ("vertices", "pose", "poses") if k in obj]
+    if len(given) != 1:
+        raise ApiError(422, "give exactly one of 'vertices', 'pose' or 'poses'", field="body")
+    if "joint_transforms" in obj and given[0] != "vertices":
+        raise ApiError(422, "joint_transforms goes with 'vertices' only", field="joint_transforms")
+    if given[0] == "vertices":
+        v, batched = check_vertices(obj["vertices"], body, limits)
+        t = None
+        if obj.get("joint_transforms") is not None:
+            t = check_transforms(obj["joint_transforms"], v.shape[0], body)
+        return ClotheInput("vertices", v.shape[0], batched, vertices=v, joint_transforms=t)
+    many = given[0] == "poses"
+    if many and not isinstance(obj["poses"], list):
+        raise ApiError(422, "poses must be a list of pose objects", field="poses")
+    pose = parse_pose_json(obj[given[0]], body, limits, many)
+    return ClotheInput("pose", pose.batch_size, many or pose.batch_size > 1, pose=pose)
+
+
+def parse_shape_header(value: str, body: BodyInfo) -> tuple[int, ...]:
+    try:
+        dims = tuple(int(x) for x in re.split(r"[,x ]+", value.strip().strip("()[]")) if x)
+    except ValueError:
+        raise ApiError(400, f"X-Shape must be 'B,{body.num_vertices},3' or '{body.num_vertices},3'", field="x-shape") from None
+    if len(dims) not in (2, 3) or dims[-2:] != (body.num_vertices, 3) or min(dims) < 1:
+        raise ApiError(422, f"X-Shape {list(dims)}: expected ({body.num_vertices},3) or (B,{body.num_vertices},3)",
+                       field="x-shape")
+    return dims
+
+
+def parse_clothe_body(media: str | None, raw: bytes, body: BodyInfo, limits: Limits, batch: int | None = None,
+                      shape_header: str | None = None) -> ClotheInput:
+    """Decode and validate a ``clothe`` request body of any accepted content type."""
+    if media is None:
+        raise ApiError(415, "Content-Type is required: application/json, application/octet-stream or "
+                            "application/x-npy", field="content-type")
+    if media in JSON_TYPES or media.endswith("+json"):
+        return parse_json_request(decode_json(raw), body, limits)
+    if media in RAW_TYPES:
+        if shape_header:
+            shape = parse_shape_header(shape_header, body)
+            if batch is not None and (len(shape) != 3 or shape[0] != batch):
+                raise ApiError(422, "?batch= and X-Shape disagree", field="batch")
+        elif batch is not None:
+            shape = (batch, body.num_vertices, 3)
+        else:
+            shape = (body.num_vertices, 3)
+        check_batch(shape[0] if len(shape) == 3 else 1, limits, "body")
+        if not raw:
+            raise ApiError(400, "empty request body", field="body")
+        v, batched = check_vertices(decode_raw_float32(raw, shape), body, limits, field="body")
+        return ClotheInput("vertices", v.shape[0], batched, vertices=v)
+    if media in NPY_TYPES:
+        v, batched = check_vertices(decode_npy(raw), body, limits, field="body")
+        return ClotheInput("vertices", v.shape[0], batched, vertices=v)
+    raise ApiError(415, f"unsupported Content-Type {media[:100]!r}; use application/json, application/octet-stream "
+                        "(little-endian float32) or application/x-npy", field="content-type")
+
+
+def check_num_points(n: int | None, max_points: int) -> int:
+    if n is None:
+        return max_points
+    if not 1 <= n <= max_points:
+        raise ApiError(422, f"num_points must be in [1, {max_points}] for this outfit, got {n}", field="num_points")
+    return int(n)
