@@ -30,7 +30,7 @@ from torch import nn
 from ..model.body.frozen_format import save_frozen
 from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import sample_fixed
-from .bundle import BODY_INPUTS, BUNDLE_FORMAT, load_bundle, sha256_file, write_ply_points
+from .bundle import BODY_INPUTS, BUNDLE_FORMAT, load_bundle, package_version, sha256_file, write_ply_points
 
 OPSET = 17
 
@@ -215,7 +215,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         },
         "training": training or {},
         "metrics": metrics or {},
-        "versions": {"closet": _version(), "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
+        "versions": {"closet": package_version(), "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
                      "numpy": np.__version__, "python": platform.python_version()},
     }
     manifest["files"] = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file()}
@@ -225,15 +225,6 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     tmp.rename(out_dir)
     load_bundle(out_dir)  # verify what was written
     return out_dir
-
-
-def _version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("closet")
-    except Exception:  # pragma: no cover
-        return "unknown"
 
 
 def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: int = 2000, seed: int = 0,

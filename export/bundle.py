@@ -38,6 +38,16 @@ class BundleError(ValueError):
     """A bundle that must not be served: the message says which file and what is wrong."""
 
 
+def package_version() -> str:
+    """The installed ``closet`` distribution's version ("unknown" when run from a bare source tree)."""
+    try:
+        from importlib.metadata import version
+
+        return version("closet")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
 def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

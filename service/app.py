@@ -10,6 +10,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
 
+from ..export.bundle import package_version
 from . import routes_ops, routes_v1, routes_v2
 from .errors import install_error_handlers
 from .metrics import MetricsMiddleware
@@ -45,15 +46,6 @@ TAGS = [
 ]
 
 
-def _version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("closet")
-    except Exception:  # pragma: no cover
-        return "0"
-
-
 def create_app(settings: Settings | None = None, *, bundles: list | None = None) -> FastAPI:
     """Build the app: loads and verifies every bundle now (a bad bundle fails here, not at the first
     request); warm-up starts with the server (``/readyz`` is 503 until it is done)."""
@@ -69,7 +61,7 @@ def create_app(settings: Settings | None = None, *, bundles: list | None = None)
         finally:
             await state.shutdown()
 
-    app = FastAPI(title="CloSET service", version=_version(), description=DESCRIPTION, openapi_tags=TAGS,
+    app = FastAPI(title="CloSET service", version=package_version(), description=DESCRIPTION, openapi_tags=TAGS,
                   lifespan=lifespan)
     app.state.closet = state
     install_error_handlers(app)

@@ -16,6 +16,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, Path, Request
 from fastapi.responses import JSONResponse, Response
 
+from ..export.bundle import package_version
 from ..model.body.pose import POSE_FIELDS
 from .auth import require
 from .codecs import decode_json
@@ -225,7 +226,7 @@ def make_router(settings) -> APIRouter:
 
     @router.get("", response_model=V2ServerMetadata, summary="Server metadata")
     async def server_metadata() -> dict:
-        return {"name": "closet", "version": _service_version(), "extensions": ["binary_tensor_data"]}
+        return {"name": "closet", "version": package_version(), "extensions": ["binary_tensor_data"]}
 
     @router.get("/health/live", response_model=V2Live, summary="Server live")
     async def live() -> dict:
@@ -332,10 +333,3 @@ def make_router(settings) -> APIRouter:
     return router
 
 
-def _service_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("closet")
-    except Exception:  # pragma: no cover
-        return "0"
