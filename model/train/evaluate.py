@@ -120,8 +120,9 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
     fi, b = sample_fixed(model.template, model.faces, n_points)
     N = len(frames["outfit"])
     sel = np.unique(np.linspace(0, N - 1, min(n_frames, N)).round().astype(int))
-    images, titles = [], []
+    grid, grid_titles = [], []
     for i in sel:
+        images, titles = [], []
         sl = slice(int(i), int(i) + 1)
         p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
@@ -130,4 +131,6 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
             images += [render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds),
                        render_points(gt, "gt", gtn, view=view, size=(300, 400), bounds=bounds)]
             titles += [f"{frames['names'][i]} pred {view}", f"scan {view}"]
-    return save_png(images, out_path, titles)
+        grid.append(images)
+        grid_titles.append(titles)
+    return save_png(grid, out_path, grid_titles)

@@ -126,8 +126,7 @@ def render_scene(parts: list[tuple[np.ndarray, np.ndarray | None, object]], view
     return render_points(pts, cols, nrm, view=view, size=size, bounds=bounds)
 
 
-def save_png(images: list[np.ndarray], path: str | Path, titles: list[str] | None = None) -> Path:
-    """Concatenate same-height images side by side (with optional titles) and write a PNG."""
+def _row(images: list[np.ndarray], titles: list[str] | None) -> np.ndarray:
     from PIL import Image, ImageDraw
 
     h = max(im.shape[0] for im in images)
@@ -139,6 +138,21 @@ def save_png(images: list[np.ndarray], path: str | Path, titles: list[str] | Non
         for im, t in zip(images, titles):
             draw.text((x + 6, 4), str(t), fill=(0, 0, 0))
             x += im.shape[1]
+    return np.asarray(canvas)
+
+
+def save_png(images: list, path: str | Path, titles: list | None = None) -> Path:
+    """Write images side by side (with optional titles) as a PNG; a list of lists (and of title lists)
+    makes a grid, one row per inner list."""
+    from PIL import Image
+
+    if images and isinstance(images[0], list):
+        rows = [_row(r, titles[i] if titles else None) for i, r in enumerate(images)]
+        w = max(r.shape[1] for r in rows)
+        canvas = Image.fromarray(np.concatenate([np.pad(r, ((0, 0), (0, w - r.shape[1]), (0, 0)), constant_values=255)
+                                                 for r in rows], axis=0))
+    else:
+        canvas = Image.fromarray(_row(images, titles))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(path)
