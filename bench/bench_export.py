@@ -54,7 +54,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    from closet.export.build import ClotheGraph, UnbakedGraph, export_bundle, query_points
+    from closet.export.build import ClotheGraph, UnbakedGraph, export_bundle, graph_activations_, query_points
     from closet.export.bundle import load_bundle
     from closet.model.body import load_body_model
     from closet.model.body.pose import SMPLXPose
@@ -76,7 +76,7 @@ def main() -> None:
         idx = torch.arange(M)
         import copy
 
-        fused = copy.deepcopy(model).eval().fuse_batchnorm_()
+        fused = graph_activations_(copy.deepcopy(model).eval().fuse_batchnorm_())
         fi, b = query_points(fused.template, fused.faces, M)
         with torch.no_grad():
             baked = fused.garment_branch(torch.tensor([0]), fi, b)

@@ -35,6 +35,25 @@ from .bundle import BODY_INPUTS, BUNDLE_FORMAT, load_bundle, package_version, sh
 OPSET = 17
 
 
+class GraphSoftplus(nn.Module):
+    """``softplus(x) = relu(x) + log1p(exp(-|x|))``: the same function as ``nn.Softplus()`` (to ~1e-9 above its
+    threshold of 20), written with elementwise ops that onnxruntime vectorises; its own Softplus kernel took
+    59% of a 50K-point frame (448 ms against 142 ms for all MatMuls, measured with session profiling)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x) + torch.log1p(torch.exp(-x.abs()))
+
+
+def graph_activations_(module: nn.Module) -> nn.Module:
+    """Swap every default ``nn.Softplus`` for :class:`GraphSoftplus` (in place; for export copies only)."""
+    for name, child in module.named_children():
+        if isinstance(child, nn.Softplus) and child.beta == 1.0:
+            setattr(module, name, GraphSoftplus())
+        else:
+            graph_activations_(child)
+    return module
+
+
 class ClotheGraph(nn.Module):
     """The per-pose graph with the garment branch baked as constants."""
 
@@ -162,7 +181,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     if hasattr(model, "fuse_batchnorm_"):
         import copy
 
-        model = copy.deepcopy(model).fuse_batchnorm_()
+        model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
     body = body.float().eval()
     fi, b = query_points(model.template, model.faces, num_points, seed)
     with torch.no_grad():
