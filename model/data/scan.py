@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..ops.mesh import face_areas
-from ..ops.sampling import sample_random, surface_points
+from ..ops.sampling import sample_surface_np
 
 SKIN_LABEL = 0
 
@@ -101,14 +101,7 @@ def covered(points: np.ndarray, normals: np.ndarray, parts: list[ScanPart], eps:
     return mask
 
 
-def _sample(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    v = torch.as_tensor(np.asarray(vertices, np.float32))
-    f = torch.as_tensor(np.asarray(faces, np.int64))
-    if n <= 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-    fi, b = sample_random(v, f, n, seed)
-    p, nn = surface_points(v, f, fi, b)
-    return p.numpy(), nn.numpy()
+_sample = sample_surface_np
 
 
 def _area(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -101,3 +101,17 @@ def surface_points(
     p = interpolate(vertices, faces, face_idx, bary)
     n = interpolate(vertex_normals(vertices, faces), faces, face_idx, bary)
     return p, n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+
+def sample_surface_np(vertices, faces, n: int, seed: int = 0):
+    """numpy in, numpy out: ``n`` area-uniform random points with smooth unit normals on a mesh,
+    ``(n,3)`` and ``(n,3)`` float32 (:func:`sample_random` + :func:`surface_points`)."""
+    import numpy as np
+
+    if n <= 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    v = torch.as_tensor(np.asarray(vertices, np.float32))
+    f = torch.as_tensor(np.asarray(faces, np.int64))
+    fi, b = sample_random(v, f, n, seed)
+    p, nn = surface_points(v, f, fi, b)
+    return p.numpy(), nn.numpy()

@@ -96,15 +96,9 @@ def render_points(
 
 def mesh_samples(vertices: np.ndarray, faces: np.ndarray, n: int = 150_000, seed: int = 0):
     """Dense area-uniform samples with smooth normals of a mesh, for splatting: ``(n,3)``, ``(n,3)``."""
-    import torch
+    from ..ops.sampling import sample_surface_np
 
-    from ..ops.sampling import sample_random, surface_points
-
-    v = torch.as_tensor(np.asarray(vertices, np.float32))
-    f = torch.as_tensor(np.asarray(faces, np.int64))
-    fi, b = sample_random(v, f, n, seed)
-    p, nn = surface_points(v, f, fi, b)
-    return p.numpy(), nn.numpy()
+    return sample_surface_np(vertices, faces, n, seed)
 
 
 def render_mesh(vertices, faces, color="skin", view="front", size=(384, 512), bounds=None, n: int = 150_000) -> np.ndarray:
