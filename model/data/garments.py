@@ -176,9 +176,12 @@ def mesh_area(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def face_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    v = np.asarray(vertices, np.float64)
-    n = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    """Unit face normals through the shared torch op (float64)."""
+    import torch
+
+    from ..ops.mesh import face_normals
+
+    return face_normals(torch.as_tensor(np.asarray(vertices, np.float64)), torch.as_tensor(np.asarray(faces, np.int64))).numpy()
 
 
 def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
