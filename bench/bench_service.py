@@ -1,6 +1,7 @@
 """Benchmark of the REST service against the bare bundle, measured side by side in one run.
 
-    python bench/bench_service.py [--bundle DIR | --body anny-10pc --points 2000] [--reps 30] [--clients 8]
+    python bench/bench_service.py [--bundle DIR | --body anny-10pc --points 2000] [--num-points N] [--reps 30]
+                                  [--clients 8]
 
 1. Overhead: one pose, sequential, HTTP end to end (binary in or small JSON in, binary out) over the bare
    ``Bundle`` calls for the same input (target <= 1.15x); the ratio is the median of per-round ratios, each
@@ -82,7 +83,7 @@ def pose_dict(seed: int) -> dict:
             "transl": (rng.normal(size=3) * 0.05).tolist()}
 
 
-def throughput(url: str, outfit: str, clients: int, per_client: int) -> tuple[float, float]:
+def throughput(url: str, outfit: str, clients: int, per_client: int, query: str = "") -> tuple[float, float]:
     """Requests/s and mean batch size seen by clients sending pose requests back to back."""
     start = threading.Barrier(clients + 1)
     sizes: list[int] = []
@@ -94,7 +95,7 @@ def throughput(url: str, outfit: str, clients: int, per_client: int) -> tuple[fl
             c.get("/healthz")
             start.wait()
             for b in bodies:
-                r = c.post(f"/v1/outfits/{outfit}/clothe", content=b, headers={"content-type": "application/json"})
+                r = c.post(f"/v1/outfits/{outfit}/clothe{query}", content=b, headers={"content-type": "application/json"})
                 if r.status_code != 200:
                     errors.append(f"{r.status_code} {r.text[:200]}")
                 else:
@@ -118,6 +119,7 @@ def main() -> None:
     ap.add_argument("--bundle", type=Path, default=None, help="a bundle folder (default: build a test bundle)")
     ap.add_argument("--body", default="anny-10pc", help="body of the built test bundle: anny-10pc or anny")
     ap.add_argument("--points", type=int, default=2000, help="points of the built test bundle")
+    ap.add_argument("--num-points", type=int, default=None, help="points per request (?num_points=; default: all)")
     ap.add_argument("--reps", type=int, default=20, help="timed repetitions per sequential measurement")
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--per-client", type=int, default=10, help="requests per client in one throughput run")
@@ -137,7 +139,9 @@ def main() -> None:
     # ... and with the runtime options the server uses, for the HTTP-overhead comparison
     bundle = load_bundle(bundle_dir)
     configure_sessions(bundle, 0, False)
-    name, n = bundle.name, bundle.max_points
+    name = bundle.name
+    n = bundle.max_points if args.num_points is None else args.num_points
+    query = "" if args.num_points is None else f"?num_points={n}"
     pose = pose_dict(0)
     sp = parse_pose(pose)
     verts, transforms = bundle.pose_to_body(sp)
@@ -149,27 +153,27 @@ def main() -> None:
     # ---- bare bundle and HTTP, one pose, sequential, interleaved ------------------------------------
     def bare_pose():
         v, t = bundle.pose_to_body(parse_pose(pose))
-        return bundle.clothe(v, t)
+        return bundle.clothe(v, t, n)
 
     def default_pose():
         b = holder["default"]
         v, t = b.pose_to_body(parse_pose(pose))
-        return b.clothe(v, t)
+        return b.clothe(v, t, n)
 
     def default_vertices():
         b = holder["default"]
         v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
-        return b.clothe(v, b.transforms_from_vertices(v))
+        return b.clothe(v, b.transforms_from_vertices(v), n)
 
     def bare_vertices():
         v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
-        return bundle.clothe(v, bundle.transforms_from_vertices(v))
+        return bundle.clothe(v, bundle.transforms_from_vertices(v), n)
 
     batch8 = parse_pose_batch([pose_dict(i) for i in range(8)])
 
     def bare_batch8():
         v, t = bundle.pose_to_body(batch8)
-        return bundle.clothe(v, t)
+        return bundle.clothe(v, t, n)
 
     # the bundle's defaults first, on their own: their spinning threads would slow whatever runs next
     default_samples: dict[str, list[float]] = {"default_pose": [], "default_vertices": []}
@@ -184,7 +188,7 @@ def main() -> None:
     time.sleep(0.5)
 
     with Server(bundle_dir) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
-        url = f"/v1/outfits/{name}/clothe"
+        url = f"/v1/outfits/{name}/clothe{query}"
         body = json.dumps({"pose": pose}).encode()
 
         def http_pose():
@@ -197,7 +201,8 @@ def main() -> None:
             assert r.status_code == 200, r.text
             np.load(io.BytesIO(r.content))["points"]
 
-        hdr = json.dumps({"parameters": {"binary_data_output": True}, "inputs": [
+        params = {"binary_data_output": True, **({} if args.num_points is None else {"num_points": n})}
+        hdr = json.dumps({"parameters": params, "inputs": [
             {"name": "body_vertices", "shape": [1, bundle.body.num_vertices, 3], "datatype": "FP32",
              "parameters": {"binary_data_size": len(raw)}}]}).encode()
 
@@ -254,10 +259,10 @@ def main() -> None:
         for s_ in servers.values():
             s_.__enter__()
         for s_ in servers.values():
-            throughput(s_.url, name, args.clients, 2)  # warm the connections and the batch shapes
+            throughput(s_.url, name, args.clients, 2, query)  # warm the connections and the batch shapes
         for _ in range(args.rounds):  # alternate, so that load drift hits both alike
             for k, s_ in servers.items():
-                runs[k].append(throughput(s_.url, name, args.clients, args.per_client))
+                runs[k].append(throughput(s_.url, name, args.clients, args.per_client, query))
     finally:
         for s_ in servers.values():
             s_.__exit__()

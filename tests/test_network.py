@@ -388,3 +388,69 @@ def test_tiny_overfit(body):
         _, last = closet_loss(out, gt, None, m.garment_code(o), w)
     assert float(first["chamfer"]) / float(last["chamfer"]) > 10, (first, last, elapsed)
     assert float(first["total"]) / float(last["total"]) > 3, (first, last)
+
+
+def test_normal_prior_starts_at_posed_body_normal(body):
+    """``normal_prior``: at initialisation the predicted normals are the skinned rest normals, which for a
+    posed body agree with the posed body's own normals (independent computation on the posed mesh)."""
+    verts, vt = _posed(body, B=2, seed=6, scale=0.25)
+    m = _small_model(body, normal_prior=True)
+    fidx, bary = sample_random(body.rest_vertices, body.faces, 600, seed=6)
+    out = m(verts, vt, torch.zeros(2, dtype=torch.long), fidx, bary)
+    rest_n = interpolate(vertex_normals(body.rest_vertices, body.faces), body.faces, fidx, bary)
+    torch.testing.assert_close(out["n_local"][0], rest_n, atol=1e-6, rtol=0)  # heads start at zero
+    posed_n = torch.nn.functional.normalize(interpolate(vertex_normals(verts, body.faces), body.faces, fidx, bary), dim=-1)
+    cos = (out["normals"] * posed_n).sum(-1)
+    cos = cos.detach()
+    assert float(cos.median()) > 0.995 and float((cos > 0.9).float().mean()) > 0.97, cos.quantile(torch.tensor([0.01, 0.5]))
+    # without the prior a random start is nowhere near the body normal
+    m0 = _small_model(body)
+    cos0 = (m0(verts, vt, torch.zeros(2, dtype=torch.long), fidx, bary)["normals"] * posed_n).sum(-1)
+    assert float(cos0.detach().median()) < 0.9
+    # the prior is a buffer derived from the template, not state: old checkpoints load into either config
+    assert "template_normals" not in m.state_dict()
+    m.load_state_dict(m0.state_dict())
+    # and the normal heads still learn (zero-initialised output layers receive gradient)
+    gt = out["points"].detach()
+    gtn = torch.nn.functional.normalize(torch.randn_like(gt), dim=-1)
+    out = m(verts, vt, torch.zeros(2, dtype=torch.long), fidx, bary)
+    loss, _ = closet_loss(out, gt, gtn, m.garment_code(torch.zeros(2, dtype=torch.long)), use_normal=True)
+    loss.backward()
+    assert m.pose_decoder.out_n.weight.grad.abs().sum() > 0
+    assert m.garment_decoder.out_n.weight.grad.abs().sum() > 0
+
+
+def test_garment_branch_repeated_outfits_computed_once_exactly(body):
+    """A batch repeating outfits runs the garment branch once per distinct outfit; outputs, BatchNorm
+    running statistics and gradients equal the plain per-item computation."""
+    for oid, expect in (([1, 0, 0, 1], 2), ([1, 1, 1], 1), ([1, 0, 1, 1], 4)):  # uneven repeats: per item
+        _check_garment_dedup(body, torch.tensor(oid), expect)
+
+
+def _check_garment_dedup(body, oid, expect_rows):
+    fidx, bary = sample_random(body.rest_vertices, body.faces, 500, seed=8)
+    # float64: BatchNorm divides by the std of tiny code features, which magnifies float32 summation-order
+    # differences; the identity itself is exact
+    ref = _small_model(body, num_outfits=2, seed=3).double().train()
+    dedup = copy.deepcopy(ref)
+    fidx, bary = fidx, bary.double()
+
+    def plain(m):  # the same computation without de-duplication: the code tensor passed per item
+        phi = interpolate(m.encode_garment(code=m.garment_code(oid)), m.faces, fidx, bary)
+        r, n = m.decode_garment(phi, m.rest_points(fidx, bary))
+        return {"phi_g": phi, "r_g": r, "n_g": n}
+
+    calls = []
+    hook = dedup.garment_encoder.register_forward_hook(lambda mod, inp, out: calls.append(inp[0].shape[0]))
+    a, b = plain(ref), dedup.garment_branch(oid, fidx, bary)
+    hook.remove()
+    assert calls == [expect_rows]
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], atol=1e-9, rtol=1e-9)
+    for (na, ba), (_, bb) in zip(ref.named_buffers(), dedup.named_buffers()):
+        if "running_mean" in na:  # (running_var has the unbiased n/(n-1), which sees the row count)
+            torch.testing.assert_close(bb, ba, atol=1e-9, rtol=1e-9)
+    w = torch.randn_like(a["r_g"])
+    (a["r_g"] * w).sum().backward()
+    (b["r_g"] * w).sum().backward()
+    torch.testing.assert_close(dedup.garment_codes.grad, ref.garment_codes.grad, atol=1e-7, rtol=1e-5)

@@ -22,6 +22,23 @@ outfit at export) carries the template's normal and the pose branch the wrinkle 
 normal heads receive gradient. Only the sum is supervised (no data term on the template, as in the
 paper), so ``n_g`` alone is not a calibrated template normal.
 
+``normal_prior=True`` (our addition, off in the paper configuration, on for the default outfit) adds
+the rest template's unit vertex normal at the query point to the garment branch's normal,
+``n_g <- n_body(p^t) + D_g(...)_n``, and zero-initialises both normal output layers, so training starts
+from ``normalize(T n_body)`` (the posed body's normal: frames ``T`` are the skinning rotations) and
+the heads learn a residual. Reason, measured on the default skirt (unseen motions, normal discrepancy in
+1e-1): from a random start and 9 epochs of normal loss the heads reached 3.12, worse than the posed body
+itself (1.01), while the paper's 400-epoch schedule gives them 150 epochs; with the prior, 10 epochs
+give 1.46 (1.38 with the trainer's whole-scan normal targets). The prior is pose independent, so it is
+baked with the garment branch at export and the exported graphs do not change.
+
+Repeated outfits in a batch: when every distinct outfit of the batch appears equally often (always the
+case for outfit-specific training), :meth:`garment_branch` runs the garment encoder and decoder once per
+distinct outfit and indexes the result back. This is exact, BatchNorm included (repeating every row the
+same number of times changes neither a batch mean nor the biased variance, and the gradient of an index
+is the sum over the copies) and saves 3/4 of the garment branch at batch 4 with one outfit. Uneven
+repeats would change the BatchNorm statistics, so they are computed per item as before.
+
 ``etd=False`` is the "w/o ETD" ablation: no garment decoder, a single decoder
 ``D(phi_g ++ phi_p ++ p^t) -> (r, n)`` (reported as ``r_p``; ``r_g = 0``). ``encoder="pointnet"`` is the
 PointNet (global feature) backbone ablation. ``pose_decoder_garment=False`` is the Supp. ablation that
@@ -47,6 +64,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from ..ops.mesh import vertex_normals
 from ..ops.sampling import interpolate, interpolate_matrices
 from .decoder import PopDecoder, fuse_batchnorm_
 from .pointnet2 import (
@@ -88,6 +106,7 @@ class ClosetConfig:
     num_outfits: int = 1
     code_init_std: float = 0.01  #: garment codes ~ N(0, 0.01^2), as POP's geometric feature map
     etd: bool = True  #: explicit template decomposition (garment + pose decoders)
+    normal_prior: bool = False  #: normals as a residual on the rest body normal (see module docstring)
     pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
     encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
@@ -185,6 +204,14 @@ class ClosetModel(nn.Module):
             self.garment_decoder = None
         pose_dec_in = c.pose_dim + 3 + (c.garment_dim if (c.pose_decoder_garment or not c.etd) else 0)
         self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm)
+        if c.normal_prior:
+            # derived from the template, so not saved: checkpoints stay loadable either way
+            self.register_buffer("template_normals", vertex_normals(tv, self.faces), persistent=False)
+            with torch.no_grad():
+                for d in (self.garment_decoder, self.pose_decoder):
+                    if d is not None:
+                        d.out_n.weight.zero_()
+                        d.out_n.bias.zero_()
 
     # ---- encoders ------------------------------------------------------------------------------------
     def encode_garment(self, outfit_idx: torch.Tensor | None = None, code: torch.Tensor | None = None) -> torch.Tensor:
@@ -218,6 +245,13 @@ class ClosetModel(nn.Module):
         """Query points on the rest template ``p^t (M, 3)``."""
         return interpolate(self.template, self.faces, face_idx, bary)
 
+    def normal_prior(self, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor | None:
+        """The rest body's unit normal at the query points ``(M, 3)`` (barycentric blend of the vertex
+        normals, not renormalised), or ``None`` without ``normal_prior``."""
+        if not self.config.normal_prior:
+            return None
+        return interpolate(self.template_normals, self.faces, face_idx, bary)
+
     def decode_garment(self, phi_g: torch.Tensor, p_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``D_g(phi_g ++ p^t)``: ``phi_g (B, M, C_g)``, ``p_t (M, 3)`` -> ``r_g, n_g (B, M, 3)`` (zeros without ETD)."""
         if self.garment_decoder is None:
@@ -243,6 +277,9 @@ class ClosetModel(nn.Module):
         phi_g = interpolate(phi_g_v, self.faces, face_idx, bary)
         phi_p = interpolate(phi_p_v, self.faces, face_idx, bary)
         r_g, n_g = self.decode_garment(phi_g, p_t)
+        prior = self.normal_prior(face_idx, bary)
+        if prior is not None:
+            n_g = n_g + prior
         r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
         return {"r_g": r_g, "r_p": r_p, "n_g": n_g, "n_p": n_p, "n_local": n_g + n_p, "phi_g": phi_g, "phi_p": phi_p}
 
@@ -251,9 +288,20 @@ class ClosetModel(nn.Module):
         self, outfit_idx: torch.Tensor | None, face_idx: torch.Tensor, bary: torch.Tensor, code: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
         """Pose-independent part at the query points: ``phi_g (B, M, C_g)``, ``r_g``, ``n_g (B, M, 3)``.
-        Constant for a fixed outfit and query set (bake it for export)."""
+        Constant for a fixed outfit and query set (bake it for export). ``n_g`` includes the body-normal
+        prior when ``normal_prior`` is on. Repeated outfits are computed once (module docstring)."""
+        inverse = None
+        if code is None and outfit_idx is not None and outfit_idx.numel() > 1 and not _tracing():
+            uniq, inv, counts = torch.unique(outfit_idx.reshape(-1), return_inverse=True, return_counts=True)
+            if uniq.numel() < outfit_idx.numel() and bool((counts == counts[0]).all()):
+                outfit_idx, inverse = uniq, inv
         phi_g = interpolate(self.encode_garment(outfit_idx, code), self.faces, face_idx, bary)
         r_g, n_g = self.decode_garment(phi_g, self.rest_points(face_idx, bary))
+        prior = self.normal_prior(face_idx, bary)
+        if prior is not None:
+            n_g = n_g + prior
+        if inverse is not None:
+            phi_g, r_g, n_g = (t.index_select(0, inverse) for t in (phi_g, r_g, n_g))
         return {"phi_g": phi_g, "r_g": r_g, "n_g": n_g}
 
     def pose_branch(

@@ -129,6 +129,7 @@ def closet_loss(
     weights: LossWeights | None = None,
     use_normal: bool = False,
     pose_reg: bool = True,
+    normal_ref: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The full loss on one batch.
 
@@ -141,6 +142,10 @@ def closet_loss(
         weights: :class:`LossWeights` (paper defaults).
         use_normal: include ``lambda_n L_n`` (the trainer switches it on at ``weights.normal_start_epoch``).
         pose_reg: include the ``lambda_pd`` term (pass ``model.config.etd``: without ETD ``r^p = r``).
+        normal_ref: optional ``(points (B, K', 3), normals (B, K', 3))`` in which L_n looks up each predicted
+            point's nearest scan normal, e.g. the whole scan when ``gt_points`` is a subset for speed (the
+            paper uses whole scans; a 4K subset puts the nearest point ~2 cm away, often on another part
+            of the surface). Default: ``gt_points`` / ``gt_normals``.
     Returns:
         ``(total, terms)`` with detached ``terms``: ``chamfer`` (L_p, m^2), ``normal`` (L_n, 0 when off),
         ``rgl`` (L_rgl), ``total``.
@@ -151,7 +156,11 @@ def closet_loss(
     if use_normal:
         if gt_normals is None:
             raise ValueError("use_normal needs gt_normals")
-        ln = normal_loss(out["normals"], gt_normals, idx_p2g)
+        if normal_ref is not None:
+            ref_pts, ref_n = normal_ref
+            ln = normal_loss(out["normals"], ref_n, nn_indices(out["points"], ref_pts))
+        else:
+            ln = normal_loss(out["normals"], gt_normals, idx_p2g)
         total = total + w.lambda_n * ln
     else:
         ln = lp.new_zeros(())

@@ -47,6 +47,7 @@ class TrainConfig:
     normal_start: float = 250 / 400  #: fraction of the epochs after which L_n is on
     query_points: int = 10_000  #: fresh random surface points per step (evaluation uses 50K)
     scan_points: int = 10_000  #: scan points per step (random subset of the ~40K)
+    normal_full_scan: bool = True  #: L_n looks up normals in the whole scan, not the subset (as the paper)
     max_frames: int | None = None  #: use only the first N training frames (quick runs)
     frame_stride: int = 1  #: use every k-th training frame (consecutive 30 fps frames are near duplicates)
     seed: int = 0
@@ -167,8 +168,9 @@ class Trainer:
         scan, scan_n = subsample_scan(f["scan"][idx], f["scan_n"][idx], c.scan_points, self.gen)
         oid = f["outfit"][idx]
         out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b)
+        ref = (f["scan"][idx], f["scan_n"][idx]) if (use_normal and c.normal_full_scan) else None
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
-                                  pose_reg=self.model.config.etd)
+                                  pose_reg=self.model.config.etd, normal_ref=ref)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
@@ -182,7 +184,8 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(c.to_dict(), indent=2))
         N = len(self.frames["outfit"])
-        steps_per_epoch = max(1, N // c.batch_size)
+        # batches of one frame are skipped (BatchNorm), so a last partial batch of >= 2 frames counts
+        steps_per_epoch = max(1, N // c.batch_size + (1 if N % c.batch_size >= 2 else 0))
         bar = tqdm(total=total * steps_per_epoch, initial=self.epoch * steps_per_epoch, desc="train", unit="step",
                    disable=not self.progress)
         self.model.train()
