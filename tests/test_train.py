@@ -73,3 +73,25 @@ def test_config_round_trip_and_errors():
     assert cfg.normal_start_epoch() == 4
     with pytest.raises(ValueError, match="unknown training settings"):
         TrainConfig.from_dict({"epochz": 3})
+
+
+def test_normal_term_looks_up_the_whole_scan():
+    """``normal_ref``: L_n takes each predicted point's nearest normal in the given (whole) scan, not in the
+    Chamfer subset; checked against a brute-force nearest neighbour."""
+    from closet.model.train.losses import closet_loss, subsample_scan
+
+    g = torch.Generator().manual_seed(5)
+    B, M, K = 2, 300, 2000
+    pred = torch.rand(B, M, 3, generator=g)
+    out = {"points": pred, "normals": torch.nn.functional.normalize(torch.randn(B, M, 3, generator=g), dim=-1),
+           "offset": torch.zeros(B, M, 3), "offset_p": torch.zeros(B, M, 3)}
+    scan = torch.rand(B, K, 3, generator=g)
+    scan_n = torch.nn.functional.normalize(torch.randn(B, K, 3, generator=g), dim=-1)
+    sub, sub_n = subsample_scan(scan, scan_n, 200, g)
+    _, t_full = closet_loss(out, sub, sub_n, None, use_normal=True, normal_ref=(scan, scan_n))
+    _, t_sub = closet_loss(out, sub, sub_n, None, use_normal=True)
+    nn = torch.cdist(pred, scan).argmin(-1)  # brute force
+    ref = (out["normals"] - torch.gather(scan_n, 1, nn[..., None].expand(-1, -1, 3))).abs().mean()
+    assert abs(float(t_full["normal"]) - float(ref)) < 1e-6
+    assert abs(float(t_sub["normal"]) - float(ref)) > 1e-3  # the subset's lookup is a different (noisier) target
+    assert float(t_full["chamfer"]) == float(t_sub["chamfer"])  # the Chamfer term still uses the subset
