@@ -124,6 +124,9 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--per-client", type=int, default=10, help="requests per client in one throughput run")
     ap.add_argument("--rounds", type=int, default=3, help="throughput runs per configuration (alternating)")
+    ap.add_argument("--sweep", type=str, default=None,
+                    help="comma-separated point counts: also measure batching (bare and HTTP) at each, e.g. "
+                         "256,2000,10000,50000")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
 
@@ -132,13 +135,13 @@ def main() -> None:
 
     from closet.export.bundle import load_bundle
     from closet.model.body.pose import parse_pose, parse_pose_batch
-    from closet.service.state import BlasLimit, configure_sessions
+    from closet.service.state import BlasLimit
 
     # the bare bundle with the bundle's own defaults (onnxruntime spinning, multi-threaded BLAS) ...
     holder = {"default": load_bundle(bundle_dir)}
     # ... and with the runtime options the server uses, for the HTTP-overhead comparison
     bundle = load_bundle(bundle_dir)
-    configure_sessions(bundle, 0, False)
+    bundle.configure(0, False)
     name = bundle.name
     n = bundle.max_points if args.num_points is None else args.num_points
     query = "" if args.num_points is None else f"?num_points={n}"
@@ -286,8 +289,70 @@ def main() -> None:
     print(f"{'measurement':<{w}}  {'value':>10}  {'ratio':<28} target")
     for label, value, ratio, target in rows:
         print(f"{label:<{w}}  {value:>10.2f}  {ratio:<28} {target}")
+    if args.sweep:
+        out["sweep"] = sweep(bundle, bundle_dir, name, [int(x) for x in args.sweep.split(",")], args)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
+
+
+def sweep(bundle, bundle_dir: Path, name: str, counts: list[int], args) -> list[dict]:
+    """Batching by request size: bare bundle 8 poses per call vs 8 calls, and HTTP throughput of 8 clients
+    without batching, with batching (default work cap) and with batching without the cap."""
+    from closet.model.body.pose import parse_pose_batch
+    from closet.service.state import BlasLimit
+
+    p1 = parse_pose_batch([pose_dict(0)])
+    p8 = parse_pose_batch([pose_dict(i) for i in range(8)])
+    configs = {"no batching": ["--max-batch", "1"], "batching": ["--max-batch", "8", "--max-wait-ms", "5"],
+               "batching, no cap": ["--max-batch", "8", "--max-wait-ms", "5", "--max-batch-points", "0"]}
+    servers = {k: Server(bundle_dir, *extra) for k, extra in configs.items()}
+    table = []
+    blas = BlasLimit(1)
+    try:
+        for s_ in servers.values():
+            s_.__enter__()
+        for n in counts:
+            n = min(n, bundle.max_points)
+            query = f"?num_points={n}"
+            t1, t8 = [], []
+            for _ in range(3 if n > 20000 else 6):  # interleaved
+                blas.apply()
+                t = time.perf_counter()
+                bundle.clothe(*bundle.pose_to_body(p1), n)
+                t1.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                bundle.clothe(*bundle.pose_to_body(p8), n)
+                t8.append(time.perf_counter() - t)
+                blas.restore()
+            per = max(2, min(args.per_client, int(40 / max(n / 1000, 1))))  # keep a run short at large n
+            runs: dict[str, list[tuple[float, float]]] = {k: [] for k in configs}
+            for s_ in servers.values():
+                throughput(s_.url, name, args.clients, 1, query)
+            for _ in range(args.rounds):
+                for k, s_ in servers.items():
+                    runs[k].append(throughput(s_.url, name, args.clients, per, query))
+            rps = {k: statistics.median(r for r, _ in v) for k, v in runs.items()}
+            mb = {k: statistics.mean(b for _, b in v) for k, v in runs.items()}
+            table.append({"points": n, "bare_b1_ms": statistics.median(t1) * 1e3,
+                          "bare_b8_ms": statistics.median(t8) * 1e3,
+                          "bare_ratio": 8 * statistics.median(t1) / statistics.median(t8),
+                          **{f"rps_{k.replace(' ', '_').replace(',', '')}": v for k, v in rps.items()},
+                          "ratio_batching": rps["batching"] / rps["no batching"],
+                          "ratio_batching_no_cap": rps["batching, no cap"] / rps["no batching"],
+                          "mean_batch": mb["batching"], "mean_batch_no_cap": mb["batching, no cap"]})
+    finally:
+        for s_ in servers.values():
+            s_.__exit__()
+    print(f"\nbatching by request size ({args.clients} clients; ratios against the same run without batching)\n")
+    print(f"{'points':>7}  {'bare b1 ms':>10}  {'bare b8 ms':>10}  {'bare 8/1':>8}  {'req/s b1':>8}  "
+          f"{'req/s b8':>8}  {'ratio':>6}  {'batch':>5}  {'no cap':>6}  {'batch':>5}")
+    for r in table:
+        print(f"{r['points']:>7}  {r['bare_b1_ms']:>10.1f}  {r['bare_b8_ms']:>10.1f}  {r['bare_ratio']:>7.2f}x  "
+              f"{r['rps_no_batching']:>8.2f}  {r['rps_batching']:>8.2f}  {r['ratio_batching']:>5.2f}x  "
+              f"{r['mean_batch']:>5.1f}  {r['ratio_batching_no_cap']:>5.2f}x  {r['mean_batch_no_cap']:>5.1f}")
+    print("(bare 8/1: poses/s of one 8-pose call over 8 one-pose calls, the most batching can give; ratio: HTTP "
+          "with max_batch 8 and the default max_batch_points over max_batch 1; no cap: max_batch_points 0)")
+    return table
 
 
 if __name__ == "__main__":

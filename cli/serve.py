@@ -20,6 +20,8 @@ def serve(
     workers_threads: int = typer.Option(None, help="Batches computed concurrently (threads) (default: 1)."),
     max_batch: int = typer.Option(None, help="Poses per onnxruntime call (micro-batching) (default: 8); 1 disables."),
     max_wait_ms: float = typer.Option(None, help="How long an idle worker waits to fill a batch (default: 5)."),
+    max_batch_points: int = typer.Option(None, help="A batch stops growing at this many output points, poses x "
+                                                    "points (default: 16384; 0: no cap)."),
     queue_size: int = typer.Option(None, help="Requests waiting for a worker; beyond it: 429 + Retry-After "
                                               "(default: 64)."),
     request_timeout_s: float = typer.Option(None, help="Deadline per request from arrival; beyond it: 504 "
@@ -53,7 +55,7 @@ def serve(
     try:
         settings = load_settings(
             config, host=host, port=port, bundles=list(bundle) if bundle else None, workers_threads=workers_threads,
-            max_batch=max_batch, max_wait_ms=max_wait_ms, queue_size=queue_size, request_timeout_s=request_timeout_s,
+            max_batch=max_batch, max_wait_ms=max_wait_ms, max_batch_points=max_batch_points, queue_size=queue_size, request_timeout_s=request_timeout_s,
             onnx_threads=onnx_threads, onnx_spinning=onnx_spinning, blas_threads=blas_threads,
             poisson_depth=poisson_depth, api_keys=keys, drain_delay_s=drain_delay_s,
             shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level)

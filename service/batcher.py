@@ -10,6 +10,13 @@ and a caller whose deadline passes during the computation gets :class:`DeadlineE
 the computation finishes -- a running batch is not interruptible, and the worker stays busy until it is
 done, so the concurrency bound holds. :meth:`MicroBatcher.close` refuses new jobs, finishes the queued
 ones and stops the workers.
+
+Work cap: a job also carries its ``points`` (poses x output points) and a batch stops growing at
+``max_batch_points`` (0: no cap; a larger job still runs, alone). On a CPU the model's cost is linear in
+poses x points with a per-call overhead of ~10-20 ms: batching pays for small requests and not for large
+ones, where it only multiplies the latency (measured on the default outfit, bare onnxruntime, 8 poses per
+call vs 8 calls: 1.5x at 256 points, ~1.1x at 2,000, 1.0x at 10,000, 0.84x at 50,000). See
+``bench/bench_service.py --sweep``.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ class Job:
     size: int
     deadline: float  # loop.time() seconds
     future: asyncio.Future
+    points: int = 0  # poses x output points, for max_batch_points
     t_enqueue: float = field(default_factory=time.perf_counter)
     t_start: float = 0.0
     t_end: float = 0.0
@@ -94,9 +102,11 @@ class MicroBatcher:
     in worker threads. ``results[i]`` may be an exception instance, which is raised to job ``i``'s caller."""
 
     def __init__(self, run_batch: Callable[[list[Any]], list[Any]], *, max_batch: int = 8, max_wait_s: float = 0.005,
-                 queue_size: int = 64, workers: int = 1, observer: Observer | None = None, name: str = "batcher"):
+                 queue_size: int = 64, workers: int = 1, observer: Observer | None = None, name: str = "batcher",
+                 max_batch_points: int = 0):
         self.run_batch = run_batch
         self.max_batch = max_batch
+        self.max_batch_points = max_batch_points
         self.max_wait_s = max_wait_s
         self.queue_size = queue_size
         self.workers = workers
@@ -166,13 +176,15 @@ class MicroBatcher:
         """Announce a request early (context manager); pass it to :meth:`submit`."""
         return Arrival(self)
 
-    async def submit(self, payload: Any, size: int, deadline: float, arrival: Arrival | None = None) -> tuple[Any, Job]:
-        """Queue one job of ``size`` poses; returns ``(result, job)`` (``job`` has the timings)."""
+    async def submit(self, payload: Any, size: int, deadline: float, arrival: Arrival | None = None,
+                     points: int = 0) -> tuple[Any, Job]:
+        """Queue one job of ``size`` poses (``points``: poses x output points, for the work cap); returns
+        ``(result, job)`` (``job`` has the timings)."""
         try:
             if self._closed or self._queue is None:
                 raise Draining("not accepting work")
             loop = asyncio.get_running_loop()
-            job = Job(payload, size, deadline, loop.create_future())
+            job = Job(payload, size, deadline, loop.create_future(), points)
             try:
                 self._queue.put_nowait(job)
             except asyncio.QueueFull:
@@ -212,12 +224,13 @@ class MicroBatcher:
             if first is _STOP:
                 break
             batch: list[Job] = []
-            total = 0
+            total = points = 0
+            cap = self.max_batch_points
             if not self._expire(first, loop.time()):
                 batch.append(first)
-                total = first.size
+                total, points = first.size, first.points
             wait_until = loop.time() + self.max_wait_s
-            while total < self.max_batch:
+            while total < self.max_batch and not (cap and points >= cap):
                 try:
                     job = self._queue.get_nowait()
                 except asyncio.QueueEmpty:
@@ -233,11 +246,12 @@ class MicroBatcher:
                     break
                 if self._expire(job, loop.time()):
                     continue
-                if batch and total + job.size > self.max_batch:
+                if batch and (total + job.size > self.max_batch or (cap and points + job.points > cap)):
                     carry = job
                     break
                 batch.append(job)
                 total += job.size
+                points += job.points
             if batch:
                 await self._run(batch, total, loop)
         if carry is not None:  # pragma: no cover - only when stopping mid-collection

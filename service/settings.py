@@ -89,6 +89,9 @@ class Settings(BaseModel):
     # micro-batching and back-pressure
     max_batch: int = Field(8, ge=1, le=256, description="poses run together in one onnxruntime call")
     max_wait_ms: float = Field(5.0, ge=0, le=1000, description="how long an idle worker waits to fill a batch")
+    max_batch_points: int = Field(16384, ge=0, le=100_000_000, description="a batch stops growing at this many "
+                                  "output points (poses x points; 0: no cap): on a CPU batching pays for small "
+                                  "requests only, and large ones would just wait for each other")
     queue_size: int = Field(64, ge=1, le=100_000, description="requests waiting for a worker; beyond: 429")
     workers_threads: int = Field(1, ge=1, le=64, description="batches run concurrently (threads)")
     request_timeout_s: float = Field(30.0, gt=0, le=3600, description="deadline from arrival; beyond: 504")

@@ -95,7 +95,8 @@ class Outfit:
         self.warm = False
         self.batcher = MicroBatcher(self.run_batch, max_batch=settings.max_batch, max_wait_s=settings.max_wait_ms / 1000,
                                     queue_size=settings.queue_size, workers=settings.workers_threads,
-                                    observer=metrics.observer(self.name), name=f"outfit-{self.name}")
+                                    observer=metrics.observer(self.name), name=f"outfit-{self.name}",
+                                    max_batch_points=settings.max_batch_points)
         metrics.queue_depth.labels(self.name).set_function(lambda: self.batcher.qsize)
 
     @property
@@ -285,7 +286,8 @@ class ServiceState:
 
     async def clothe(self, outfit: Outfit, job: ClotheJob, deadline: float, arrival=None):
         try:
-            return await outfit.batcher.submit(job, job.input.batch, deadline, arrival)
+            return await outfit.batcher.submit(job, job.input.batch, deadline, arrival,
+                                               points=job.input.batch * job.num_points)
         except Overloaded as exc:
             self.metrics.rejected.labels(outfit.name, "queue_full").inc()
             raise ApiError(429, f"server busy: {outfit.batcher.qsize} requests queued; retry after "

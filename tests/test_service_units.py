@@ -270,6 +270,29 @@ def test_batcher_respects_max_batch_with_multi_pose_jobs():
     assert all(sum(c) <= 4 or len(c) == 1 for c in calls)  # an oversize job runs alone
 
 
+def test_batcher_work_cap_max_batch_points():
+    """Jobs of many points are not batched together beyond ``max_batch_points``; small ones still are, and
+    a job larger than the cap runs alone."""
+    async def main(points):
+        calls = []
+        b = MicroBatcher(lambda ps: calls.append(ps) or ps, max_batch=8, max_wait_s=0.2, queue_size=16,
+                         max_batch_points=10_000)
+        await b.start()
+        loop = asyncio.get_running_loop()
+        arr = [b.arrival() for _ in points]
+        res = await asyncio.gather(*(b.submit(i, 1, loop.time() + 5, a, points=p)
+                                     for i, (p, a) in enumerate(zip(points, arr))))
+        await b.close()
+        return calls, [r for r, _ in res]
+
+    calls, res = asyncio.run(main([2_000] * 8))  # 8 x 2K: batches of at most 5 jobs (10K points)
+    assert res == list(range(8)) and max(len(c) for c in calls) == 5 and sum(len(c) for c in calls) == 8
+    calls, res = asyncio.run(main([50_000] * 3))  # each over the cap: one per call
+    assert res == [0, 1, 2] and [len(c) for c in calls] == [1, 1, 1]
+    calls, res = asyncio.run(main([100] * 8))  # small: one batch of max_batch
+    assert res == list(range(8)) and [len(c) for c in calls] == [8]
+
+
 # ---- auth, settings, metrics -------------------------------------------------------------------------
 
 
