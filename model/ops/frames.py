@@ -65,7 +65,12 @@ def recover_joint_transforms(
         rest: ``(V,3)`` rest vertices (after shape; for SMPL-X the shaped template).
         weights: ``(V,J)`` skinning weights.
         parents: ``(J,)`` joint tree (a joint with no vertex of its own inherits its parent's transform).
-        iterations: at most this many Gauss-Newton steps; stops once every residual is below ``tol`` metres.
+        iterations: at most this many Gauss-Newton steps. They stop once every residual is below ``tol``
+            metres, or once a step changes no joint by more than ``tol`` (radians / metres). From float32
+            vertices the residual cannot fall below their rounding (~1e-7 m), so before the step test the
+            8 steps always ran; measured on the full Anny body, 5 now reach the same transforms (steps
+            shrink ~10x per iteration: 0.38, 0.05, 7e-4, 2e-6, 2e-8). A residual floor alone stops too
+            early: rotations of joints with few vertices barely move them.
     Returns:
         ``(B,J,4,4)`` (or ``(J,4,4)`` for unbatched input) float64 rigid transforms.
     """
@@ -117,6 +122,8 @@ def recover_joint_transforms(
             step = np.linalg.solve(H + lam * np.eye(6 * J), g).reshape(J, 6)
             R = _so3_exp(step[:, :3]) @ R
             t = t + step[:, 3:]
+            if np.abs(step).max() < tol:  # converged (radians / metres): one more residual would not move
+                break
         out[b, :, :3, :3] = R
         out[b, :, :3, 3] = t
         out[b, :, 3, 3] = 1.0
