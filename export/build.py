@@ -254,8 +254,13 @@ def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: 
 
     torch.manual_seed(seed)
     bm = load_body_model(body)
-    model = ClosetModel(ClosetConfig.small(), bm.rest_vertices, bm.faces)
-    # give the untrained decoders visible, smooth outputs (random BN statistics would be meaningless)
+    # normal_prior as the default outfit, with small random normal heads on top (not its zero start), so
+    # that the exported graphs carry both the baked prior and the pose branch's normal
+    model = ClosetModel(ClosetConfig.small(normal_prior=True), bm.rest_vertices, bm.faces)
+    with torch.no_grad():
+        for d in (model.garment_decoder, model.pose_decoder):
+            d.out_n.weight.normal_(0.0, 0.02)
+            d.out_n.bias.normal_(0.0, 0.05)
     model.eval()
     return export_bundle(model, bm, out_dir, outfit=outfit, num_points=num_points, seed=seed,
                          training={"note": "untrained test bundle (random weights)"}, torchscript=True)
