@@ -187,8 +187,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     with torch.no_grad():
         baked = model.garment_branch(torch.tensor([outfit_idx]), fi, b)
         template_pts = model.rest_points(fi, b) + model.config.frame_scale * baked["r_g"][0]
-        tn = baked["n_g"][0]
-        tn = tn / tn.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        tn = model.garment_template_normals(baked["n_g"], fi, b)[0]
     clothe = ClotheGraph(model, body.weights, fi, b, baked).eval()
     body_graph = BodyGraph(body).eval()
 
@@ -254,9 +253,9 @@ def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: 
 
     torch.manual_seed(seed)
     bm = load_body_model(body)
-    # normal_prior as the default outfit, with small random normal heads on top (not its zero start), so
-    # that the exported graphs carry both the baked prior and the pose branch's normal
-    model = ClosetModel(ClosetConfig.small(normal_prior=True), bm.rest_vertices, bm.faces)
+    # the default outfit's normal prior (the posed mesh's normals, computed in the graph), with small random
+    # normal heads on top (not its zero start), so that the exported graphs carry every normal term
+    model = ClosetModel(ClosetConfig.small(normal_prior=True, normal_prior_space="posed"), bm.rest_vertices, bm.faces)
     with torch.no_grad():
         for d in (model.garment_decoder, model.pose_decoder):
             d.out_n.weight.normal_(0.0, 0.02)

@@ -454,3 +454,20 @@ def _check_garment_dedup(body, oid, expect_rows):
     (a["r_g"] * w).sum().backward()
     (b["r_g"] * w).sum().backward()
     torch.testing.assert_close(dedup.garment_codes.grad, ref.garment_codes.grad, atol=1e-7, rtol=1e-5)
+
+
+def test_normal_prior_posed_space_starts_at_the_posed_mesh_normal(body):
+    """``normal_prior_space="posed"``: at initialisation the normals are exactly the posed mesh's own smooth
+    normals at the query points (independent: scatter-based vertex normals of the posed vertices)."""
+    verts, vt = _posed(body, B=2, seed=7, scale=0.4)
+    m = _small_model(body, normal_prior=True, normal_prior_space="posed")
+    fidx, bary = sample_random(body.rest_vertices, body.faces, 500, seed=7)
+    out = m(verts, vt, torch.zeros(2, dtype=torch.long), fidx, bary)
+    expect = torch.nn.functional.normalize(interpolate(vertex_normals(verts, body.faces), body.faces, fidx, bary), dim=-1)
+    torch.testing.assert_close(out["normals"].detach(), expect, atol=2e-5, rtol=0)
+    assert torch.count_nonzero(out["n_local"]) == 0  # nothing in the local frame: the prior is added in world axes
+    g = m.garment_branch(torch.zeros(1, dtype=torch.long), fidx, bary)  # the template's normals: the rest normal
+    rest_n = torch.nn.functional.normalize(interpolate(vertex_normals(body.rest_vertices, body.faces), body.faces, fidx, bary), dim=-1)
+    torch.testing.assert_close(m.garment_template_normals(g["n_g"], fidx, bary)[0].detach(), rest_n, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="normal_prior_space"):
+        _small_model(body, normal_prior=True, normal_prior_space="world")

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from closet.model.ops import rotation as rot
 from closet.model.ops.frames import recover_joint_transforms
 from closet.model.ops.lbs import skin
-from closet.model.ops.mesh import face_areas, vertex_normals
+from closet.model.ops.mesh import face_areas, vertex_face_incidence, vertex_normals
 from closet.model.ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random, surface_points
 
 
@@ -116,3 +116,30 @@ def test_recover_rejects_wrong_vertex_count(small_body):
     with pytest.raises(ValueError, match="posed vertices must be"):
         recover_joint_transforms(np.zeros((10, 3)), small_body.rest_vertices.numpy(), small_body.weights.numpy(),
                                  small_body.parents)
+
+
+def test_vertex_normals_gathered_by_incidence_equal_scattered(small_body):
+    """The gather-only spelling (for ONNX) is the same area-weighted sum as the scatter and as a plain numpy
+    reference."""
+    faces = small_body.faces
+    V = small_body.num_vertices
+    inc = vertex_face_incidence(faces, V)
+    F = faces.shape[0]
+    used = inc[inc < F]
+    assert torch.equal(torch.bincount(used, minlength=F), torch.full((F,), 3))  # every face at its 3 corners
+    for v in range(0, V, 97):  # the table lists exactly the faces around the vertex
+        listed = sorted(int(f) for f in inc[v] if f < F)
+        assert listed == sorted(torch.nonzero((faces == v).any(1)).reshape(-1).tolist())
+    g = torch.Generator().manual_seed(3)
+    verts = small_body.rest_vertices.double()[None] + 0.005 * torch.randn(2, V, 3, generator=g, dtype=torch.float64)
+    a = vertex_normals(verts, faces, inc)
+    b = vertex_normals(verts, faces)
+    assert (a - b).abs().max() < 1e-12
+    # independent numpy reference: every face's cross product (2 x area x unit normal) added at its corners
+    x, f = verts[0].numpy(), faces.numpy()
+    fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+    ref = np.zeros_like(x)
+    for k in range(3):
+        np.add.at(ref, f[:, k], fn)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    assert np.abs(a[0].numpy() - ref).max() < 1e-10

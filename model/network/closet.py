@@ -26,10 +26,14 @@ paper), so ``n_g`` alone is not a calibrated template normal.
 the rest template's unit vertex normal at the query point to the garment branch's normal,
 ``n_g <- n_body(p^t) + D_g(...)_n``, and zero-initialises both normal output layers, so training starts
 from ``normalize(T n_body)`` (the posed body's normal: frames ``T`` are the skinning rotations) and
-the heads learn a residual. Reason, measured on the default skirt (unseen motions, normal discrepancy in
+the heads learn a residual. ``normal_prior_space="posed"`` instead adds the posed mesh's own (smooth,
+area-weighted) normal in world axes, ``n = normalize(n_body^u(p) + T n_local)``: exact where the skinned
+rest normal is only approximate (bent joints; ``T`` is a blend of rotations), computed per pose with
+gathers (:func:`closet.model.ops.mesh.vertex_normals` with an incidence table) so that it exports. Reason, measured on the default skirt (unseen motions, normal discrepancy in
 1e-1): from a random start and 9 epochs of normal loss the heads reached 3.12, worse than the posed body
 itself (1.01), while the paper's 400-epoch schedule gives them 150 epochs; with the prior, 10 epochs
-give 1.46 (1.38 with the trainer's whole-scan normal targets). The prior is pose independent, so it is
+give 1.46 (1.38 with the trainer's whole-scan normal targets), and 1.27 in the posed space below (the
+skinned rest garment: 1.30). The prior is pose independent, so it is
 baked with the garment branch at export and the exported graphs do not change.
 
 Repeated outfits in a batch: when every distinct outfit of the batch appears equally often (always the
@@ -64,7 +68,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from ..ops.mesh import vertex_normals
+from ..ops.mesh import vertex_face_incidence, vertex_normals
 from ..ops.sampling import interpolate, interpolate_matrices
 from .decoder import PopDecoder, fuse_batchnorm_
 from .pointnet2 import (
@@ -106,7 +110,8 @@ class ClosetConfig:
     num_outfits: int = 1
     code_init_std: float = 0.01  #: garment codes ~ N(0, 0.01^2), as POP's geometric feature map
     etd: bool = True  #: explicit template decomposition (garment + pose decoders)
-    normal_prior: bool = False  #: normals as a residual on the rest body normal (see module docstring)
+    normal_prior: bool = False  #: normals as a residual on the body normal (see module docstring)
+    normal_prior_space: str = "rest"  #: "rest": skinned rest normal (baked); "posed": the posed mesh's normal
     pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
     encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
@@ -204,9 +209,12 @@ class ClosetModel(nn.Module):
             self.garment_decoder = None
         pose_dec_in = c.pose_dim + 3 + (c.garment_dim if (c.pose_decoder_garment or not c.etd) else 0)
         self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm)
+        if c.normal_prior_space not in ("rest", "posed"):
+            raise ValueError(f"normal_prior_space must be 'rest' or 'posed', got {c.normal_prior_space!r}")
         if c.normal_prior:
             # derived from the template, so not saved: checkpoints stay loadable either way
             self.register_buffer("template_normals", vertex_normals(tv, self.faces), persistent=False)
+            self.register_buffer("incidence", vertex_face_incidence(self.faces, V), persistent=False)
             with torch.no_grad():
                 for d in (self.garment_decoder, self.pose_decoder):
                     if d is not None:
@@ -248,7 +256,7 @@ class ClosetModel(nn.Module):
     def normal_prior(self, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor | None:
         """The rest body's unit normal at the query points ``(M, 3)`` (barycentric blend of the vertex
         normals, not renormalised), or ``None`` without ``normal_prior``."""
-        if not self.config.normal_prior:
+        if not self.config.normal_prior or self.config.normal_prior_space != "rest":
             return None
         return interpolate(self.template_normals, self.faces, face_idx, bary)
 
@@ -342,6 +350,8 @@ class ClosetModel(nn.Module):
         offset = torch.einsum("bmij,bmj->bmi", T, r) * s
         offset_p = torch.einsum("bmij,bmj->bmi", T, r_p) * s
         n = torch.einsum("bmij,bmj->bmi", T, n_local)
+        if self.config.normal_prior and self.config.normal_prior_space == "posed":
+            n = n + interpolate(vertex_normals(posed_verts, self.faces, self.incidence), self.faces, face_idx, bary)
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return {
             "points": p_u + offset,
@@ -370,6 +380,15 @@ class ClosetModel(nn.Module):
         return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary)
 
     # ---- utilities -------------------------------------------------------------------------------------
+    def garment_template_normals(self, n_g: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+        """Unit normals ``(B, M, 3)`` of the learned garment template (rest space, no pose term) from
+        :meth:`garment_branch`'s ``n_g``. In the rest pose the frames are the identity and the posed body is
+        the rest body, so a posed-space prior is the rest normal there (a rest-space one is in ``n_g``)."""
+        n = n_g
+        if self.config.normal_prior and self.config.normal_prior_space == "posed":
+            n = n + interpolate(self.template_normals, self.faces, face_idx, bary)
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
     def garment_code(self, outfit_idx: torch.Tensor) -> torch.Tensor:
         """The batch's garment codes ``(B, V, code_dim)`` (for the regulariser)."""
         return self.garment_codes.index_select(0, outfit_idx.reshape(-1).long())

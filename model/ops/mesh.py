@@ -24,11 +24,37 @@ def face_areas(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return 0.5 * face_normals(vertices, faces, normalize=False).norm(dim=-1)
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted vertex normals, ``(..., V, 3)`` -> ``(..., V, 3)`` unit vectors."""
+def vertex_face_incidence(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
+    """The faces around every vertex, ``(F, 3)`` -> ``(V, K)`` long, K the largest valence; empty slots hold
+    ``F`` (one past the last face). A constant of the topology: build once, pass to :func:`vertex_normals`."""
+    faces = torch.as_tensor(faces).long()
+    F = faces.shape[0]
+    vid = faces.reshape(-1)
+    fid = torch.arange(F, device=faces.device).repeat_interleave(3)
+    order = torch.argsort(vid, stable=True)
+    vs, fs = vid[order], fid[order]
+    counts = torch.bincount(vs, minlength=num_vertices)
+    start = torch.cumsum(counts, 0) - counts
+    pos = torch.arange(vs.numel(), device=faces.device) - start[vs]
+    table = torch.full((num_vertices, max(int(counts.max()), 1)), F, dtype=torch.long, device=faces.device)
+    table[vs, pos] = fs
+    return table
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, incidence: torch.Tensor | None = None) -> torch.Tensor:
+    """Area-weighted vertex normals, ``(..., V, 3)`` -> ``(..., V, 3)`` unit vectors.
+
+    Without ``incidence`` the face normals are scattered to their corners (``index_add``); with the
+    ``(V, K)`` table of :func:`vertex_face_incidence` they are gathered per vertex instead -- the same sum,
+    written with gathers only, which exports to ONNX with a dynamic batch (the scatter does not)."""
     fn = face_normals(vertices, faces, normalize=False)  # (..., F, 3)
-    out = torch.zeros_like(vertices)
-    idx = faces.reshape(-1)  # (3F,)
-    contrib = fn.unsqueeze(-2).expand(fn.shape[:-1] + (3, 3)).reshape(fn.shape[:-2] + (-1, 3))
-    out = out.index_add(-2, idx, contrib)
+    if incidence is not None:
+        padded = torch.cat([fn, fn.new_zeros(fn.shape[:-2] + (1, 3))], -2)  # slot F: no face
+        V, K = incidence.shape
+        out = padded.index_select(-2, incidence.reshape(-1)).reshape(fn.shape[:-2] + (V, K, 3)).sum(-2)
+    else:
+        out = torch.zeros_like(vertices)
+        idx = faces.reshape(-1)  # (3F,)
+        contrib = fn.unsqueeze(-2).expand(fn.shape[:-1] + (3, 3)).reshape(fn.shape[:-2] + (-1, 3))
+        out = out.index_add(-2, idx, contrib)
     return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-20)
