@@ -114,6 +114,19 @@ def throughput(url: str, outfit: str, clients: int, per_client: int, query: str 
     return clients * per_client / dt, float(np.mean(sizes))
 
 
+def alternate(servers: dict, outfit: str, clients: int, per_client: int, rounds: int, query: str = "",
+              warm: int = 2) -> dict[str, tuple[float, float]]:
+    """Throughput runs alternating between started servers (so that load drift hits all alike), after a warm-up
+    run each: ``{name: (median requests/s, mean batch size)}``."""
+    for s_ in servers.values():
+        throughput(s_.url, outfit, clients, warm, query)  # warm the connections and the batch shapes
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in servers}
+    for _ in range(rounds):
+        for k, s_ in servers.items():
+            runs[k].append(throughput(s_.url, outfit, clients, per_client, query))
+    return {k: (statistics.median(r for r, _ in v), statistics.mean(b for _, b in v)) for k, v in runs.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", type=Path, default=None, help="a bundle folder (default: build a test bundle)")
@@ -256,20 +269,14 @@ def main() -> None:
 
     # ---- throughput, concurrent clients -------------------------------------------------------------
     configs = {"no batching": ["--max-batch", "1"], "batching": ["--max-batch", "8", "--max-wait-ms", "5"]}
-    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in configs}
     servers = {k: Server(bundle_dir, *extra) for k, extra in configs.items()}
     try:
         for s_ in servers.values():
             s_.__enter__()
-        for s_ in servers.values():
-            throughput(s_.url, name, args.clients, 2, query)  # warm the connections and the batch shapes
-        for _ in range(args.rounds):  # alternate, so that load drift hits both alike
-            for k, s_ in servers.items():
-                runs[k].append(throughput(s_.url, name, args.clients, args.per_client, query))
+        res = alternate(servers, name, args.clients, args.per_client, args.rounds, query)
     finally:
         for s_ in servers.values():
             s_.__exit__()
-    res = {k: (statistics.median(r for r, _ in v), statistics.mean(b for _, b in v)) for k, v in runs.items()}
     (rps1, b1), (rps8, b8) = res["no batching"], res["batching"]
     rows += [
         ("bare bundle: batch 1 (poses/s)", 1 / bare_p, "", ""),
@@ -325,14 +332,9 @@ def sweep(bundle, bundle_dir: Path, name: str, counts: list[int], args) -> list[
                 t8.append(time.perf_counter() - t)
                 blas.restore()
             per = max(2, min(args.per_client, int(40 / max(n / 1000, 1))))  # keep a run short at large n
-            runs: dict[str, list[tuple[float, float]]] = {k: [] for k in configs}
-            for s_ in servers.values():
-                throughput(s_.url, name, args.clients, 1, query)
-            for _ in range(args.rounds):
-                for k, s_ in servers.items():
-                    runs[k].append(throughput(s_.url, name, args.clients, per, query))
-            rps = {k: statistics.median(r for r, _ in v) for k, v in runs.items()}
-            mb = {k: statistics.mean(b for _, b in v) for k, v in runs.items()}
+            res = alternate(servers, name, args.clients, per, args.rounds, query, warm=1)
+            rps = {k: r for k, (r, _) in res.items()}
+            mb = {k: b for k, (_, b) in res.items()}
             table.append({"points": n, "bare_b1_ms": statistics.median(t1) * 1e3,
                           "bare_b8_ms": statistics.median(t8) * 1e3,
                           "bare_ratio": 8 * statistics.median(t1) / statistics.median(t8),

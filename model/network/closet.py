@@ -214,7 +214,8 @@ class ClosetModel(nn.Module):
         if c.normal_prior:
             # derived from the template, so not saved: checkpoints stay loadable either way
             self.register_buffer("template_normals", vertex_normals(tv, self.faces), persistent=False)
-            self.register_buffer("incidence", vertex_face_incidence(self.faces, V), persistent=False)
+            if c.normal_prior_space == "posed":  # per-pose vertex normals in the graph
+                self.register_buffer("incidence", vertex_face_incidence(self.faces, V), persistent=False)
             with torch.no_grad():
                 for d in (self.garment_decoder, self.pose_decoder):
                     if d is not None:

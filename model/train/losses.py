@@ -7,7 +7,8 @@
   note POP's *metric* uses point-to-plane for the prediction-to-scan side, see :mod:`.metrics`);
 * ``L_n`` - L1 between each predicted unit normal and the normal of its nearest scan point (Eq. 5),
   averaged over points *and components* (POP's ``F.l1_loss`` convention, identical to the metric's
-  ``normal_l1``); switched on from epoch 250 of 400 (``LossWeights.normal_start_epoch``);
+  ``normal_l1``); switched on from epoch 250 of 400 (the trainer's schedule is ``TrainConfig.normal_start``,
+  a fraction of its epochs; ``LossWeights.normal_start_epoch`` is the paper's number for callers of their own);
 * ``L_rgl = mean ||r||^2 + lambda_pd mean ||r^p||^2 + lambda_gc mean_v ||phi_gc(v)||^2`` with ``r`` the
   total and ``r^p`` the pose-dependent displacement *in metres* (world axes, ``T s r``; this is POP's
   ``rgl_len`` on the transformed residual, which is what the weight 2e3 is calibrated for), and the
@@ -140,7 +141,7 @@ def closet_loss(
             ``use_normal``).
         garment_code: ``(B, V, C)`` the batch's garment codes (``model.garment_code(outfit_idx)``).
         weights: :class:`LossWeights` (paper defaults).
-        use_normal: include ``lambda_n L_n`` (the trainer switches it on at ``weights.normal_start_epoch``).
+        use_normal: include ``lambda_n L_n`` (the trainer switches it on at ``TrainConfig.normal_start``).
         pose_reg: include the ``lambda_pd`` term (pass ``model.config.etd``: without ETD ``r^p = r``).
         normal_ref: optional ``(points (B, K', 3), normals (B, K', 3))`` in which L_n looks up each predicted
             point's nearest scan normal, e.g. the whole scan when ``gt_points`` is a subset for speed (the

@@ -165,10 +165,11 @@ class Trainer:
     def step(self, idx: torch.Tensor, use_normal: bool) -> dict[str, float]:
         f, c = self.frames, self.cfg
         fi, b = sample_random(self.model.template, self.model.faces, c.query_points, self.gen)
-        scan, scan_n = subsample_scan(f["scan"][idx], f["scan_n"][idx], c.scan_points, self.gen)
+        full, full_n = f["scan"][idx], f["scan_n"][idx]
+        scan, scan_n = subsample_scan(full, full_n, c.scan_points, self.gen)
         oid = f["outfit"][idx]
         out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b)
-        ref = (f["scan"][idx], f["scan_n"][idx]) if (use_normal and c.normal_full_scan) else None
+        ref = (full, full_n) if (use_normal and c.normal_full_scan) else None
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
                                   pose_reg=self.model.config.etd, normal_ref=ref)
         self.optim.zero_grad(set_to_none=True)
