@@ -80,8 +80,8 @@ def main() -> None:
         fi, b = query_points(fused.template, fused.faces, M)
         with torch.no_grad():
             baked = fused.garment_branch(torch.tensor([0]), fi, b)
-        eager = ClotheGraph(fused, body.weights, fi, b, baked).eval()
-        unbaked = UnbakedGraph(fused, body.weights, fi, b, 0).eval()
+        eager = ClotheGraph(fused, body.weights, body.rest_joints[0], fi, b, baked).eval()
+        unbaked = UnbakedGraph(fused, body.weights, body.rest_joints[0], fi, b, 0).eval()
         ts = torch.jit.load(str(path / "clothe.pt"))
         flops = count_flops(eager, (vt, At, idx))
         flops_unbaked = count_flops(unbaked, (vt, At, idx))

@@ -179,11 +179,11 @@ def main() -> None:
     def default_vertices():
         b = holder["default"]
         v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
-        return b.clothe(v, b.transforms_from_vertices(v), n)
+        return b.clothe(v, b.transforms_from_vertices(v)[0], n)
 
     def bare_vertices():
         v = np.frombuffer(raw, "<f4").reshape(1, -1, 3)
-        return bundle.clothe(v, bundle.transforms_from_vertices(v), n)
+        return bundle.clothe(v, bundle.transforms_from_vertices(v)[0], n)
 
     batch8 = parse_pose_batch([pose_dict(i) for i in range(8)])
 

@@ -14,6 +14,7 @@ app.add_typer(body_app, name="body")
 app.command(name="train")(train_cmd.train)
 app.command(name="eval")(train_cmd.evaluate)
 app.command(name="export")(train_cmd.export)
+app.command(name="upgrade-bundle")(train_cmd.upgrade_bundle)
 app.command(name="serve")(serve)
 
 try:  # sub-apps that arrive with later parts of the pipeline

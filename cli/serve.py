@@ -33,6 +33,8 @@ def serve(
     blas_threads: int = typer.Option(None, help="numpy BLAS threads for the joint-transform recovery of vertex "
                                                 "inputs (default: 1; 0 = leave as is)."),
     poisson_depth: int = typer.Option(None, help="Default Poisson depth for output=mesh, 6..10 (default: 8)."),
+    max_fit_residual_m: float = typer.Option(None, help="Vertex inputs: refuse (422) a mesh whose joint-transform fit "
+                                                        "leaves more than this RMS residual in metres (default: 0.003)."),
     api_key: list[str] = typer.Option(
         None, "--api-key", metavar="KEY[:SCOPES]",
         help="Require bearer API keys: KEY or KEY:scope+scope (scopes: infer, read, metrics, admin; default "
@@ -57,7 +59,7 @@ def serve(
             config, host=host, port=port, bundles=list(bundle) if bundle else None, workers_threads=workers_threads,
             max_batch=max_batch, max_wait_ms=max_wait_ms, max_batch_points=max_batch_points, queue_size=queue_size, request_timeout_s=request_timeout_s,
             onnx_threads=onnx_threads, onnx_spinning=onnx_spinning, blas_threads=blas_threads,
-            poisson_depth=poisson_depth, api_keys=keys, drain_delay_s=drain_delay_s,
+            poisson_depth=poisson_depth, max_fit_residual_m=max_fit_residual_m, api_keys=keys, drain_delay_s=drain_delay_s,
             shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level)
     except ValueError as exc:  # pydantic.ValidationError is a ValueError
         raise typer.BadParameter(str(exc)) from None

@@ -28,11 +28,20 @@ import torch
 from torch import nn
 
 from ..model.body.frozen_format import save_frozen
+from ..model.ops.canonical import canonical_body, points_to_world
 from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import sample_fixed
-from .bundle import BODY_INPUTS, BUNDLE_FORMAT, load_bundle, package_version, sha256_file, write_ply_points
+from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file, write_ply_points
 
 OPSET = 17
+
+
+def canonical_manifest(rest_root, root_name: str) -> dict:
+    """The manifest's record of the canonical frame baked into ``clothe`` (see ``closet.model.ops.canonical``)."""
+    return {"root_joint": root_name, "rest_root": [float(x) for x in rest_root],
+            "description": "clothe removes the root joint's rotation and position (x_can = R^T (x - o), R the "
+                           "root's world rotation, o its posed position) before the network and puts them back on "
+                           "the points and normals; clothing moves rigidly with the body, gravity is not seen"}
 
 
 class GraphSoftplus(nn.Module):
@@ -54,13 +63,24 @@ def graph_activations_(module: nn.Module) -> nn.Module:
     return module
 
 
-class ClotheGraph(nn.Module):
-    """The per-pose graph with the garment branch baked as constants."""
+def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, phi_g, r_g, n_g, face_idx, bary):
+    """The network on a posed world-space body: canonicalise (:mod:`closet.model.ops.canonical`), run the
+    pose branch, and move the canonical points and normals back to the body's world frame."""
+    v, A, R, o = canonical_body(body_vertices, joint_transforms, rest_root)
+    out = model.pose_branch(v, vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary)
+    return points_to_world(out["points"], out["normals"], R, o)
 
-    def __init__(self, model, weights: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor, baked: dict):
+
+class ClotheGraph(nn.Module):
+    """The per-pose graph with the garment branch baked as constants; world-space in and out, the
+    canonical frame inside."""
+
+    def __init__(self, model, weights: torch.Tensor, rest_root: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor,
+                 baked: dict):
         super().__init__()
         self.model = model
         self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("rest_root", rest_root.float().clone())
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
         self.register_buffer("phi_g", baked["phi_g"].float().clone())
@@ -68,23 +88,22 @@ class ClotheGraph(nn.Module):
         self.register_buffer("n_g", baked["n_g"].float().clone())
 
     def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor, point_index: torch.Tensor):
-        vtransf = vertex_rotations(self.weights, joint_transforms)
-        fi = self.face_idx.index_select(0, point_index)
-        b = self.bary.index_select(0, point_index)
-        out = self.model.pose_branch(
-            body_vertices, vtransf, self.phi_g.index_select(1, point_index), self.r_g.index_select(1, point_index),
-            self.n_g.index_select(1, point_index), fi, b,
+        return _clothe_world(
+            self.model, self.weights, self.rest_root, body_vertices, joint_transforms,
+            self.phi_g.index_select(1, point_index), self.r_g.index_select(1, point_index),
+            self.n_g.index_select(1, point_index), self.face_idx.index_select(0, point_index),
+            self.bary.index_select(0, point_index),
         )
-        return out["points"], out["normals"]
 
 
 class UnbakedGraph(nn.Module):
     """The same computation with the garment branch recomputed every call (for the baked-vs-unbaked bench)."""
 
-    def __init__(self, model, weights, face_idx, bary, outfit_idx: int):
+    def __init__(self, model, weights, rest_root, face_idx, bary, outfit_idx: int):
         super().__init__()
         self.model = model
         self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("rest_root", rest_root.float().clone())
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
         self.outfit = int(outfit_idx)
@@ -92,22 +111,30 @@ class UnbakedGraph(nn.Module):
     def forward(self, body_vertices, joint_transforms, point_index):
         fi, b = self.face_idx.index_select(0, point_index), self.bary.index_select(0, point_index)
         g = self.model.garment_branch(torch.tensor([self.outfit]), fi, b)
-        out = self.model.pose_branch(body_vertices, vertex_rotations(self.weights, joint_transforms),
-                                     g["phi_g"], g["r_g"], g["n_g"], fi, b)
-        return out["points"], out["normals"]
+        return _clothe_world(self.model, self.weights, self.rest_root, body_vertices, joint_transforms,
+                             g["phi_g"], g["r_g"], g["n_g"], fi, b)
+
+
+def body_inputs(body) -> list[str]:
+    """The body graph's input names for ``body``: the SMPL-X fields it is driven by (jaw and eyes only
+    where the body has those joints, betas only where it has shape parameters)."""
+    return list(body.pose_fields()) + (["betas"] if body.num_betas else [])
 
 
 class BodyGraph(nn.Module):
-    """SMPL-X parameters -> posed vertices and joint transforms, for any body model."""
+    """SMPL-X parameters -> posed vertices and joint transforms, for any body model; the inputs are
+    :func:`body_inputs`, in that order."""
 
     def __init__(self, body):
         super().__init__()
         self.body = body
-        self.with_betas = body.num_betas > 0
+        self.input_names = body_inputs(body)
 
-    def forward(self, global_orient, body_pose, left_hand_pose, right_hand_pose, transl, betas: torch.Tensor | None = None):
-        out = self.body.forward_smplx(global_orient, body_pose, left_hand_pose, right_hand_pose, transl,
-                                      betas if self.with_betas else None)
+    def forward(self, *inputs: torch.Tensor):
+        x = dict(zip(self.input_names, inputs))
+        out = self.body.forward_smplx(x["global_orient"], x["body_pose"], x["left_hand_pose"], x["right_hand_pose"],
+                                      x["transl"], x.get("betas"), None, x.get("jaw_pose"), x.get("leye_pose"),
+                                      x.get("reye_pose"))
         return out.vertices, out.joint_transforms
 
 
@@ -118,15 +145,14 @@ def query_points(template: torch.Tensor, faces: torch.Tensor, num_points: int, s
     return fi[perm], b[perm]
 
 
-def body_example(body, batch: int = 2, seed: int = 0):
+def body_example(body, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Seeded example inputs for the body graph, in :func:`body_inputs` order."""
     g = torch.Generator().manual_seed(seed)
     jb = 23 if getattr(body, "kind", "") == "smpl" else 21
-    ex = (torch.randn(batch, 3, generator=g) * 0.3, torch.randn(batch, jb, 3, generator=g) * 0.3,
-          torch.randn(batch, 15, 3, generator=g) * 0.2, torch.randn(batch, 15, 3, generator=g) * 0.2,
-          torch.randn(batch, 3, generator=g) * 0.1)
-    if body.num_betas:
-        ex = ex + (torch.randn(batch, body.num_betas, generator=g),)
-    return ex
+    sizes = {"global_orient": (3,), "body_pose": (jb, 3), "left_hand_pose": (15, 3), "right_hand_pose": (15, 3),
+             "transl": (3,), "jaw_pose": (3,), "leye_pose": (3,), "reye_pose": (3,), "betas": (body.num_betas,)}
+    scale = {"global_orient": 0.3, "body_pose": 0.3, "transl": 0.1, "betas": 1.0}
+    return tuple(torch.randn(batch, *sizes[k], generator=g) * scale.get(k, 0.2) for k in body_inputs(body))
 
 
 def _export_onnx(module, args, path, input_names, output_names, dynamic):
@@ -141,6 +167,23 @@ def _export_torchscript(module, args, path):
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(module, args, check_trace=False)
     traced.save(str(path))
+
+
+def export_body_graph(body, out_dir: Path, torchscript: bool = True):
+    """Write ``body.onnx`` (and ``body.pt``) for ``body`` into ``out_dir``.
+
+    Returns the graph's input names (:func:`body_inputs`) and its outputs on the example inputs,
+    ``vertices (2,V,3)`` and ``joint_transforms (2,J,4,4)``."""
+    graph = BodyGraph(body.float().eval()).eval()
+    ex = body_example(body)
+    names = graph.input_names
+    dyn = {k: {0: "batch"} for k in names + ["vertices", "joint_transforms"]}
+    with torch.no_grad():
+        outputs = graph(*ex)
+        _export_onnx(graph, ex, Path(out_dir) / "body.onnx", names, ["vertices", "joint_transforms"], dyn)
+        if torchscript:
+            _export_torchscript(graph, ex, Path(out_dir) / "body.pt")
+    return names, outputs
 
 
 def _body_frozen(body, path):
@@ -188,23 +231,15 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         baked = model.garment_branch(torch.tensor([outfit_idx]), fi, b)
         template_pts = model.rest_points(fi, b) + model.config.frame_scale * baked["r_g"][0]
         tn = model.garment_template_normals(baked["n_g"], fi, b)[0]
-    clothe = ClotheGraph(model, body.weights, fi, b, baked).eval()
-    body_graph = BodyGraph(body).eval()
-
-    ex_body = body_example(body)
-    with torch.no_grad():
-        verts, transforms = body_graph(*ex_body)
+    clothe = ClotheGraph(model, body.weights, body.rest_joints[0], fi, b, baked).eval()
+    body_in, (verts, transforms) = export_body_graph(body, tmp, torchscript)
     ex_clothe = (verts, transforms, torch.arange(min(num_points, 257)))
-    body_in = list(BODY_INPUTS) + (["betas"] if body.num_betas else [])
-    dyn_body = {k: {0: "batch"} for k in body_in + ["vertices", "joint_transforms"]}
     dyn_clothe = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "point_index": {0: "points"},
                   "points": {0: "batch", 1: "points"}, "normals": {0: "batch", 1: "points"}}
     with torch.no_grad():
-        _export_onnx(body_graph, ex_body, tmp / "body.onnx", body_in, ["vertices", "joint_transforms"], dyn_body)
         _export_onnx(clothe, ex_clothe, tmp / "clothe.onnx", ["body_vertices", "joint_transforms", "point_index"],
                      ["points", "normals"], dyn_clothe)
         if torchscript:
-            _export_torchscript(body_graph, ex_body, tmp / "body.pt")
             _export_torchscript(clothe, ex_clothe, tmp / "clothe.pt")
     _body_frozen(body, tmp / "body.npz")
     write_ply_points(tmp / "template.ply", template_pts.numpy(), tn.numpy())
@@ -221,7 +256,8 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         "query": {"max_points": int(num_points), "seed": seed,
                   "order": "fixed stratified surface samples in a seeded random order: any prefix is an even subset"},
         "units": "metres",
-        "frame": "SMPL-X axes: Y up, +Z front (the body model's frame)",
+        "frame": FRAME_NOTE,
+        "canonical": canonical_manifest(body.rest_joints[0], body.joint_names[0]),
         "network": {"config": model.config.to_dict() if hasattr(model.config, "to_dict") else {},
                     "parameters": model.parameter_summary() if hasattr(model, "parameter_summary") else {}},
         "graphs": {

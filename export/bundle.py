@@ -26,12 +26,19 @@ from pathlib import Path
 import numpy as np
 
 from ..model.body.frozen_format import read_frozen, topology_sha256
-from ..model.body.pose import SMPLXPose
-from ..model.ops.frames import recover_joint_transforms
+from ..model.body.pose import BODY_FIELDS, SMPLXPose, check_pose_fields
+from ..model.ops.frames import FitResidual, lbs_residual, recover_joint_transforms
 
-BUNDLE_FORMAT = "closet-bundle/1"
+BUNDLE_FORMAT = "closet-bundle/2"
+#: what the format numbers mean; /1 graphs fed world-space bodies to the network (no canonical frame)
+FORMAT_NOTES = {"closet-bundle/1": "its clothe graph feeds world-space bodies to the network, so clothing changes "
+                                   "shape when the body turns or travels; upgrade it with `closet upgrade-bundle "
+                                   "PATH --out NEW` (no retraining) or re-export from the checkpoint"}
+#: the frame of every input and output array
+FRAME_NOTE = ("metres; the body model's axes (SMPL-X: Y up, +Z front); inputs and outputs in the caller's world "
+              "frame, the network inside in the body's canonical frame (manifest 'canonical')")
 REQUIRED_FILES = ("body.onnx", "clothe.onnx", "body.npz", "template.ply")
-BODY_INPUTS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
+BODY_INPUTS = BODY_FIELDS  #: the body graph's inputs for every body (plus FACE_FIELDS and betas where it has them)
 
 
 class BundleError(ValueError):
@@ -101,6 +108,8 @@ class BodyInfo:
     body_joints: int  # 21 (SMPL-X/H) or 23 (SMPL) entries in body_pose
     num_betas: int
     topology_sha256: str
+    #: the SMPL-X fields the body graph is driven by (jaw and eyes only for bodies with those joints)
+    pose_inputs: tuple[str, ...] = BODY_INPUTS
 
 
 class Bundle:
@@ -115,8 +124,10 @@ class Bundle:
             self.manifest = json.loads(mpath.read_text())
         except json.JSONDecodeError as exc:
             raise BundleError(f"{mpath}: not valid JSON ({exc})") from None
-        if self.manifest.get("format") != BUNDLE_FORMAT:
-            raise BundleError(f"{mpath}: format {self.manifest.get('format')!r}, expected {BUNDLE_FORMAT!r}")
+        fmt = self.manifest.get("format")
+        if fmt != BUNDLE_FORMAT:
+            why = f": {FORMAT_NOTES[fmt]}" if fmt in FORMAT_NOTES else ""
+            raise BundleError(f"{mpath}: format {fmt!r}, expected {BUNDLE_FORMAT!r}{why}")
         files = self.manifest.get("files", {})
         for name in REQUIRED_FILES:
             if name not in files:
@@ -128,8 +139,9 @@ class Bundle:
             if verify and sha256_file(f) != digest:
                 raise BundleError(f"{f}: sha256 mismatch (corrupt or modified file)")
         b = self.manifest["body"]
+        inputs = tuple(self.manifest.get("graphs", {}).get("body", {}).get("inputs", BODY_INPUTS))
         self.body = BodyInfo(b["name"], int(b["num_vertices"]), int(b["num_joints"]), int(b.get("body_joints", 21)),
-                             int(b.get("num_betas", 0)), b["topology_sha256"])
+                             int(b.get("num_betas", 0)), b["topology_sha256"], tuple(k for k in inputs if k != "betas"))
         frozen = read_frozen(self.path / "body.npz")
         topo = topology_sha256(frozen["rest_vertices"].shape[0], frozen["faces"], frozen["parents"])
         if topo != self.body.topology_sha256 or frozen["rest_vertices"].shape[0] != self.body.num_vertices:
@@ -166,29 +178,34 @@ class Bundle:
         return self._sessions[graph]
 
     def pose_to_body(self, pose: SMPLXPose) -> tuple[np.ndarray, np.ndarray]:
-        """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32)."""
-        feed = {k: np.ascontiguousarray(getattr(pose, k), np.float32) for k in BODY_INPUTS}
-        if feed["body_pose"].shape[1] != self.body.body_joints:
-            raise ValueError(f"body_pose has {feed['body_pose'].shape[1]} joints; body {self.body.name} takes "
+        """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32).
+
+        Raises ``PoseError`` (a ``ValueError``) for fields this body cannot take: nonzero jaw/eye poses on
+        a body without those joints, betas or expression beyond what the body graph has."""
+        check_pose_fields(pose, self.body.pose_inputs, self.body.name, self.body.num_betas)
+        if pose.body_pose.shape[1] != self.body.body_joints:
+            raise ValueError(f"body_pose has {pose.body_pose.shape[1]} joints; body {self.body.name} takes "
                              f"{self.body.body_joints}")
-        names = {i.name for i in self.session("body").get_inputs()}
-        if pose.betas.shape[1]:
-            if "betas" not in names:
-                raise ValueError(f"body model {self.body.name!r} has no shape parameters (betas)")
-            if pose.betas.shape[1] > self.body.num_betas:
-                raise ValueError(f"betas: {pose.betas.shape[1]} given, body {self.body.name} has {self.body.num_betas}")
-        if "betas" in names:
+        feed = {k: np.ascontiguousarray(getattr(pose, k), np.float32) for k in self.body.pose_inputs}
+        if self.body.num_betas:
             betas = np.zeros((pose.batch_size, self.body.num_betas), np.float32)
             betas[:, : pose.betas.shape[1]] = pose.betas
             feed["betas"] = betas
-        if pose.expression.shape[1]:
-            raise ValueError(f"body model {self.body.name!r}: expression parameters are not exported")
         verts, transforms = self.session("body").run(["vertices", "joint_transforms"], feed)
         return verts, transforms
 
-    def transforms_from_vertices(self, vertices: np.ndarray) -> np.ndarray:
-        """Posed vertices ``(B,V,3)`` -> joint transforms ``(B,J,4,4)`` float32 (see ``ops.frames``)."""
-        return recover_joint_transforms(vertices, self.rest_vertices, self.weights, self.parents).astype(np.float32)
+    def transforms_from_vertices(self, vertices: np.ndarray) -> tuple[np.ndarray, FitResidual]:
+        """Posed vertices ``(B,V,3)`` -> joint transforms ``(B,J,4,4)`` float32 and their fit residual per pose
+        (see ``ops.frames``). The recovery always yields transforms; only the residual says whether the
+        vertices were an LBS posing of this body (not another shape, vertex order or a non-LBS deformation)."""
+        A, res = recover_joint_transforms(vertices, self.rest_vertices, self.weights, self.parents,
+                                          return_residual=True)
+        return A.astype(np.float32), res
+
+    def fit_residual(self, vertices: np.ndarray, joint_transforms: np.ndarray) -> FitResidual:
+        """How well given joint transforms ``(B,J,4,4)`` skin this body's rest mesh onto ``vertices (B,V,3)``:
+        the same residual as for recovered transforms (``ops.frames.lbs_residual``)."""
+        return lbs_residual(vertices, self.rest_vertices, self.weights, joint_transforms)
 
     def point_index(self, num_points: int | None) -> np.ndarray:
         n = self.max_points if num_points is None else int(num_points)

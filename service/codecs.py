@@ -103,6 +103,19 @@ def negotiate(accept: str | None, format_override: str | None, offered: list[str
     return choice
 
 
+#: vertex inputs: per pose, the RMS distance (metres) between the vertices and the outfit's body skinned with
+#: the joint transforms (recovered or given), comma-separated
+FIT_HEADER = "X-Closet-Fit-Residual-M"
+
+
+def fit_header(fit) -> dict[str, str]:
+    """``{FIT_HEADER: "<pose 0 RMS>,<pose 1 RMS>,..."}`` (3 significant digits) for a
+    :class:`~closet.model.ops.frames.FitResidual`; ``{}`` for None."""
+    if fit is None:
+        return {}
+    return {FIT_HEADER: ",".join(f"{float(x):.3g}" for x in np.atleast_1d(fit.rms))}
+
+
 # ---- decoding --------------------------------------------------------------------------------------
 
 
@@ -169,7 +182,8 @@ def decode_raw_float32(body: bytes, shape: tuple[int, ...], field: str = "body")
 
 def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.ascontiguousarray(v) for k, v in arrays.items()})
+    # ascontiguousarray would turn a 0-d array (a scalar field) into shape (1,)
+    np.savez(buf, **{k: np.ascontiguousarray(v) if np.ndim(v) else np.asarray(v) for k, v in arrays.items()})
     return buf.getvalue()
 
 

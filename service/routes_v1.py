@@ -32,10 +32,14 @@ def _name():
 _binary = {"schema": {"type": "string", "format": "binary"}}
 CLOTHE_200 = {
     "description": "Clothed points with normals (or a mesh with output=mesh), in the negotiated format. Headers: "
-                   "X-Model-Version, X-Point-Count, X-Batch-Size, Server-Timing (queue, infer, mesh, encode in ms).",
+                   "X-Model-Version, X-Point-Count, X-Batch-Size, Server-Timing (queue, infer, mesh, encode in ms); "
+                   f"for vertex inputs {codecs.FIT_HEADER}: per pose, how well linear blend skinning of the outfit's body "
+                   "with the joint transforms (recovered or given) reproduces the vertices (RMS, metres).",
     "content": {
         "application/x-npz": {**_binary, "description": "points, normals, body_vertices: (n,3) arrays, or (B,n,3) "
-                                                        "for a batched request (mesh: vertices, faces, vertex_normals)"},
+                                                        "for a batched request (mesh: vertices, faces, vertex_normals); "
+                                                        "vertex inputs add fit_residual_m and fit_residual_max_m "
+                                                        "(scalars, or (B,))"},
         "application/x-ply": {**_binary, "description": "binary little-endian PLY: x y z nx ny nz (mesh: with faces)"},
         "model/gltf-binary": {**_binary, "description": "GLB: one POINTS primitive per pose with POSITION and NORMAL "
                                                        "(mesh: TRIANGLES)"},
@@ -84,12 +88,20 @@ def _point_output_check(fmt: str, batch: int, batched: bool, n: int, V: int, inc
                                 "fewer points (?num_points=)", field="accept")
 
 
+def fit_arrays(res: ClotheResult, batched: bool) -> dict[str, np.ndarray]:
+    """Vertex inputs: ``fit_residual_m`` (RMS) and ``fit_residual_max_m`` per pose, float64 ((B,), or 0-d)."""
+    if res.fit is None:
+        return {}
+    rms, mx = np.asarray(res.fit.rms, np.float64), np.asarray(res.fit.max, np.float64)
+    return {"fit_residual_m": rms if batched else rms[0], "fit_residual_max_m": mx if batched else mx[0]}
+
+
 def encode_points(fmt: str, outfit: Outfit, res: ClotheResult, batched: bool, include_body: bool) -> bytes:
     pts, nrm, body = res.points, res.normals, res.body_vertices
     if not batched:
         pts, nrm, body = pts[0], nrm[0], body[0]
     if fmt == "npz":
-        return codecs.encode_npz({"points": pts, "normals": nrm, "body_vertices": body})
+        return codecs.encode_npz({"points": pts, "normals": nrm, "body_vertices": body, **fit_arrays(res, batched)})
     if fmt == "ply":
         return codecs.encode_ply_points(res.points[0], res.normals[0])
     if fmt == "glb":
@@ -101,6 +113,7 @@ def encode_points(fmt: str, outfit: Outfit, res: ClotheResult, batched: bool, in
     obj.update(points=pts, normals=nrm)
     if include_body:
         obj["body_vertices"] = body
+    obj.update({k: v.tolist() for k, v in fit_arrays(res, batched).items()})  # plain floats: not rounded
     return codecs.encode_json(obj)
 
 
@@ -207,13 +220,16 @@ def make_router(settings) -> APIRouter:
                 fmt = codecs.negotiate(accept, format, POINT_FORMATS, "npz")
                 _point_output_check(fmt, inp.batch, inp.batched, n, outfit.body.num_vertices, include_body,
                                     settings.json_max_points)
-            res, job = await state.clothe(outfit, ClotheJob(inp, n), deadline, arrival)
-        headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(job.batch_size)}
+            media = parse[0] or ""  # vertex inputs are "vertices" in JSON and "body" in binary, as in validation
+            field = None if inp.kind == "pose" else \
+                ("vertices" if media in codecs.JSON_TYPES or media.endswith("+json") else "body")
+            res, job = await state.clothe(outfit, ClotheJob(inp, n, field=field), deadline, arrival)
+        headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(job.batch_size), **codecs.fit_header(res.fit)}
         if output == "mesh":
-            body0 = res.body_vertices[0]
+            extra = {"body_vertices": res.body_vertices[0], **fit_arrays(res, False)}
 
             def encode(v, f, nv):
-                return codecs.encode_mesh(fmt, v, f, nv, extra={"body_vertices": body0})
+                return codecs.encode_mesh(fmt, v, f, nv, extra=extra)
 
             blob, mesh_s, enc_s, nv, nf = await state.mesh(res.points[0], res.normals[0], d, trim, deadline, encode)
             state.metrics.mesh.observe(mesh_s)

@@ -5,7 +5,10 @@ binary-data extension (``Inference-Header-Content-Length``). One model per outfi
 Inputs: ``body_vertices`` FP32 ``[B,V,3]`` (optionally ``joint_transforms`` FP32 ``[B,J,4,4]``), or SMPL-X
 pose fields as tensors (``global_orient [B,3]``, ``body_pose [B,63]``, ``left_hand_pose``/``right_hand_pose
 [B,45]``, ``transl [B,3]``, ``betas [B,S]``). Outputs: ``points``, ``normals`` (``[B,n,3]``) and, on request,
-``body_vertices``. Request parameter ``num_points`` picks ``n``."""
+``body_vertices`` and (vertex inputs only) ``fit_residual_m`` ``[B]``: how well linear blend skinning of the
+outfit's body with the joint transforms reproduces the vertices (RMS, metres). A vertex input's response also
+carries that as the response parameter ``fit_residual_m`` (the largest over its poses) and in the
+``X-Closet-Fit-Residual-M`` header. Request parameter ``num_points`` picks ``n``."""
 
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ from fastapi.responses import JSONResponse, Response
 from ..export.bundle import package_version
 from ..model.body.pose import POSE_FIELDS
 from .auth import require
-from .codecs import decode_json
+from .codecs import decode_json, fit_header
 from .deps import get_state, read_body
 from .errors import ApiError
 from .schemas import (
@@ -35,7 +38,8 @@ from .validation import ClotheInput, check_num_points, check_transforms, check_v
 
 MODEL_VERSION = "1"
 DTYPES = {"FP16": "<f2", "FP32": "<f4", "FP64": "<f8"}
-OUTPUTS = ("points", "normals", "body_vertices")
+OUTPUTS = ("points", "normals", "body_vertices", "fit_residual_m")
+POINT_OUTPUTS = ("points", "normals", "body_vertices")
 HEADER_LEN = "inference-header-content-length"
 
 _binary = {"schema": {"type": "string", "format": "binary"}}
@@ -74,11 +78,13 @@ def model_metadata(o: Outfit) -> dict:
                    {"name": "joint_transforms", "datatype": "FP32", "shape": [-1, b.num_joints, 4, 4]}],
         "outputs": [{"name": "points", "datatype": "FP32", "shape": [-1, -1, 3]},
                     {"name": "normals", "datatype": "FP32", "shape": [-1, -1, 3]},
-                    {"name": "body_vertices", "datatype": "FP32", "shape": [-1, b.num_vertices, 3]}],
+                    {"name": "body_vertices", "datatype": "FP32", "shape": [-1, b.num_vertices, 3]},
+                    {"name": "fit_residual_m", "datatype": "FP32", "shape": [-1]}],
         "parameters": {"max_points": o.max_points, "model_version_sha": o.version,
                        "pose_inputs": [k for k in POSE_FIELDS if k != "expression"],
+                       "max_fit_residual_m": o.settings.max_fit_residual_m,
                        "note": "inputs: body_vertices (+ optional joint_transforms) or SMPL-X pose fields; "
-                               "request parameter num_points"},
+                               "request parameter num_points; output fit_residual_m for body_vertices inputs"},
     }
 
 
@@ -291,15 +297,22 @@ def make_router(settings) -> APIRouter:
             inp = to_clothe_input(tensors, o)
             n = _num_points(req, o)
             outs = _requested_outputs(req)
-            json_points = sum(1 for _, b in outs if not b) * inp.batch * n
+            if inp.kind != "vertices" and any(name == "fit_residual_m" for name, _ in outs):
+                raise ApiError(400, "fit_residual_m is reported for body_vertices inputs only (pose inputs have no "
+                                    "fit)", field="outputs")
+            json_points = sum(1 for name, b in outs if not b and name in POINT_OUTPUTS) * inp.batch * n
             if json_points > 2 * settings.json_max_points:
                 raise ApiError(400, f"JSON outputs are limited to {settings.json_max_points} points per request; "
                                     "request binary outputs (parameters.binary_data: true) or fewer points "
                                     "(num_points)", field="outputs")
-            res, job = await state.clothe(o, ClotheJob(inp, n), deadline, arrival)
+            job_in = ClotheJob(inp, n, field="inputs.body_vertices" if inp.kind == "vertices" else "inputs",
+                               transforms_field="inputs.joint_transforms")
+            res, job = await state.clothe(o, job_in, deadline, arrival)
         arrays = {"points": res.points, "normals": res.normals, "body_vertices": res.body_vertices}
         if not inp.batched:
             arrays = {k: v[0] for k, v in arrays.items()}
+        if res.fit is not None:  # [B] even for an unbatched input: one value per pose
+            arrays["fit_residual_m"] = np.atleast_1d(res.fit.rms)
         out_json, blobs = [], []
         for oname, binary in outs:
             a = np.ascontiguousarray(arrays[oname], "<f4")
@@ -307,15 +320,19 @@ def make_router(settings) -> APIRouter:
             if binary:
                 entry["parameters"] = {"binary_data_size": int(a.nbytes)}
                 blobs.append(a.tobytes())
-            else:
+            elif oname in POINT_OUTPUTS:  # micrometres
                 entry["data"] = np.round(a.astype(np.float64).reshape(-1), 6).tolist()
+            else:  # residuals far below a micrometre: not rounded away
+                entry["data"] = a.astype(np.float64).reshape(-1).tolist()
             out_json.append(entry)
         body = {"model_name": o.name, "model_version": MODEL_VERSION, "outputs": out_json}
+        if res.fit is not None:  # a parameter is a scalar in the protocol: the worst pose
+            body["parameters"] = {"fit_residual_m": float(np.max(res.fit.rms))}
         if isinstance(req.get("id"), str):
             body["id"] = req["id"][:256]
         header = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
         timing = f"queue;dur={job.queue_s * 1000:.2f}, infer;dur={job.compute_s * 1000:.2f}"
-        headers = {"Server-Timing": timing, "X-Model-Version": o.version}
+        headers = {"Server-Timing": timing, "X-Model-Version": o.version, **fit_header(res.fit)}
         if blobs:
             headers["Inference-Header-Content-Length"] = str(len(header))
             return Response(header + b"".join(blobs), media_type="application/octet-stream", headers=headers)

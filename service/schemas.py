@@ -46,7 +46,9 @@ def errors(*codes: int, v2: bool = False) -> dict[int | str, dict]:
         413: "Request body larger than this route's limit",
         415: "Unsupported Content-Type",
         422: "Well-formed but invalid: wrong shape or dtype, NaN/inf (also after the float32 cast), out of range, "
-             "unknown field, num_points out of range",
+             "unknown field, num_points out of range; vertices the joint transforms do not fit (code "
+             "fit_residual_too_large), pose parameters whose posed body is non-finite or beyond the coordinate "
+             "bound (pose_out_of_range), non-finite model output (non_finite_output)",
         429: "Queue full; retry after the Retry-After seconds",
         501: "output=mesh without the optional mesh extra (open3d) installed",
         503: "Not accepting work: shutting down",
@@ -70,9 +72,11 @@ class PoseFields(BaseModel):
     body_pose: Vec | Mat | list[Mat] | None = Field(None, description="(63,) or (21,3): joints 1-21")
     left_hand_pose: Vec | Mat | list[Mat] | None = Field(None, description="(45,) or (15,3)")
     right_hand_pose: Vec | Mat | list[Mat] | None = Field(None, description="(45,) or (15,3)")
-    jaw_pose: Vec | Mat | None = Field(None, description="(3,); the default body has no jaw (ignored)")
-    leye_pose: Vec | Mat | None = Field(None, description="(3,); ignored by bodies without eyes")
-    reye_pose: Vec | Mat | None = Field(None, description="(3,); ignored by bodies without eyes")
+    jaw_pose: Vec | Mat | None = Field(None, description="(3,); drives SMPL-X bodies; bodies without jaw and eye "
+                                                         "joints (the default Anny body, SMPL-H, SMPL) take only zeros "
+                                                         "and answer 422 otherwise")
+    leye_pose: Vec | Mat | None = Field(None, description="(3,); as jaw_pose")
+    reye_pose: Vec | Mat | None = Field(None, description="(3,); as jaw_pose")
     transl: Vec | Mat | None = Field(None, description="(3,) translation in metres")
     betas: Vec | Mat | None = Field(None, description="(S,) shape coefficients, where the body model has them")
     expression: Vec | Mat | None = Field(None, description="(E,) expression, where the body model has it")
@@ -107,6 +111,11 @@ class ClotheJSONResponse(BaseModel):
     points: list = Field(..., description="(n,3) or (B,n,3) clothed points, metres")
     normals: list = Field(..., description="(n,3) or (B,n,3) unit normals")
     body_vertices: list | None = Field(None, description="the posed body used ((V,3) or (B,V,3)); with include_body")
+    fit_residual_m: float | list[float] | None = Field(
+        None, description="vertex inputs: per pose, the RMS distance in metres between the vertices and the outfit's "
+                          "body skinned with the joint transforms (recovered or given); see docs/api.md")
+    fit_residual_max_m: float | list[float] | None = Field(None, description="vertex inputs: the largest such "
+                                                                              "distance per pose, metres")
 
 
 # ---- metadata --------------------------------------------------------------------------------------
@@ -195,7 +204,7 @@ class V2InferInput(BaseModel):
 
 
 class V2RequestedOutput(BaseModel):
-    name: str = Field(..., description="points, normals or body_vertices")
+    name: str = Field(..., description="points, normals, body_vertices or (vertex inputs) fit_residual_m")
     parameters: dict[str, Any] | None = Field(None, description="binary_data: true to get this output as raw bytes")
 
 
@@ -222,7 +231,8 @@ class V2InferResponse(BaseModel):
     model_name: str
     model_version: str | None = None
     id: str | None = None
-    parameters: dict[str, Any] | None = None
+    parameters: dict[str, Any] | None = Field(None, description="vertex inputs: fit_residual_m, the largest RMS fit "
+                                                                "residual over the request's poses (metres)")
     outputs: list[V2InferOutput]
 
 

@@ -104,7 +104,12 @@ class Settings(BaseModel):
     # inputs and outputs
     max_body_bytes: dict[str, int] = Field(default_factory=lambda: dict(DEFAULT_BODY_LIMITS),
                                            description="request body limit per route: clothe, v2_infer, default")
-    max_abs_coordinate: float = Field(10.0, gt=0, description="posed vertices beyond this many metres: 422")
+    max_abs_coordinate: float = Field(10.0, gt=0, description="posed bodies (sent as vertices, or posed from pose "
+                                      "parameters) beyond this many metres: 422")
+    max_fit_residual_m: float = Field(0.003, gt=0, description="vertex inputs: refuse (422) when the joint "
+                                      "transforms (recovered, or given) reproduce the vertices by linear blend "
+                                      "skinning of the outfit's body only to worse than this RMS, in metres "
+                                      "(another body shape, vertex order or a non-LBS mesh; see docs/api.md)")
     json_max_points: int = Field(5000, ge=1, description="application/json only up to this many output points")
     # meshing (optional extra)
     poisson_depth: int = Field(8, ge=6, le=10, description="default Poisson octree depth")

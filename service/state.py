@@ -14,6 +14,7 @@ import numpy as np
 
 from ..export.bundle import Bundle, load_bundle
 from ..model.body.pose import SMPLXPose
+from ..model.ops.frames import FitResidual
 from . import meshing
 from .auth import KeyStore
 from .batcher import DeadlineExceeded, Draining, MicroBatcher, Overloaded
@@ -30,10 +31,32 @@ POSE_KEYS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", 
 
 @dataclass
 class ClotheJob:
-    """One request's work for the batch function."""
+    """One request's work for the batch function. ``field`` names the request's input in error messages:
+    for vertex inputs the vertex field (``vertices``, ``body``, ``inputs.body_vertices``; default
+    ``vertices``), for pose inputs the prefix of the pose fields (``pose``, ``poses`` for a list, where
+    fields are named ``poses.<k>.<name>``, or ``inputs``; default ``poses`` for batched inputs, else ``pose``).
+    ``transforms_field`` names given joint transforms."""
 
     input: ClotheInput
     num_points: int
+    field: str | None = None
+    transforms_field: str = "joint_transforms"
+
+    @property
+    def input_field(self) -> str:
+        if self.field is not None:
+            return self.field
+        if self.input.kind == "vertices":
+            return "vertices"
+        return "poses" if self.input.batched else "pose"
+
+    def pose_field(self, k: int, name: str) -> str:
+        prefix = self.input_field
+        return f"poses.{k}.{name}" if prefix == "poses" else f"{prefix}.{name}"
+
+    def where(self, k: int) -> str:
+        """``"pose k of B: "`` for a request of several poses, else nothing."""
+        return f"pose {k} of {self.input.batch}: " if self.input.batch > 1 else ""
 
 
 @dataclass
@@ -41,6 +64,29 @@ class ClotheResult:
     points: np.ndarray  # (b,n,3)
     normals: np.ndarray  # (b,n,3)
     body_vertices: np.ndarray  # (b,V,3)
+    fit: FitResidual | None = None  # vertex inputs: the LBS fit residual per pose (metres)
+
+
+#: pose fields that are axis-angle rotations (radians)
+ROTATION_FIELDS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
+                   "reye_pose")
+#: magnitudes beyond which a field is implausible: axis-angle beyond two full turns; shape/expression
+#: coefficients are a few standard deviations (transl: the coordinate bound itself)
+IMPLAUSIBLE = {**dict.fromkeys(ROTATION_FIELDS, 4 * np.pi), "betas": 10.0, "expression": 10.0}
+
+
+def pose_suspects(pose: SMPLXPose, row: int, max_abs_coordinate: float) -> list[tuple[str, float]]:
+    """The fields of pose ``row`` to look at when its body is non-finite or out of range, largest first:
+    every field beyond its plausible magnitude, or else the one closest to it. ``[(name, max |value|)]``."""
+    scored = []
+    for name in POSE_KEYS:
+        a = getattr(pose, name)[row]
+        m = float(np.abs(a).max()) if a.size else 0.0
+        if m > 0:
+            scored.append((m / IMPLAUSIBLE.get(name, max_abs_coordinate), name, m))
+    scored.sort(key=lambda x: -x[0])  # stable: ties in the SMPL-X field order
+    out = [(name, m) for score, name, m in scored if score > 1] or [(name, m) for _, name, m in scored[:1]]
+    return out
 
 
 def concat_poses(poses: list[SMPLXPose]) -> SMPLXPose:
@@ -110,10 +156,13 @@ class Outfit:
     # ---- compute (worker thread) ---------------------------------------------------------------
     def run_batch(self, jobs: list[ClotheJob]) -> list:
         """Body from pose parameters in one call, joint transforms recovered for vertex inputs, then one
-        ``clothe`` call per distinct point count. Per-job exceptions are returned in place of results."""
+        ``clothe`` call per distinct point count. Per-job exceptions are returned in place of results: a
+        job whose posed body is non-finite or out of range, whose vertices the transforms do not fit, or
+        whose model output is non-finite gets its 422 and leaves the other jobs of the batch untouched."""
         out: list = [None] * len(jobs)
         verts: dict[int, np.ndarray] = {}
         trans: dict[int, np.ndarray] = {}
+        fits: dict[int, FitResidual] = {}
         pose_idx = [i for i, j in enumerate(jobs) if j.input.kind == "pose"]
         if pose_idx:
             try:
@@ -121,7 +170,11 @@ class Outfit:
                 a = 0
                 for i in pose_idx:
                     b = a + jobs[i].input.batch
-                    verts[i], trans[i] = v[a:b], t[a:b]
+                    err = self.check_posed_body(jobs[i], v[a:b], t[a:b])
+                    if err is None:
+                        verts[i], trans[i] = v[a:b], t[a:b]
+                    else:
+                        out[i] = err
                     a = b
             except Exception as exc:  # pragma: no cover - validated inputs
                 log.exception("pose_to_body failed")
@@ -131,12 +184,19 @@ class Outfit:
             if j.input.kind != "vertices":
                 continue
             try:
-                verts[i] = j.input.vertices
-                trans[i] = (j.input.joint_transforms if j.input.joint_transforms is not None
-                            else self.bundle.transforms_from_vertices(j.input.vertices))
+                given = j.input.joint_transforms is not None
+                if given:
+                    t = j.input.joint_transforms
+                    fit = self.bundle.fit_residual(j.input.vertices, t)
+                else:
+                    t, fit = self.bundle.transforms_from_vertices(j.input.vertices)
+                err = self.check_fit(j, fit, given)
+                if err is None:
+                    verts[i], trans[i], fits[i] = j.input.vertices, t, fit
+                else:
+                    out[i] = err
             except Exception as exc:  # pragma: no cover - validated inputs
                 log.exception("transform recovery failed")
-                verts.pop(i, None)
                 out[i] = exc
         groups: dict[int, list[int]] = defaultdict(list)
         for i in verts:
@@ -149,13 +209,81 @@ class Outfit:
                 a = 0
                 for i in idx:
                     b = a + jobs[i].input.batch
-                    out[i] = ClotheResult(pts[a:b], nrm[a:b], verts[i])
+                    err = self.check_output(jobs[i], pts[a:b], nrm[a:b])
+                    out[i] = err if err is not None else ClotheResult(pts[a:b], nrm[a:b], verts[i], fits.get(i))
                     a = b
             except Exception as exc:  # pragma: no cover - validated inputs
                 log.exception("clothe failed")
                 for i in idx:
                     out[i] = exc
         return out
+
+    def check_posed_body(self, job: ClotheJob, vertices: np.ndarray, transforms: np.ndarray) -> ApiError | None:
+        """The bounds vertex inputs get (finite, within ``max_abs_coordinate``), applied to the body that the
+        body graph posed from a job's pose parameters; the 422 names the pose fields to look at."""
+        lim = self.settings.max_abs_coordinate
+        for k in range(job.input.batch):
+            finite = bool(np.isfinite(vertices[k]).all() and np.isfinite(transforms[k]).all())
+            m = float(np.abs(vertices[k]).max()) if finite else float("inf")
+            if finite and m <= lim:
+                continue
+            suspects = pose_suspects(job.input.pose, k, lim)
+            problem = (f"reaches {m:.3g} m from the origin" if finite else
+                       "is not finite (NaN or infinite: the pose overflows inside the body model)")
+            look = (", ".join(f"{name} (|value| up to {v:.3g})" for name, v in suspects)
+                    or "the body model (all fields are 0)")
+            amass = any(name in ROTATION_FIELDS for name, _ in suspects)
+            msg = (f"{job.where(k)}the body posed from these parameters {problem}; posed bodies must be finite and "
+                   f"within {lim:g} m of the origin (units are metres). Look at {look}"
+                   + (" (if you sent AMASS poses: it fills global_orient, body_pose and the hand, jaw and eye poses)"
+                      if amass else "")
+                   + ": axis-angle fields are radians (a few pi at most), transl is metres.")
+            field = job.pose_field(k, suspects[0][0]) if suspects else job.input_field
+            return ApiError(422, f"{field}: {msg}", field=field, code="pose_out_of_range")
+        return None
+
+    def check_fit(self, job: ClotheJob, fit: FitResidual, given: bool) -> ApiError | None:
+        """Refuse a vertex input whose joint transforms (recovered, or given with it) do not reproduce its
+        vertices by linear blend skinning of this body to ``max_fit_residual_m`` (RMS over vertices)."""
+        tol = self.settings.max_fit_residual_m
+        bad = np.flatnonzero(~(np.asarray(fit.rms) <= tol))  # NaN-safe
+        if not len(bad):
+            return None
+        k = int(bad[0])
+        rms, mx = float(fit.rms[k]), float(fit.max[k])
+        if given:
+            field = job.transforms_field
+            what = f"skinning body {self.body.name!r} with the given joint transforms misses the given vertices by"
+            causes = ("transforms of another pose than the vertices, transforms that are not rest-to-posed (e.g. "
+                      "world joint frames), another body shape, another vertex order, or a mesh that is not an LBS "
+                      "posing of this body")
+        else:
+            field = job.input_field
+            what = f"the joint transforms recovered from the vertices reproduce them (LBS of body {self.body.name!r}) only to"
+            causes = ("another body shape or scale (another person, betas, units), another vertex order than the "
+                      "outfit's body topology, or a mesh that is not an LBS posing of this body (pose correctives, "
+                      "cloth, a scan, noise)")
+        msg = (f"{field}: {job.where(k)}{what} {rms:.3g} m RMS (max {mx:.3g} m), above the tolerance of {tol:g} m. "
+               f"Likely causes: {causes}. Send pose parameters instead; if the mesh is right, raise the server's "
+               "max_fit_residual_m (config file or CLOSET_MAX_FIT_RESIDUAL_M).")
+        return ApiError(422, msg, field=field, code="fit_residual_too_large")
+
+    def check_output(self, job: ClotheJob, points: np.ndarray, normals: np.ndarray) -> ApiError | None:
+        """Non-finite model output is that job's 422 (never a 200 full of NaN, never a 500)."""
+        for k in range(job.input.batch):
+            bad = [name for name, a in (("points", points[k]), ("normals", normals[k])) if not np.isfinite(a).all()]
+            if not bad:
+                continue
+            field = job.input_field
+            if job.input.kind == "pose":
+                suspects = pose_suspects(job.input.pose, k, self.settings.max_abs_coordinate)
+                look = "look at " + ", ".join(name for name, _ in suspects) if suspects else "look at the pose"
+            else:
+                look = "look at the body: its shape and pose must be ones the outfit's body can take"
+            msg = (f"{field}: {job.where(k)}the model produced non-finite {' and '.join(bad)} (NaN or infinite) from "
+                   f"an input that passed validation; nothing is returned for this request ({look}).")
+            return ApiError(422, msg, field=field, code="non_finite_output")
+        return None
 
     def warm_up(self) -> None:
         t0 = time.perf_counter()
@@ -184,6 +312,7 @@ class Outfit:
                        "json_max_points": self.settings.json_max_points,
                        "max_body_bytes": self.settings.body_limit("clothe"),
                        "max_abs_coordinate_m": self.settings.max_abs_coordinate,
+                       "max_fit_residual_m": self.settings.max_fit_residual_m,
                        "poisson_depth": [meshing.MIN_DEPTH, self.settings.poisson_max_depth]}
         d["formats"] = {"input": ["application/json", "application/octet-stream", "application/x-npy"],
                         "points": ["application/x-npz", "application/x-ply", "model/gltf-binary", "application/json"],

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..export.bundle import BodyInfo
-from ..model.body.pose import POSE_FIELDS, PoseError, SMPLXPose, parse_pose, parse_pose_batch
+from ..model.body.pose import POSE_FIELDS, PoseError, SMPLXPose, check_pose_fields, parse_pose, parse_pose_batch
 from .codecs import JSON_TYPES, NPY_TYPES, RAW_TYPES, decode_json, decode_npy, decode_raw_float32
 from .errors import ApiError
 
@@ -109,13 +109,15 @@ def _pose_field(prefix: str, message: str) -> str:
 
 
 def check_pose_for_body(pose: SMPLXPose, body: BodyInfo, field: str) -> None:
-    """What ``Bundle.pose_to_body`` would refuse, refused up front."""
-    if pose.betas.shape[1] > body.num_betas:
-        what = "has no shape parameters" if body.num_betas == 0 else f"takes at most {body.num_betas}"
-        raise ApiError(422, f"betas: {pose.betas.shape[1]} given; body {body.name!r} {what}", field=f"{field}.betas")
-    if pose.expression.shape[1]:
-        raise ApiError(422, f"expression: body {body.name!r} has no expression parameters in this bundle",
-                       field=f"{field}.expression")
+    """What ``Bundle.pose_to_body`` would refuse (``check_pose_fields``), refused up front as a 422 that
+    names the field (and, for a ``poses`` list, the item)."""
+    rows = range(pose.batch_size) if field == "poses" and pose.batch_size > 1 else [None]
+    for i in rows:
+        try:
+            check_pose_fields(pose if i is None else pose[i], body.pose_inputs, body.name, body.num_betas)
+        except PoseError as exc:
+            msg = str(exc) if i is None else f"poses[{i}]: {exc}"
+            raise ApiError(422, f"{field}: {exc}" if i is None else msg, field=_pose_field(field, msg)) from None
 
 
 def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool) -> SMPLXPose:

@@ -153,9 +153,9 @@ def test_normal_and_regularization_terms():
     rp = torch.randn(2, 30, 3, generator=g)
     code = torch.randn(2, 100, 64, generator=g)
     val = regularization(r, rp, code, lambda_pd=1.0, lambda_gc=5e-4)
-    expect = (r**2).sum(-1).mean() + (rp**2).sum(-1).mean() + 5e-4 * (code**2).sum(-1).mean()
+    expect = (r**2).mean() + (rp**2).mean() + 5e-4 * (code**2).mean()  # POP: means over every element
     torch.testing.assert_close(val, expect)
-    torch.testing.assert_close(regularization(r, None, None), (r**2).sum(-1).mean())
+    torch.testing.assert_close(regularization(r, None, None), (r**2).mean())
 
 
 def test_closet_loss_weights_schedule_and_finite_grads():
@@ -184,6 +184,67 @@ def test_closet_loss_weights_schedule_and_finite_grads():
     torch.testing.assert_close(t_off.detach(), (2e4 * lp + 2e3 * regularization(off, None, code, 1.0, 5e-4)).detach())
     with pytest.raises(ValueError):
         closet_loss(out, gt, None, code, w, use_normal=True)
+
+
+def _mean_sq_loops(x) -> float:
+    """Mean of the squares of every element of ``x``, by explicit loops over the elements."""
+    vals = np.asarray(x.detach(), np.float64).ravel().tolist()
+    return math.fsum(v * v for v in vals) / len(vals)
+
+
+def _brute_closet_terms(pts, nrm, off, offp, code, gt, gtn, w, use_normal, pose_reg):
+    """The loss of the module docstring, written out with numpy brute-force nearest neighbours and loops."""
+    P, N, G, GN = (np.asarray(t.detach(), np.float64) for t in (pts, nrm, gt, gtn))
+    lp, ln = [], []
+    for b in range(len(P)):
+        D = ((P[b][:, None] - G[b][None]) ** 2).sum(-1)  # (M, K) squared distances
+        lp.append(D.min(1).mean() + D.min(0).mean())
+        ln.append(np.abs(N[b] - GN[b][D.argmin(1)]).mean())
+    lp, ln = float(np.mean(lp)), (float(np.mean(ln)) if use_normal else 0.0)
+    rgl = _mean_sq_loops(off)
+    if pose_reg:
+        rgl += w.lambda_pd * _mean_sq_loops(offp)
+    if code is not None:
+        rgl += w.lambda_gc * _mean_sq_loops(code)
+    total = w.lambda_p * lp + w.lambda_n * ln + w.lambda_rgl * rgl
+    return {"chamfer": lp, "normal": ln, "rgl": rgl, "total": total}
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_regularization_is_pops_mean_over_every_element(seed):
+    """``L_rgl`` averages over every element, as POP's ``torch.mean(r**2)`` and ``torch.mean(code**2)`` do (not
+    the per-point squared norm, which would be 3x stronger for the residuals and C x for the codes), so that
+    ``lambda_rgl = 2e3`` and ``lambda_rgl lambda_gc = 1`` (POP's ``w_rgl`` and ``w_latent_rgl``) mean what they
+    mean there. Checked against explicit loops, alone and inside :func:`closet_loss` (total and ``terms``)."""
+    g = torch.Generator().manual_seed(10 + seed)
+    B, M, K, V, C = 2, 40, 35, 20, 64
+    r = torch.randn(B, M, 3, generator=g, dtype=torch.float64) * 0.02
+    rp = torch.randn(B, M, 3, generator=g, dtype=torch.float64) * 0.01
+    code = torch.randn(B, V, C, generator=g, dtype=torch.float64) * 0.1
+    for lpd, lgc in ((1.0, 5e-4), (0.3, 2.0)):
+        ref = _mean_sq_loops(r) + lpd * _mean_sq_loops(rp) + lgc * _mean_sq_loops(code)
+        assert abs(float(regularization(r, rp, code, lpd, lgc)) - ref) <= 1e-12 * ref
+    assert abs(float(regularization(r, None, None)) - _mean_sq_loops(r)) <= 1e-12 * _mean_sq_loops(r)
+
+    pts = torch.randn(B, M, 3, generator=g, dtype=torch.float64) * 0.3
+    nrm = torch.nn.functional.normalize(torch.randn(B, M, 3, generator=g, dtype=torch.float64), dim=-1)
+    gt = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.3
+    gtn = torch.nn.functional.normalize(torch.randn(B, K, 3, generator=g, dtype=torch.float64), dim=-1)
+    out = {"points": pts, "normals": nrm, "offset": r, "offset_p": rp}
+    w = LossWeights()
+    assert w.lambda_rgl * w.lambda_gc == pytest.approx(1.0)  # POP's w_latent_rgl
+    for use_normal, pose_reg, c in ((True, True, code), (False, False, code), (True, True, None)):
+        total, terms = closet_loss(out, gt, gtn, c, w, use_normal=use_normal, pose_reg=pose_reg)
+        ref = _brute_closet_terms(pts, nrm, r, rp, c, gt, gtn, w, use_normal, pose_reg)
+        assert set(terms) == set(ref)
+        for k, v in ref.items():
+            assert abs(float(terms[k]) - v) <= 1e-10 * max(abs(v), 1e-12), (k, float(terms[k]), v)
+        assert abs(float(total) - ref["total"]) <= 1e-10 * ref["total"]
+    # the codes' gradient is POP's: d(lambda_rgl lambda_gc mean(code^2)) / d code = 2 code / code.numel()
+    c = code.clone().requires_grad_(True)
+    total, _ = closet_loss(out, gt, gtn, c, w)
+    (gc,) = torch.autograd.grad(total, c)
+    torch.testing.assert_close(gc, 2 * code / code.numel(), rtol=1e-10, atol=0)
 
 
 def test_subsample_scan():

@@ -271,7 +271,7 @@ def _constant_decoders(m, r_g, r_p, n_g, n_p):
             dec.out_n.bias.copy_(torch.tensor(n))
 
 
-def test_local_frame_composition_and_rotation_equivariance(body):
+def test_local_frame_composition(body):
     verts, vt = _posed(body, B=2, seed=5)
     m = _small_model(body).eval()
     _constant_decoders(m, [0.3, -0.2, 0.5], [0.4, 0.1, -0.6], [0.0, 0.2, 1.0], [0.5, 0.0, 0.1])
@@ -289,19 +289,7 @@ def test_local_frame_composition_and_rotation_equivariance(body):
     torch.testing.assert_close(out["points"], x, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(out["normals"], n, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(out["offset_p"], 0.02 * (T @ torch.tensor([0.4, 0.1, -0.6])), atol=1e-7, rtol=1e-6)
-    # a global rotation of posed body + frames rotates the output (decoders independent of the pose here)
-    ang = torch.tensor(0.7)
-    R = torch.tensor([[torch.cos(ang), 0.0, torch.sin(ang)], [0.0, 1.0, 0.0], [-torch.sin(ang), 0.0, torch.cos(ang)]])
-    with torch.no_grad():
-        out_r = m(verts @ R.T, R @ vt, o, fidx, bary)
-    torch.testing.assert_close(out_r["points"], out["points"] @ R.T, atol=1e-5, rtol=0)
-    torch.testing.assert_close(out_r["normals"], out["normals"] @ R.T, atol=1e-5, rtol=0)
-    # and with zero decoders the points are the rotated body surface
-    m.zero_decoders_()
-    with torch.no_grad():
-        z = m(verts, vt, o, fidx, bary)["points"]
-        zr = m(verts @ R.T, R @ vt, o, fidx, bary)["points"]
-    torch.testing.assert_close(zr, z @ R.T, atol=1e-5, rtol=0)
+    # (rigid motions of the whole body are removed before the network: tests/test_canonical_frame.py)
 
 
 def test_branches_compose_and_fuse(body):

@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from closet.model.ops import rotation as rot
-from closet.model.ops.frames import recover_joint_transforms
+from closet.model.ops.frames import FitResidual, lbs_residual, recover_joint_transforms
 from closet.model.ops.lbs import skin
 from closet.model.ops.mesh import face_areas, vertex_face_incidence, vertex_normals
 from closet.model.ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random, surface_points
@@ -110,6 +110,70 @@ def test_recovered_transforms_reproduce_lbs_vertices(spec):
     assert (body.vertex_frames(A) - body.vertex_frames(out.joint_transforms)).abs().max() < 1e-4
     R = A[..., :3, :3]
     assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-9)
+
+
+def _loop_skin(rest: np.ndarray, weights: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """LBS one vertex at a time: ``sum_j w_vj A_j [r_v; 1]`` (float64, no shared code)."""
+    out = np.zeros_like(rest)
+    for v in range(len(rest)):
+        T = sum(weights[v, j] * A[j] for j in range(A.shape[0]))
+        out[v] = (T @ np.append(rest[v], 1.0))[:3]
+    return out
+
+
+def test_lbs_residual_against_numpy_loop():
+    rng = np.random.default_rng(5)
+    V, J, B = 40, 6, 3
+    rest = rng.normal(size=(V, 3))
+    w = rng.random((V, J)) ** 3
+    w /= w.sum(1, keepdims=True)
+    A = np.tile(np.eye(4), (B, J, 1, 1))
+    A[..., :3, :3] = Rotation.from_rotvec(rng.normal(size=(B * J, 3))).as_matrix().reshape(B, J, 3, 3)
+    A[..., :3, 3] = rng.normal(size=(B, J, 3))
+    offsets = rng.normal(size=(B, V, 3)) * np.array([1e-3, 1e-2, 0.0])[:, None, None]  # pose 2: exact
+    posed = np.stack([_loop_skin(rest, w, A[b]) for b in range(B)]) + offsets
+    res = lbs_residual(posed, rest, w, A)
+    assert isinstance(res, FitResidual) and res.rms.shape == (B,) and res.max.shape == (B,)
+    d = np.linalg.norm(posed - np.stack([_loop_skin(rest, w, A[b]) for b in range(B)]), axis=-1)
+    np.testing.assert_allclose(res.rms[:2], np.sqrt((d[:2] ** 2).mean(1)), rtol=1e-9)
+    np.testing.assert_allclose(res.max[:2], d[:2].max(1), rtol=1e-9)
+    assert res.rms[2] < 1e-14 and res.max[2] < 1e-14
+    one = lbs_residual(posed[1], rest, w, A[1])  # unbatched: 0-d
+    assert one.rms.shape == () and np.isclose(one.rms, res.rms[1]) and np.isclose(one.max, res.max[1])
+    # float32 transforms of huge values must not pass as a fit: infinite, never NaN
+    bad = A.copy()
+    bad[0, :, :3, 3] = np.nan
+    assert np.isinf(lbs_residual(posed, rest, w, bad).rms[0])
+    with pytest.raises(ValueError, match="do not fit together"):
+        lbs_residual(posed, rest, w, A[:2])
+
+
+def test_recovered_transforms_report_their_residual():
+    """The residual recovery reports is the LBS error of the transforms it returns (checked with torch's
+    ``skin``): ~1e-7 m for an LBS posing, the noise level for a noisy one, metres for shuffled vertices."""
+    from closet.model.body import load_body_model
+
+    body = load_body_model("anny-10pc").double()  # its own copy: .double() converts in place
+    rest, w = body.rest_vertices.double().numpy(), body.weights.double().numpy()
+    g = torch.Generator().manual_seed(1)
+    out = body.double()(torch.randn(2, body.num_joints, 3, dtype=torch.float64, generator=g) * 0.4,
+                        transl=torch.randn(2, 3, dtype=torch.float64, generator=g) * 0.1)
+    posed = out.vertices.float().numpy()
+    plain = recover_joint_transforms(posed, rest, w, body.parents)
+    assert isinstance(plain, np.ndarray) and plain.shape == (2, body.num_joints, 4, 4)  # default: unchanged
+    rng = np.random.default_rng(2)
+    noisy = posed + rng.normal(size=posed.shape) * 1e-3
+    shuffled = posed[:, rng.permutation(posed.shape[1])]
+    for x, lo, hi in ((posed, 0.0, 1e-6), (noisy, 1e-3, 2.5e-3), (shuffled, 0.5, np.inf)):
+        A, res = recover_joint_transforms(x, rest, w, body.parents, return_residual=True)
+        np.testing.assert_array_equal(A, recover_joint_transforms(x, rest, w, body.parents))
+        d = (skin(body.rest_vertices.double(), body.weights.double(), torch.as_tensor(A)) - torch.as_tensor(x).double())
+        d = d.norm(dim=-1).numpy()
+        np.testing.assert_allclose(res.rms, np.sqrt((d ** 2).mean(1)), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(res.max, d.max(1), rtol=1e-6, atol=1e-12)
+        assert (lo <= res.rms).all() and (res.rms < hi).all(), (lo, res.rms)
+    A1, r1 = recover_joint_transforms(posed[0], rest, w, body.parents, return_residual=True)
+    assert A1.shape == (body.num_joints, 4, 4) and r1.rms.shape == () and r1.rms < 1e-6
 
 
 def test_recover_rejects_wrong_vertex_count(small_body):

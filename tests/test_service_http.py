@@ -17,10 +17,15 @@ import pytest
 import uvicorn
 
 from closet.export.bundle import load_bundle
-from closet.model.body.pose import parse_pose, preset_poses
+from closet.model.body.pose import parse_pose, parse_pose_batch, preset_poses
+from closet.model.ops.frames import lbs_residual
 from closet.service import meshing
 from closet.service.app import create_app
+from closet.service.errors import ApiError
+from closet.service.metrics import Metrics
 from closet.service.settings import ApiKey, Settings
+from closet.service.state import ClotheJob, ClotheResult, Outfit
+from closet.service.validation import ClotheInput
 
 OUTFIT = "test"
 CLOTHE = f"/v1/outfits/{OUTFIT}/clothe"
@@ -360,6 +365,9 @@ BAD = [
     ("pose-wrong-length", _json_bytes('{"pose": {"body_pose": [0,0,0]}}'), {}, {}, 422, "pose.body_pose"),
     ("pose-nan-after-cast", _json_bytes('{"pose": {"transl": [0, 1e39, 0]}}'), {}, {}, 422, "pose.transl"),
     ("pose-betas-unsupported", _json_bytes('{"pose": {"betas": [0.5]}}'), {}, {}, 422, "pose.betas"),
+    ("pose-jaw-on-a-body-without-jaw", _json_bytes('{"pose": {"jaw_pose": [0.3, 0, 0]}}'), {}, {}, 422, "pose.jaw_pose"),
+    ("poses-eye-on-a-body-without-eyes", _json_bytes('{"poses": [{}, {"reye_pose": [0, 0.2, 0]}]}'), {}, {}, 422,
+     "poses.1.reye_pose"),
     ("poses-not-list", _json_bytes('{"poses": {"a": 1}}'), {}, {}, 422, "poses"),
     ("wrong-content-type", (b"x,y,z", "text/csv"), {}, {}, 415, "content-type"),
     ("no-content-type", (b'{"pose": {}}', None), {}, {}, 415, "content-type"),
@@ -435,8 +443,9 @@ def test_body_limit_without_content_length(http):
 
 
 def test_concurrent_requests_batch_without_mixing(srv, bundle):
-    """8 different poses at once (and a bad request among them): each gets its own result, bit-close to the
-    result of the same pose sent alone, and the server batched some of them together."""
+    """8 different poses at once (and two bad requests among them: one refused by validation, one whose
+    body overflows inside the batch): each gets its own result, bit-close to the result of the same pose
+    sent alone, and the server batched some of them together."""
     poses = [_random_pose_dict(100 + i) for i in range(8)]
     with srv.client() as c:
         solo = [_npz(c.post(CLOTHE, params={"num_points": 500}, json={"pose": p}))["points"] for p in poses]
@@ -445,12 +454,15 @@ def test_concurrent_requests_batch_without_mixing(srv, bundle):
         with srv.client() as c:
             if i == 8:
                 return c.post(CLOTHE, json={"pose": {"transl": [0, 1e39, 0]}})
+            if i == 9:
+                return c.post(CLOTHE, params={"num_points": 500}, json={"pose": {"body_pose": [1e30] * 63}})
             return c.post(CLOTHE, params={"num_points": 500}, json={"pose": poses[i]})
 
     for _attempt in range(3):
-        with ThreadPoolExecutor(9) as ex:
-            rs = list(ex.map(one, range(9)))
-        assert rs[8].status_code == 422
+        with ThreadPoolExecutor(10) as ex:
+            rs = list(ex.map(one, range(10)))
+        assert rs[8].status_code == 422 and rs[9].status_code == 422
+        assert _error(rs[9])["code"] == "pose_out_of_range"
         for i in range(8):
             np.testing.assert_allclose(_npz(rs[i])["points"], solo[i], atol=1e-5)
         if max(int(r.headers["x-batch-size"]) for r in rs[:8]) > 1:
@@ -630,3 +642,239 @@ def test_api_keys(bundle_dir, bundle):
             body = {"inputs": [{"name": "transl", "shape": [1, 3], "datatype": "FP32", "data": [0, 0, 0]}],
                     "parameters": {"num_points": 10}} if "infer" in path else {"pose": {}}
             assert c.request(method, path, json=body, headers=auth("admin-key-890")).status_code == 200, path
+
+
+# ---- fit residual of vertex inputs --------------------------------------------------------------------
+
+RESIDUAL_HEADER = "x-closet-fit-residual-m"
+
+
+def _posed(bundle, *seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices ``(B,V,3)`` and joint transforms of random poses, from the bundle's own body graph."""
+    return bundle.pose_to_body(parse_pose_batch([_random_pose_dict(s) for s in seeds]))
+
+
+def _header_residuals(r: httpx.Response) -> list[float]:
+    return [float(x) for x in r.headers[RESIDUAL_HEADER].split(",")]
+
+
+def _foreign(bundle, kind: str) -> np.ndarray:
+    """A (V,3) float32 mesh that is not an LBS posing of the served body."""
+    v = _posed(bundle, 21)[0][0].astype(np.float64)
+    rng = np.random.default_rng(7)
+    c = v.mean(0)
+    x = {"noise-5mm": v + rng.normal(size=v.shape) * 5e-3, "scaled-1.1": (v - c) * 1.1 + c,
+         "permuted": v[rng.permutation(len(v))]}[kind]
+    return x.astype(np.float32)
+
+
+def test_honest_vertices_report_a_tiny_fit_residual(http, bundle):
+    """LBS-posed vertices of the served body: 200, with the residual per pose in the header, npz and JSON."""
+    v, t = _posed(bundle, 20, 22)
+    raw = {"content": v[0].astype("<f4").tobytes(), "headers": {"content-type": "application/octet-stream"}}
+    r = http.post(CLOTHE, params={"num_points": 50}, **raw)
+    z = _npz(r)
+    (h,) = _header_residuals(r)
+    assert z["fit_residual_m"].shape == () and z["fit_residual_max_m"].shape == ()
+    assert h < 1e-6 and z["fit_residual_m"] < 1e-6 and z["fit_residual_max_m"] < 1e-6
+    assert z["fit_residual_m"] <= z["fit_residual_max_m"]
+    np.testing.assert_allclose(h, z["fit_residual_m"], rtol=1e-2)
+    for accept in ("application/x-ply", "model/gltf-binary"):  # binary point formats: the header
+        rr = http.post(CLOTHE, params={"num_points": 50}, content=raw["content"],
+                       headers={**raw["headers"], "accept": accept})
+        assert rr.status_code == 200 and _header_residuals(rr)[0] < 1e-6
+    # batched JSON with the transforms given: the same residual, of the given transforms
+    r = http.post(CLOTHE, params={"num_points": 10}, json={"vertices": v.tolist(), "joint_transforms": t.tolist()},
+                  headers={"accept": "application/json"})
+    assert r.status_code == 200, r.text
+    j = r.json()
+    assert len(j["fit_residual_m"]) == 2 and max(j["fit_residual_m"]) < 1e-6 and max(j["fit_residual_max_m"]) < 1e-6
+    assert len(_header_residuals(r)) == 2 and max(_header_residuals(r)) < 1e-6
+    # mild noise (1 mm per coordinate) is accepted; the reported residual is the recovery's, for these vertices
+    noisy = (v[0] + np.random.default_rng(3).normal(size=v[0].shape) * 1e-3).astype(np.float32)
+    r = http.post(CLOTHE, params={"num_points": 10}, content=_npy(noisy), headers={"content-type": "application/x-npy"})
+    z = _npz(r)
+    expect = bundle.transforms_from_vertices(noisy[None])[1]
+    assert 1e-3 < z["fit_residual_m"] < 2.5e-3
+    np.testing.assert_allclose(z["fit_residual_m"], expect.rms[0], rtol=1e-6)
+    np.testing.assert_allclose(z["fit_residual_max_m"], expect.max[0], rtol=1e-6)
+    # pose inputs have no fit
+    r = http.post(CLOTHE, params={"num_points": 10}, json={"pose": {}})
+    assert r.status_code == 200 and RESIDUAL_HEADER not in r.headers and "fit_residual_m" not in _npz(r)
+
+
+@pytest.mark.parametrize("kind", ["noise-5mm", "scaled-1.1", "permuted"])
+@pytest.mark.parametrize("encoding", ["json", "raw", "npy"])
+def test_foreign_meshes_are_refused_with_their_residual(http, srv, bundle, kind, encoding):
+    x = _foreign(bundle, kind)
+    if encoding == "json":
+        r, field = http.post(CLOTHE, params={"num_points": 10}, json={"vertices": x.tolist()}), "vertices"
+    elif encoding == "raw":
+        r, field = http.post(CLOTHE, params={"num_points": 10}, content=x.tobytes(),
+                             headers={"content-type": "application/octet-stream"}), "body"
+    else:
+        r, field = http.post(CLOTHE, params={"num_points": 10}, content=_npy(x),
+                             headers={"content-type": "application/x-npy"}), "body"
+    assert r.status_code == 422, r.text
+    err = _error(r)
+    rms = float(bundle.transforms_from_vertices(x[None])[1].rms[0])
+    tol = srv.state.settings.max_fit_residual_m
+    assert rms > tol
+    assert err["field"] == field and err["code"] == "fit_residual_too_large"
+    msg = err["message"]
+    assert f"{rms:.3g} m RMS" in msg and f"{tol:g} m" in msg and "max_fit_residual_m" in msg, msg
+    for cause in ("body shape", "vertex order", "LBS"):
+        assert cause in msg, (cause, msg)
+
+
+def test_wrong_given_transforms_are_refused(http, srv, bundle):
+    v, t = _posed(bundle, 23, 24)
+    r = http.post(CLOTHE, params={"num_points": 10}, json={"vertices": v[0].tolist(), "joint_transforms": t[1].tolist()})
+    assert r.status_code == 422, r.text
+    err = _error(r)
+    expect = lbs_residual(v[0], bundle.rest_vertices, bundle.weights, t[1])
+    assert err["field"] == "joint_transforms" and err["code"] == "fit_residual_too_large"
+    assert f"{float(expect.rms):.3g} m RMS" in err["message"] and "given joint transforms" in err["message"]
+
+
+def test_v2_reports_and_enforces_the_fit_residual(http, bundle):
+    v, _ = _posed(bundle, 25)
+    url = f"/v2/models/{OUTFIT}/infer"
+    meta = http.get(f"/v2/models/{OUTFIT}").json()
+    assert {"name": "fit_residual_m", "datatype": "FP32", "shape": [-1]} in meta["outputs"]
+
+    def req(x):
+        return {"parameters": {"num_points": 10}, "inputs": [
+            {"name": "body_vertices", "shape": list(x.shape), "datatype": "FP32", "data": x.reshape(-1).tolist()}],
+            "outputs": [{"name": "points"}, {"name": "fit_residual_m"}]}
+
+    r = http.post(url, json=req(v))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    out = {o["name"]: o for o in body["outputs"]}
+    assert out["fit_residual_m"]["shape"] == [1] and out["fit_residual_m"]["data"][0] < 1e-6
+    assert body["parameters"]["fit_residual_m"] < 1e-6 and _header_residuals(r)[0] < 1e-6
+    r = http.post(url, json=req(_foreign(bundle, "scaled-1.1")[None]))
+    assert r.status_code == 422 and _error(r)["field"] == "inputs.body_vertices"
+    assert _error(r)["code"] == "fit_residual_too_large" and "m RMS" in _error(r)["message"]
+    r = http.post(url, json={"inputs": [{"name": "transl", "shape": [1, 3], "datatype": "FP32", "data": [0, 0, 0]}],
+                             "parameters": {"num_points": 10}, "outputs": [{"name": "fit_residual_m"}]})
+    assert r.status_code == 400 and "body_vertices" in _error(r)["message"]
+
+
+def test_fit_tolerance_is_a_setting(bundle):
+    """``max_fit_residual_m`` decides: the same 1.1x-scaled mesh passes a looser server and fails a stricter one."""
+    x = _foreign(bundle, "scaled-1.1")[None]
+    rms = float(bundle.transforms_from_vertices(x)[1].rms[0])
+    for tol, ok in ((2 * rms, True), (rms / 2, False)):
+        outfit = Outfit(bundle, Settings(bundles=[], max_fit_residual_m=tol), Metrics())
+        (res,) = outfit.run_batch([ClotheJob(ClotheInput("vertices", 1, False, vertices=x), 10)])
+        if ok:
+            assert isinstance(res, ClotheResult) and np.isclose(res.fit.rms[0], rms)
+        else:
+            assert isinstance(res, ApiError) and res.status == 422 and f"{tol:g} m" in res.message
+
+
+# ---- pose parameters that overflow inside the body model ----------------------------------------------
+
+#: id, request body, the field the 422 names
+OVERFLOW = [
+    ("global-orient-1e20", {"pose": {"global_orient": [1e20, 0, 0]}}, "pose.global_orient"),
+    ("body-pose-1e30", {"pose": {"body_pose": [1e30] * 63}}, "pose.body_pose"),
+    ("hand-1e37", {"pose": {"left_hand_pose": [1e37] * 45}}, "pose.left_hand_pose"),
+    ("transl-3e38", {"pose": {"transl": [3e38, 0, 0]}}, "pose.transl"),
+    ("transl-1e30", {"pose": {"transl": [1e30, 0, 0]}}, "pose.transl"),
+    ("amass-poses-1e20", {"pose": {"poses": [1e20] * 156}}, "pose.global_orient"),
+    ("second-of-batch", {"poses": [{}, {"transl": [1e30, 0, 0]}]}, "poses.1.transl"),
+]
+POINT_ACCEPTS = ["application/x-npz", "application/x-ply", "model/gltf-binary", "application/json"]
+
+
+#: every case with every point format, but PLY (one pose per file) only for single poses
+OVERFLOW_ACCEPT = [(c, a) for c in OVERFLOW for a in POINT_ACCEPTS if not (a == "application/x-ply" and "poses" in c[1])]
+
+
+@pytest.mark.parametrize("case,accept", OVERFLOW_ACCEPT, ids=[f"{c[0]}-{a.split('/')[1]}" for c, a in OVERFLOW_ACCEPT])
+def test_overflowing_poses_answer_422(http, case, accept):
+    name, body, field = case
+    r = http.post(CLOTHE, params={"num_points": 20}, json=body, headers={"accept": accept})
+    assert r.status_code == 422, (name, r.status_code, r.content[:200])
+    err = _error(r)
+    assert err["field"] == field and err["code"] == "pose_out_of_range", err
+    assert field.rsplit(".", 1)[1] in err["message"] and "10 m" in err["message"], err
+    if name.startswith("amass"):
+        assert "body_pose" in err["message"] and "poses" in err["message"]
+
+
+V2_OVERFLOW = [("global_orient", [1, 3], [1e20, 0, 0]), ("body_pose", [1, 63], [1e30] * 63),
+               ("left_hand_pose", [1, 45], [1e37] * 45), ("transl", [1, 3], [3e38, 0, 0]), ("transl", [1, 3], [1e30, 0, 0])]
+
+
+@pytest.mark.parametrize("name,shape,data", V2_OVERFLOW, ids=[f"{c[0]}-{c[2][0]:g}" for c in V2_OVERFLOW])
+def test_v2_overflowing_poses_answer_422(http, name, shape, data):
+    r = http.post(f"/v2/models/{OUTFIT}/infer", json={"parameters": {"num_points": 20}, "inputs": [
+        {"name": name, "shape": shape, "datatype": "FP32", "data": data}]})
+    assert r.status_code == 422, r.text
+    err = _error(r)
+    assert isinstance(r.json()["error"], str) and err["field"] == f"inputs.{name}" and err["code"] == "pose_out_of_range"
+
+
+def _nan_clothe(real):
+    """``Bundle.clothe`` that spoils its output for bodies moved 1 m along x (points) or -x (normals)."""
+    def clothe(v, t, n=None):
+        pts, nrm = real(v, t, n)
+        x = v[:, :, 0].mean(1)
+        pts[x > 0.5] = np.nan
+        nrm[x < -0.5, 0] = np.inf
+        return pts, nrm
+
+    return clothe
+
+
+@pytest.mark.parametrize("accept", POINT_ACCEPTS + ["v2"])
+def test_non_finite_model_output_answers_422(http, srv, monkeypatch, accept):
+    outfit = srv.state.outfits[OUTFIT]
+    monkeypatch.setattr(outfit.bundle, "clothe", _nan_clothe(outfit.bundle.clothe))
+    for transl, what in (([1.0, 0, 0], "points"), ([-1.0, 0, 0], "normals")):
+        if accept == "v2":
+            r = http.post(f"/v2/models/{OUTFIT}/infer", json={"parameters": {"num_points": 20}, "inputs": [
+                {"name": "transl", "shape": [1, 3], "datatype": "FP32", "data": transl}]})
+        else:
+            r = http.post(CLOTHE, params={"num_points": 20}, json={"pose": {"transl": transl}}, headers={"accept": accept})
+        assert r.status_code == 422, r.text
+        err = _error(r)
+        assert err["code"] == "non_finite_output" and what in err["message"], err
+    ok = http.post(CLOTHE, params={"num_points": 20}, json={"pose": {}})  # the others are answered meanwhile
+    assert ok.status_code == 200 and np.isfinite(_npz(ok)["points"]).all()
+
+
+def test_bad_jobs_in_a_batch_do_not_spoil_the_others(srv, bundle, monkeypatch):
+    """One micro-batch: good poses and vertices among overflowing poses, a foreign mesh and a pose whose model
+    output is spoilt. Each bad one gets its own 422; each good one equals its solo result."""
+    outfit = srv.state.outfits[OUTFIT]
+    monkeypatch.setattr(outfit.bundle, "clothe", _nan_clothe(outfit.bundle.clothe))
+    good = parse_pose(_random_pose_dict(30))
+    gv, gt = bundle.pose_to_body(good)
+
+    def pose_job(p, n=64):
+        p = parse_pose(p) if isinstance(p, dict) else p
+        return ClotheJob(ClotheInput("pose", p.batch_size, p.batch_size > 1, pose=p), n)
+
+    jobs = [pose_job(good), pose_job({"transl": [1e30, 0, 0]}), pose_job({"body_pose": [1e30] * 63}, 32),
+            ClotheJob(ClotheInput("vertices", 1, False, vertices=gv), 64),
+            ClotheJob(ClotheInput("vertices", 1, False, vertices=_foreign(bundle, "permuted")[None]), 64),
+            pose_job({"transl": [1.0, 0, 0]}),
+            pose_job(parse_pose_batch([{"transl": [0, 0.1, 0]}, {"body_pose": [1e30] * 63}]), 32)]
+    out = outfit.run_batch(jobs)
+    ref_p, ref_n = bundle.clothe(gv, gt, 64)
+    for k in (0, 3):
+        assert isinstance(out[k], ClotheResult), (k, out[k])
+        np.testing.assert_allclose(out[k].points, ref_p, atol=1e-4)
+        np.testing.assert_allclose(out[k].normals, ref_n, atol=1e-3)
+    assert out[0].fit is None and out[3].fit.rms[0] < 1e-6
+    expect = {1: ("pose.transl", "pose_out_of_range"), 2: ("pose.body_pose", "pose_out_of_range"),
+              4: ("vertices", "fit_residual_too_large"), 5: (None, "non_finite_output"),
+              6: ("poses.1.body_pose", "pose_out_of_range")}
+    for k, (field, code) in expect.items():
+        assert isinstance(out[k], ApiError) and out[k].status == 422, (k, out[k])
+        assert out[k].code == code and (field is None or out[k].field == field), (k, out[k].field, out[k].message)

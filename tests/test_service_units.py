@@ -177,6 +177,19 @@ def test_parse_clothe_body_kinds():
     assert _status(check_num_points, 101, 100) == 422
 
 
+def test_pose_suspects_name_the_implausible_fields():
+    from closet.model.body.pose import parse_pose_batch
+    from closet.service.state import pose_suspects
+
+    pose = parse_pose_batch([{"transl": [12.0, 0, 0], "body_pose": [0.1] * 63},
+                             {"global_orient": [20.0, 0, 0], "betas": [30.0], "transl": [1.0, 0, 0]},
+                             {"transl": [0, 9.0, 0], "left_hand_pose": [1.0] * 45}, {}])
+    assert pose_suspects(pose, 0, 10.0) == [("transl", 12.0)]
+    assert pose_suspects(pose, 1, 10.0) == [("betas", 30.0), ("global_orient", 20.0)]  # by how far beyond
+    assert pose_suspects(pose, 2, 10.0) == [("transl", 9.0)]  # none implausible: the closest to its bound
+    assert pose_suspects(pose, 3, 10.0) == []
+
+
 # ---- batcher ---------------------------------------------------------------------------------------
 
 
@@ -313,6 +326,11 @@ def test_keystore_and_settings():
     assert s.max_batch == 3 and [str(p) for p in s.bundles] == ["/a", "/b"] and s.port == 9
     assert s.api_keys[0].scopes == ["infer"] and s.body_limit("clothe") == 1000 and s.body_limit("v2_infer") > 1000
     assert "abcdefgh" not in repr(s)  # secrets are not printed
+    assert Settings().max_fit_residual_m == 0.003
+    assert load_settings(env={"CLOSET_MAX_FIT_RESIDUAL_M": "0.01"}).max_fit_residual_m == 0.01
+    for bad in (0, -1e-3):
+        with pytest.raises(ValueError):
+            Settings(max_fit_residual_m=bad)
     with pytest.raises(ValueError):
         Settings(poisson_depth=11)
     with pytest.raises(ValueError):

@@ -8,7 +8,7 @@ import torch
 
 from closet.model.ops.sampling import sample_random, surface_points
 from closet.model.train.evaluate import evaluate, markdown_table, render_predictions, write_results
-from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model
+from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model, load_frames
 
 
 def tiny_frames(body, n_frames=4, seed=0, offset=0.03):
@@ -95,3 +95,55 @@ def test_normal_term_looks_up_the_whole_scan():
     assert abs(float(t_full["normal"]) - float(ref)) < 1e-6
     assert abs(float(t_sub["normal"]) - float(ref)) > 1e-3  # the subset's lookup is a different (noisier) target
     assert float(t_full["chamfer"]) == float(t_sub["chamfer"])  # the Chamfer term still uses the subset
+
+
+def _write_uneven_scans(root, body, sizes, seed=0):
+    """Packed frames whose scans are stored skin-first (``sizes``: ``(skin, garment)`` point counts per frame),
+    as real labelled scans are. Every point is distinct, so a kept point identifies its stored index.
+    Returns ``{scan_name: (points, normals, labels)}`` as written."""
+    from closet.model.data.packed import write_frame
+
+    rng = np.random.default_rng(seed)
+    rest = body.rest_vertices.detach().numpy()
+    vt = np.broadcast_to(np.eye(3, dtype=np.float32), (len(rest), 3, 3))
+    written = {}
+    for i, (n_skin, n_garment) in enumerate(sizes):
+        m = n_skin + n_garment
+        pts = rng.normal(size=(m, 3)).astype(np.float32)
+        nrm = rng.normal(size=(m, 3)).astype(np.float32)
+        labels = np.r_[np.zeros(n_skin), np.ones(n_garment)].astype(np.int16)  # skin first, then garment
+        name = f"frame_{i:02d}"
+        write_frame(root / "skirt" / "train" / f"{name}.npz", body_verts=rest, vtransf=vt, scan_pc=pts, scan_n=nrm,
+                    scan_name=name, scan_labels=labels)
+        written[name] = (pts, nrm, labels)
+    return written
+
+
+def test_load_frames_keeps_a_seeded_random_subset_of_uneven_scans(tmp_path, small_body):
+    """Scans of uneven size are cut to the smallest size by a seeded random subset, not a prefix: a prefix of a
+    skin-first scan drops its garment points (here all of them in the largest frame)."""
+    sizes = [(600, 600), (500, 300), (900, 900)]  # 1200, 800 (the smallest), 1800 points; half garment in 0 and 2
+    written = _write_uneven_scans(tmp_path, small_body, sizes)
+    fr = load_frames(tmp_path, ["skirt"], "train", small_body, seed=3)
+    K = 800
+    assert fr["scan"].shape == (3, K, 3) and fr["scan_n"].shape == (3, K, 3)
+    assert fr["names"] == ["skirt/frame_00", "skirt/frame_01", "skirt/frame_02"]
+    for i, name in enumerate(sorted(written)):
+        pts, nrm, labels = written[name]
+        where = {tuple(p): j for j, p in enumerate(pts.tolist())}
+        kept = np.array([where[tuple(p)] for p in fr["scan"][i].numpy().tolist()])  # KeyError: not a scan point
+        assert len(set(kept.tolist())) == K  # a subset: no point twice
+        assert np.array_equal(fr["scan_n"][i].numpy(), nrm[kept])  # each normal stays with its point
+        garment = float(labels[kept].mean())
+        expect = sizes[i][1] / sum(sizes[i])
+        assert abs(garment - expect) < 0.08, (name, garment, expect)
+        if sum(sizes[i]) == K:
+            assert sorted(kept.tolist()) == list(range(K))  # the smallest scan keeps every point
+    # the same seed loads the same subsets; another seed other ones (the frame of exactly K points excepted)
+    again = load_frames(tmp_path, ["skirt"], "train", small_body, seed=3)
+    assert torch.equal(again["scan"], fr["scan"]) and torch.equal(again["scan_n"], fr["scan_n"])
+    other = load_frames(tmp_path, ["skirt"], "train", small_body, seed=4)
+    assert not torch.equal(other["scan"][0], fr["scan"][0]) and torch.equal(other["scan"][1], fr["scan"][1])
+    # the trainer loads its frames with the config's seed
+    tr = Trainer(_cfg(tmp_path, data_root=str(tmp_path), seed=3), body=small_body, progress=False)
+    assert torch.equal(tr.frames["scan"], fr["scan"])

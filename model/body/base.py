@@ -16,6 +16,7 @@ import torch
 from ..ops.lbs import forward_kinematics, rigid_matrix, skin, vertex_rotations
 from ..ops.rotation import axis_angle_to_matrix
 from .frozen_format import topology_sha256
+from .pose import BODY_FIELDS, FACE_FIELDS, check_pose_fields
 
 
 @dataclass
@@ -54,6 +55,15 @@ class BodyModel(torch.nn.Module):
     @property
     def num_expression(self) -> int:
         return 0
+
+    @property
+    def face_joints(self) -> bool:
+        """Whether the body has SMPL-X's jaw and eye joints (so ``jaw_pose``/``leye_pose``/``reye_pose`` act)."""
+        return False
+
+    def pose_fields(self) -> tuple[str, ...]:
+        """The SMPL-X rotation/translation fields that drive this body (see :mod:`closet.model.body.pose`)."""
+        return BODY_FIELDS + (FACE_FIELDS if self.face_joints else ())
 
     def topology_hash(self) -> str:
         """sha256 over the vertex count, the faces and the joint tree: two models with the same hash can
@@ -142,11 +152,8 @@ class BodyModel(torch.nn.Module):
 
     def forward_pose(self, pose) -> BodyOutput:
         """Convenience: an :class:`~closet.model.body.pose.SMPLXPose` (numpy) -> :class:`BodyOutput`."""
+        check_pose_fields(pose, self.pose_fields(), self.name, self.num_betas, self.num_expression)
         t = {k: torch.as_tensor(v, dtype=self.rest_vertices.dtype) for k, v in pose.as_dict().items()}
-        if t["betas"].shape[1] and not self.num_betas:
-            raise ValueError(f"body model {self.name!r} has no shape parameters (betas)")
-        if t["expression"].shape[1] and not self.num_expression:
-            raise ValueError(f"body model {self.name!r} has no expression parameters")
         return self.forward_smplx(
             t["global_orient"], t["body_pose"], t["left_hand_pose"], t["right_hand_pose"], t["transl"],
             t["betas"] if t["betas"].shape[1] else None, t["expression"] if t["expression"].shape[1] else None,

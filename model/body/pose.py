@@ -41,8 +41,38 @@ AMASS_SLICES = {
 }
 
 
+#: the SMPL-X fields that drive every body model (rotations of the body and hands, and the translation)
+BODY_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
+#: the SMPL-X fields of the face joints; bodies without jaw and eye joints (SMPL-H, SMPL, Anny) have none
+FACE_FIELDS: tuple[str, ...] = ("jaw_pose", "leye_pose", "reye_pose")
+
+
 class PoseError(ValueError):
     """A pose that cannot be used; the message names the field and the problem."""
+
+
+def check_pose_fields(pose: SMPLXPose, accepted: tuple[str, ...] | list[str] | set[str], body_name: str,
+                      num_betas: int, num_expression: int = 0) -> None:
+    """Refuse the fields of ``pose`` that a body cannot take, rather than dropping them.
+
+    Args:
+        pose: the parsed pose.
+        accepted: the rotation fields the body is driven by (``FACE_FIELDS`` only where it has those joints).
+        body_name: for the message; ``num_betas``/``num_expression``: how many the body takes.
+    Raises:
+        PoseError naming the first offending field. A face field of all zeros is accepted everywhere
+        (it does nothing), so full SMPL-X parameter sets with a neutral face work on every body.
+    """
+    for name in FACE_FIELDS:
+        if name not in accepted and np.any(getattr(pose, name) != 0):
+            raise PoseError(f"{name}: body {body_name!r} has no jaw or eye joints, so a nonzero {name} cannot be "
+                            "applied; omit it or send zeros (SMPL-X bodies take it)")
+    if pose.betas.shape[1] > num_betas:
+        what = "has no shape parameters" if num_betas == 0 else f"takes at most {num_betas}"
+        raise PoseError(f"betas: {pose.betas.shape[1]} given; body {body_name!r} {what}")
+    if pose.expression.shape[1] > num_expression:
+        what = "has no expression parameters" if num_expression == 0 else f"takes at most {num_expression}"
+        raise PoseError(f"expression: {pose.expression.shape[1]} given; body {body_name!r} {what}")
 
 
 @dataclass

@@ -7,7 +7,7 @@ Our own implementation of the published model (no dependency on the non-commerci
     v_posed  = v_shaped + posedirs^T (vec(R_1..R_{J-1}) - vec(I))        (pose correctives)
     v        = LBS(v_posed, weights, FK(R, J_rest)) + transl
 
-Keys (SPEC §4): ``v_template (V,3)``, ``f (F,3)``, ``shapedirs (V,3,S[+E])``, ``posedirs (V,3,9(J-1))``,
+Keys: ``v_template (V,3)``, ``f (F,3)``, ``shapedirs (V,3,S[+E])``, ``posedirs (V,3,9(J-1))``,
 ``J_regressor (J,V)``, ``weights (V,J)``, ``kintree_table (2,J)``, and for SMPL-X/H
 ``hands_meanl/r (45,)`` (added to the hand poses unless ``flat_hand_mean``).
 """
@@ -107,6 +107,10 @@ class SMPLFamilyBody(BodyModel):
     @property
     def num_expression(self) -> int:
         return self._num_expression
+
+    @property
+    def face_joints(self) -> bool:
+        return self.kind == "smplx"
 
     def shaped(self, betas=None, expression=None):
         v = self.v_template[None]

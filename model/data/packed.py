@@ -2,8 +2,8 @@
 
 Keys POP's loaders read (and all that real ReSynth/CAPE packed files are guaranteed to have here):
 
-* ``body_verts (V,3)`` float32: the posed minimal body, metres, pelvis at the origin, global
-  orientation removed;
+* ``body_verts (V,3)`` float32: the posed minimal body, metres, in the canonical frame the network
+  sees (pelvis at the origin, global orientation removed; :mod:`closet.model.ops.canonical`);
 * ``vtransf (V,3,3)`` float32: per-vertex LBS rotations (``sum_j w_vj R_j``) in that same frame;
 * ``scan_pc (M,3)``, ``scan_n (M,3)`` float32: ground-truth points and unit normals in that frame;
 * ``scan_name``: the frame id (a string).
@@ -23,8 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..body.pose import BODY_FIELDS
+
 POP_KEYS: tuple[str, ...] = ("body_verts", "vtransf", "scan_pc", "scan_n", "scan_name")
-POSE_KEYS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
+POSE_KEYS: tuple[str, ...] = BODY_FIELDS
 EXTRA_KEYS: tuple[str, ...] = ("scan_labels", "garment_verts", "body_model", "pelvis") + POSE_KEYS
 SPLITS: tuple[str, ...] = ("train", "test", "val")
 

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..body.pose import BODY_FIELDS
+from ..ops.canonical import canonical_body, root_frame, to_canonical, to_world
 from .cloth import ClothConfig, ClothSolver, frame_stats
 from .garments import GARMENT_NAMES, Garment, build_garment
 from .packed import frame_path, read_frame, safe_name, write_frame
@@ -125,12 +127,6 @@ def _transition(body, first_rot: torch.Tensor, first_transl: torch.Tensor, n: in
     return out.vertices, out.joint_transforms
 
 
-def _canonical(out, t: int):
-    """Root rotation (3,3) and pelvis position (3,) of frame ``t`` (the rigid transform POP removes)."""
-    A0 = out.joint_transforms[t, 0]
-    return A0[:3, :3], out.joints[t, 0]
-
-
 def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir: Path, progress=None) -> dict:
     """Generate (or finish) one clip; returns its statistics. ``progress(n)`` is called per frame."""
     torch.set_num_threads(1)
@@ -156,11 +152,12 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
     with torch.no_grad():
         out = body.forward_pose(job.pose)
         V, A = out.vertices, out.joint_transforms
+        rest_root = body.rest_joints[0]
         init = None
         if start > 0:  # resume from the last written frame's garment
             prev = read_frame(paths[start - 1], ("garment_verts",))["garment_verts"]
-            R, pel = _canonical(out, start - 1)
-            init = (torch.as_tensor(prev, dtype=torch.float32) @ R.T + pel, A[start - 1])
+            R, pel = root_frame(A[start - 1 : start], rest_root)
+            init = (to_world(torch.as_tensor(prev, dtype=torch.float32)[None], R, pel)[0], A[start - 1])
         elif cfg.transition_frames > 0:
             rot0 = body.smplx_to_pose(*[torch.as_tensor(getattr(job.pose, k)[:1], dtype=torch.float32) for k in (
                 "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose")])[0]
@@ -185,23 +182,26 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
                              num_points=cfg.points, seed=frame_seed(cfg.seed, job.name, t))
             st["scan_seconds"] = time.perf_counter() - t0
             st["covered_fraction"] = scan.info["covered_fraction"]
-            R, pel = _canonical(out, t)
-            Rn = R.numpy().astype(np.float64)
-            peln = pel.numpy().astype(np.float64)
-            vt = body.vertex_frames(A[t : t + 1])[0].numpy().astype(np.float64)
-            pose = {k: getattr(job.pose, k)[t] for k in ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")}
+            # POP's canonical frame (closet.model.ops.canonical), in float64 so that storing adds no error
+            cv, cA, R, pel = canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double())
+            vt = body.vertex_frames(cA.float())[0].numpy().astype(np.float64)
+
+            def canon(x: np.ndarray, origin: torch.Tensor | None = pel) -> np.ndarray:
+                return to_canonical(torch.as_tensor(x, dtype=torch.float64)[None], R, origin)[0].numpy()
+
+            pose = {k: getattr(job.pose, k)[t] for k in BODY_FIELDS}
             write_frame(
                 paths[t],
-                body_verts=(V[t].numpy() - peln) @ Rn,
-                vtransf=np.einsum("ji,vjk->vik", Rn, vt),
-                scan_pc=(scan.points - peln) @ Rn,
-                scan_n=scan.normals @ Rn,
+                body_verts=cv[0].numpy(),
+                vtransf=vt,
+                scan_pc=canon(scan.points),
+                scan_n=canon(scan.normals, None),
                 scan_name=names[t],
                 scan_labels=scan.labels,
-                garment_verts=(x.numpy() - peln) @ Rn,
+                garment_verts=canon(x.numpy()),
                 body_model=cfg.body,
                 pose=pose,
-                pelvis=peln,
+                pelvis=pel[0].numpy(),
                 compress=cfg.compress,
             )
             per_frame.append(st)

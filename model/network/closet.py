@@ -1,6 +1,6 @@
 """The CloSET network (CVPR 2023): continuous surface features + explicit template decomposition.
 
-Data flow for one frame (paper Sec. 3; symbols as in SPEC §1):
+Data flow for one frame (paper Sec. 3; symbols as in docs/method.md, whose canonical frame every input here is in):
 
 1. ``phi_g(v) = F_g(phi_gc)`` - garment features on the template vertices, from the learned per-outfit
    garment code ``phi_gc (V, 64)`` through the smaller PointNet++ ``F_g``; pose independent.
@@ -27,14 +27,13 @@ the rest template's unit vertex normal at the query point to the garment branch'
 ``n_g <- n_body(p^t) + D_g(...)_n``, and zero-initialises both normal output layers, so training starts
 from ``normalize(T n_body)`` (the posed body's normal: frames ``T`` are the skinning rotations) and
 the heads learn a residual. ``normal_prior_space="posed"`` instead adds the posed mesh's own (smooth,
-area-weighted) normal in world axes, ``n = normalize(n_body^u(p) + T n_local)``: exact where the skinned
+area-weighted) normal in the network's (canonical) axes, ``n = normalize(n_body^u(p) + T n_local)``: exact where the skinned
 rest normal is only approximate (bent joints; ``T`` is a blend of rotations), computed per pose with
-gathers (:func:`closet.model.ops.mesh.vertex_normals` with an incidence table) so that it exports. Reason, measured on the default skirt (unseen motions, normal discrepancy in
-1e-1): from a random start and 9 epochs of normal loss the heads reached 3.12, worse than the posed body
-itself (1.01), while the paper's 400-epoch schedule gives them 150 epochs; with the prior, 10 epochs
-give 1.46 (1.38 with the trainer's whole-scan normal targets), and 1.27 in the posed space below (the
-skinned rest garment: 1.30). The prior is pose independent, so it is
-baked with the garment branch at export and the exported graphs do not change.
+gathers (:func:`closet.model.ops.mesh.vertex_normals` with an incidence table) so that it exports. Why a
+prior: the normal term is on only for the last part of a schedule, and a short CPU schedule leaves the heads
+too little of it to learn normals from scratch (measured in the README, "The default outfit"). The rest
+prior is pose independent and is baked with the garment branch at export; the posed prior is computed in
+the exported graph for every pose.
 
 Repeated outfits in a batch: when every distinct outfit of the batch appears equally often (always the
 case for outfit-specific training), :meth:`garment_branch` runs the garment encoder and decoder once per

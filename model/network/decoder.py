@@ -1,6 +1,6 @@
 """POP's point decoder (re-implemented from its published description), and the shared MLP block.
 
-Architecture (POP, ICCV 2021, ``ShapeDecoder``; facts from SPEC §3, code not copied):
+Architecture (POP, ICCV 2021, ``ShapeDecoder``; facts from its paper and repository, code not copied):
 
 * a per-point MLP; every hidden layer is ``Linear -> BatchNorm -> Softplus``;
 * trunk: ``C_in -> 256 -> 256 -> 256 -> 256``, then the *input* is concatenated again with the trunk

@@ -10,12 +10,59 @@ rest-to-posed joint transforms ``A_j`` that LBS would have used. We recover them
 
 On meshes posed by LBS (no correctives) the recovered transforms reproduce the vertices to ~1e-6 m; the
 frames are then ``sum_j w_vj R_j`` exactly as for pose-parameter requests (``ops.lbs.vertex_rotations``).
+
+Nothing in the fit says whether the mesh *was* an LBS posing of this body: another body shape, another
+vertex order, noise or pose correctives still give transforms, just wrong ones. :func:`lbs_residual` (the
+LBS reconstruction error of transforms against vertices) is what tells them apart, for recovered and for
+given transforms alike.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy import sparse
+
+
+class FitResidual(NamedTuple):
+    """How far ``sum_j w_vj A_j [r_v;1]`` lies from the given vertices, in metres, per pose: ``rms`` is the
+    root mean square over vertices of the per-vertex distance, ``max`` the largest distance. Arrays ``(B,)``,
+    or 0-d for unbatched input."""
+
+    rms: np.ndarray
+    max: np.ndarray
+
+
+def lbs_residual(posed: np.ndarray, rest: np.ndarray, weights: np.ndarray, joint_transforms: np.ndarray) -> FitResidual:
+    """The LBS reconstruction error of ``joint_transforms`` against ``posed`` (float64).
+
+    Args:
+        posed: ``(B,V,3)`` or ``(V,3)`` posed vertices.
+        rest: ``(V,3)`` rest vertices; ``weights``: ``(V,J)`` skinning weights.
+        joint_transforms: ``(B,J,4,4)`` or ``(J,4,4)`` rest-to-posed transforms ``A_j``.
+    Returns:
+        :class:`FitResidual` of the per-vertex distances ``|| sum_j w_vj A_j [r_v;1] - y_v ||``.
+    """
+    y = np.asarray(posed, np.float64)
+    A = np.asarray(joint_transforms, np.float64)
+    single = y.ndim == 2
+    if single:
+        y, A = y[None], A[None]
+    r = np.asarray(rest, np.float64)
+    W = np.asarray(weights, np.float64)
+    V, J = W.shape
+    if y.shape[1:] != (V, 3) or r.shape != (V, 3) or A.shape != (y.shape[0], J, 4, 4):
+        raise ValueError(f"lbs_residual: vertices {y.shape}, rest {r.shape}, weights {W.shape} and transforms "
+                         f"{A.shape} do not fit together")
+    with np.errstate(over="ignore", invalid="ignore"):
+        T = (W @ A[:, :, :3, :].reshape(A.shape[0], J, 12)).reshape(A.shape[0], V, 3, 4)  # (B,V,3,4)
+        pred = np.einsum("bvij,vj->bvi", T[..., :3], r) + T[..., 3]
+        d2 = ((pred - y) ** 2).sum(-1)  # (B,V)
+        rms, mx = np.sqrt(d2.mean(-1)), np.sqrt(d2.max(-1))
+    rms = np.where(np.isnan(rms), np.inf, rms)  # non-finite transforms fit nothing
+    mx = np.where(np.isnan(mx), np.inf, mx)
+    return FitResidual(rms[0], mx[0]) if single else FitResidual(rms, mx)
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -57,7 +104,8 @@ def recover_joint_transforms(
     iterations: int = 8,
     damping: float = 1e-6,
     tol: float = 1e-7,
-) -> np.ndarray:
+    return_residual: bool = False,
+) -> np.ndarray | tuple[np.ndarray, FitResidual]:
     """Rigid rest-to-posed joint transforms from posed vertices.
 
     Args:
@@ -71,8 +119,12 @@ def recover_joint_transforms(
             8 steps always ran; measured on the full Anny body, 5 now reach the same transforms (steps
             shrink ~10x per iteration: 0.38, 0.05, 7e-4, 2e-6, 2e-8). A residual floor alone stops too
             early: rotations of joints with few vertices barely move them.
+        return_residual: also return the :class:`FitResidual` of the recovered transforms against ``posed``
+            (:func:`lbs_residual`): the fit succeeds on any mesh, and only the residual says whether the mesh
+            was an LBS posing of this body.
     Returns:
-        ``(B,J,4,4)`` (or ``(J,4,4)`` for unbatched input) float64 rigid transforms.
+        ``(B,J,4,4)`` (or ``(J,4,4)`` for unbatched input) float64 rigid transforms, and with
+        ``return_residual`` the residual per pose.
     """
     posed = np.asarray(posed, np.float64)
     single = posed.ndim == 2
@@ -127,4 +179,7 @@ def recover_joint_transforms(
         out[b, :, :3, :3] = R
         out[b, :, :3, 3] = t
         out[b, :, 3, 3] = 1.0
+    if return_residual:
+        res = lbs_residual(posed, rest, W, out)
+        return (out[0], FitResidual(res.rms[0], res.max[0])) if single else (out, res)
     return out[0] if single else out

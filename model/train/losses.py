@@ -9,17 +9,21 @@
   averaged over points *and components* (POP's ``F.l1_loss`` convention, identical to the metric's
   ``normal_l1``); switched on from epoch 250 of 400 (the trainer's schedule is ``TrainConfig.normal_start``,
   a fraction of its epochs; ``LossWeights.normal_start_epoch`` is the paper's number for callers of their own);
-* ``L_rgl = mean ||r||^2 + lambda_pd mean ||r^p||^2 + lambda_gc mean_v ||phi_gc(v)||^2`` with ``r`` the
-  total and ``r^p`` the pose-dependent displacement *in metres* (world axes, ``T s r``; this is POP's
-  ``rgl_len`` on the transformed residual, which is what the weight 2e3 is calibrated for), and the
-  garment-code term the mean over vertices of the squared L2 norm over channels. No data term on the
-  garment template (the paper found it makes templates noisy).
+* ``L_rgl = mean(r^2) + lambda_pd mean((r^p)^2) + lambda_gc mean(phi_gc^2)``, each ``mean`` taken over *every
+  element*: ``r`` and ``r^p (B, M, 3)`` over batch, points and the three components, the garment codes
+  ``phi_gc (B, V, C)`` over batch, vertices and channels. These are POP's definitions (``torch.mean(r**2)``
+  and ``torch.mean(code**2)``), for which the reused weights are calibrated: POP's ``w_rgl = 2e3`` is our
+  ``lambda_rgl`` and its ``w_latent_rgl = 1`` is our ``lambda_rgl x lambda_gc``; the per-point squared norm
+  ``mean_i ||r_i||^2`` would be 3x stronger, the per-vertex ``mean_v ||phi_gc(v)||^2`` C x (``code_dim``,
+  64). ``r`` is the total and ``r^p`` the pose-dependent displacement *in metres* (world axes, ``T s r``;
+  POP's ``rgl_len`` is on the transformed residual too). No data term on the garment template (the paper
+  found it makes templates noisy).
 
 Weights are the paper's: ``lambda_p = 2e4, lambda_n = 0.1, lambda_rgl = 2e3, lambda_pd = 1, lambda_gc = 5e-4``.
 
 Nearest neighbours: exact ``scipy.spatial.cKDTree`` queries on detached float64 copies give the indices
 (no gradient needed for an argmin); the distances are then recomputed in torch with a gather, so
-gradients flow to both point sets. 50K <-> 50K forward + backward takes about 45 ms on this machine.
+gradients flow to both point sets.
 
 Point subsampling for speed: the trainer need not use all points every step. Typical: ``M`` predicted
 points drawn fresh each step with :func:`closet.model.ops.sampling.sample_random` (e.g. 10K-20K instead
@@ -49,7 +53,9 @@ __all__ = [
 
 @dataclass
 class LossWeights:
-    """The paper's loss weights (Supp. "Training") and the normal-loss schedule."""
+    """The paper's loss weights (Supp. "Training") and the normal-loss schedule.
+
+    ``lambda_rgl`` and ``lambda_gc`` weigh the element-wise means of :func:`regularization` (POP's scale)."""
 
     lambda_p: float = 2e4
     lambda_n: float = 0.1
@@ -110,15 +116,16 @@ def normal_loss(pred_n: torch.Tensor, gt_n: torch.Tensor, nn_idx: torch.Tensor) 
 def regularization(
     r: torch.Tensor, r_p: torch.Tensor | None, garment_code: torch.Tensor | None, lambda_pd: float = 1.0, lambda_gc: float = 5e-4
 ) -> torch.Tensor:
-    """``L_rgl = mean_i ||r_i||^2 + lambda_pd mean_i ||r^p_i||^2 + lambda_gc mean_v ||phi_gc(v)||^2``.
+    """``L_rgl = mean(r^2) + lambda_pd mean(r_p^2) + lambda_gc mean(garment_code^2)``, every ``mean`` over all
+    elements of its tensor (POP's ``torch.mean(x**2)``, the scale the paper's weights are calibrated for).
 
     ``r, r_p (B, M, 3)`` (metres; pass ``r_p=None`` to drop the pose term, e.g. without ETD);
     ``garment_code (B, V, C)`` the batch's codes (or None)."""
-    out = (r**2).sum(-1).mean()
+    out = (r**2).mean()
     if r_p is not None and lambda_pd:
-        out = out + lambda_pd * (r_p**2).sum(-1).mean()
+        out = out + lambda_pd * (r_p**2).mean()
     if garment_code is not None and lambda_gc:
-        out = out + lambda_gc * (garment_code**2).sum(-1).mean()
+        out = out + lambda_gc * (garment_code**2).mean()
     return out
 
 
@@ -148,8 +155,10 @@ def closet_loss(
             paper uses whole scans; a 4K subset puts the nearest point ~2 cm away, often on another part
             of the surface). Default: ``gt_points`` / ``gt_normals``.
     Returns:
-        ``(total, terms)`` with detached ``terms``: ``chamfer`` (L_p, m^2), ``normal`` (L_n, 0 when off),
-        ``rgl`` (L_rgl), ``total``.
+        ``(total, terms)`` with ``total = lambda_p L_p + lambda_n L_n + lambda_rgl L_rgl`` and detached
+        ``terms``: ``chamfer`` (L_p, m^2), ``normal`` (L_n, 0 when off), ``rgl`` (the unweighted L_rgl of
+        :func:`regularization`, means over every element, with ``weights.lambda_pd`` and
+        ``weights.lambda_gc`` inside), ``total``.
     """
     w = weights or LossWeights()
     lp, idx_p2g, _ = chamfer_loss(out["points"], gt_points)

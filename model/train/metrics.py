@@ -1,6 +1,6 @@
 """Evaluation metrics as POP computes them: the one module used by training, evaluation and benchmarks.
 
-Definitions (POP's ``test_seen_clo``, SPEC §3; paper Sec. 4 "evaluation"):
+Definitions (POP's ``test_seen_clo``; paper Sec. 4 "evaluation"; docs/method.md):
 
 * ``s2m`` - mean over the **scan** points of the squared distance to the nearest predicted point (m^2);
 * ``m2s`` - mean over the **predicted** points of the squared **point-to-plane** distance to the nearest

@@ -10,8 +10,9 @@ evaluation to keep a CPU step fast; Chamfer terms are means, so their scale does
 
 Outputs in ``out_dir``: ``config.json``, ``log.csv`` (one row per epoch), ``curves.png``, checkpoints
 ``last.pt`` (and ``epoch_XXXX.pt`` every ``save_every``), loadable with ``torch.load(weights_only=True)``.
-Deterministic for a fixed seed (seeded init, data order, query points, scan subsets); ``--resume``
-continues from ``last.pt`` with the same random streams.
+Deterministic for a fixed seed (seeded init, data order, query points, scan subsets, and the load-time
+subsets that cut scans of uneven size to a common one, see :func:`load_frames`); ``--resume`` continues
+from ``last.pt`` with the same random streams.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import csv
 import dataclasses
 import json
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,10 +85,21 @@ def build_network(cfg: TrainConfig, body, num_outfits: int):
     return ClosetModel(ncfg, body.rest_vertices, body.faces)
 
 
-def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1):
+def _frame_rng(seed: int, name: str) -> np.random.Generator:
+    """The generator of one frame's load-time subset, from the seed and the frame id (``outfit/scan_name``;
+    CRC-32, stable across processes), so a frame's subset does not depend on the order of loading."""
+    return np.random.default_rng([int(seed) % 2**64, zlib.crc32(name.encode())])
+
+
+def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, seed: int = 0):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
-    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. Scans are cut to the smallest K.
-    ``stride`` keeps every k-th frame; ``max_frames`` caps the frames kept per outfit."""
+    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. ``stride`` keeps every k-th frame;
+    ``max_frames`` caps the frames kept per outfit.
+
+    Scans of uneven size are cut to the smallest, ``K``, by a random subset of ``K`` points of each larger
+    scan (without replacement, in stored order), drawn from a generator seeded by ``seed`` and the frame's
+    id: the same arguments load the same subsets. Not a prefix: scans are stored ordered by label (skin
+    points first, then garment points), so a prefix would drop the garment points of the larger scans."""
     from ..data.packed import PackedDataset
 
     verts, frames, pts, nrm, oid, names = [], [], [], [], [], []
@@ -104,11 +117,15 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1):
     if not verts:
         raise ValueError(f"no {split} frames for outfits {outfits} under {root}")
     K = min(len(p) for p in pts)
+    for j, name in enumerate(names):
+        if len(pts[j]) > K:
+            sel = np.sort(_frame_rng(seed, name).choice(len(pts[j]), size=K, replace=False))
+            pts[j], nrm[j] = pts[j][sel], nrm[j][sel]
     return {
         "verts": torch.as_tensor(np.stack(verts)),
         "vtransf": torch.as_tensor(np.stack(frames)),
-        "scan": torch.as_tensor(np.stack([p[:K] for p in pts])),
-        "scan_n": torch.as_tensor(np.stack([n[:K] for n in nrm])),
+        "scan": torch.as_tensor(np.stack(pts)),
+        "scan_n": torch.as_tensor(np.stack(nrm)),
         "outfit": torch.as_tensor(oid, dtype=torch.long),
         "names": names,
     }
@@ -125,7 +142,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.body = body if body is not None else load_body_model(cfg.body)
         self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body,
-                                                                    cfg.max_frames, cfg.frame_stride)
+                                                                    cfg.max_frames, cfg.frame_stride, cfg.seed)
         self.model = build_network(cfg, self.body, len(cfg.outfits))
         self.optim = torch.optim.Adam([
             {"params": self.model.network_parameters(), "lr": cfg.lr},
