@@ -138,3 +138,28 @@ def render(
         titles += [f"{names[i]} mesh", f"{names[i]} scan ({len(fr['scan_pc'])} pts)"]
     path = save_png(images, out, titles=titles)
     typer.echo(str(path))
+
+
+@app.command()
+def motion(
+    clip: str = typer.Argument(..., help="A DeepMimic clip name (walk, run, walker/0walk_forward, ...)."),
+    out: Path = typer.Option(..., "--out", "-o", help="The AMASS-style .npz to write."),
+    seconds: float = typer.Option(None, help="Loop the clip for this long, the root travelling on (looping clips)."),
+    fps: float = typer.Option(30.0, help="Frame rate."),
+    y_up: bool = typer.Option(False, "--y-up", help="Write in the body's Y-up world (default: AMASS's Z-up)."),
+) -> None:
+    """Write a motion as an AMASS-style SMPL-X .npz (poses (T,165), trans, mocap_framerate), e.g. a 10 s walk
+    with root travel for `closet animate`."""
+    from closet.model.body.sequence import loop_motion, save_amass
+    from closet.model.data.motions import DEEPMIMIC_CLIPS, load_deepmimic
+
+    if clip not in DEEPMIMIC_CLIPS:
+        raise typer.BadParameter(f"unknown clip {clip!r}; known: {', '.join(DEEPMIMIC_CLIPS)}", param_hint="CLIP")
+    m = load_deepmimic(clip, fps=fps)
+    if seconds is not None:
+        if not m.loop:
+            raise typer.BadParameter(f"{clip} is not a looping clip; omit --seconds", param_hint="--seconds")
+        m = loop_motion(m, seconds)
+    path = save_amass(m, out, z_up=not y_up)
+    typer.echo(json.dumps({"out": str(path), "frames": m.num_frames, "fps": m.fps,
+                           "root_travel_m": round(float(((m.pose.transl[-1] - m.pose.transl[0]) ** 2).sum() ** 0.5), 3)}))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from . import train as train_cmd
+from .animate import animate
 from .body import app as body_app
 from .serve import serve
 
@@ -16,6 +17,7 @@ app.command(name="eval")(train_cmd.evaluate)
 app.command(name="export")(train_cmd.export)
 app.command(name="upgrade-bundle")(train_cmd.upgrade_bundle)
 app.command(name="serve")(serve)
+app.command(name="animate")(animate)
 
 try:  # sub-apps that arrive with later parts of the pipeline
     from .data import app as data_app

@@ -181,9 +181,20 @@ def decode_raw_float32(body: bytes, shape: tuple[int, ...], field: str = "body")
 
 
 def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
+    """An uncompressed ``.npz`` that ``np.load`` reads, with fixed zip timestamps, so that the same arrays
+    always give the same bytes (``np.savez`` stamps the current time)."""
+    import zipfile
+
     buf = io.BytesIO()
-    # ascontiguousarray would turn a 0-d array (a scalar field) into shape (1,)
-    np.savez(buf, **{k: np.ascontiguousarray(v) if np.ndim(v) else np.asarray(v) for k, v in arrays.items()})
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        for k, v in arrays.items():
+            # ascontiguousarray would turn a 0-d array (a scalar field) into shape (1,)
+            a = np.ascontiguousarray(v) if np.ndim(v) else np.asarray(v)
+            member = io.BytesIO()
+            np.lib.format.write_array(member, a, allow_pickle=False)
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o600 << 16
+            zf.writestr(info, member.getvalue())
     return buf.getvalue()
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..body.pose import PoseError, SMPLXPose, parse_pose
-from ..ops.rotation import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_quaternion, quaternion_to_matrix
+from ..body.pose import SMPLXPose
+from ..body.sequence import Motion, load_amass, resample
+from ..ops.rotation import axis_angle_to_matrix, matrix_to_axis_angle, quaternion_to_matrix
 
 __all__ = [
     "Motion",
@@ -83,26 +84,6 @@ _BP = {
     "right_collar": 13, "head": 14, "left_shoulder": 15, "right_shoulder": 16, "left_elbow": 17,
     "right_elbow": 18, "left_wrist": 19, "right_wrist": 20,
 }
-_ROT_FIELDS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose")
-
-
-@dataclass
-class Motion:
-    """A motion clip: ``pose`` holds ``T`` frames of SMPL-X parameters sampled at ``fps`` frames/s."""
-
-    name: str
-    fps: float
-    pose: SMPLXPose
-    loop: bool = False
-
-    @property
-    def num_frames(self) -> int:
-        return self.pose.batch_size
-
-    @property
-    def duration(self) -> float:
-        """Seconds from the first to the last frame."""
-        return (self.num_frames - 1) / self.fps
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -364,52 +345,6 @@ def load_deepmimic(
 # ---------------------------------------------------------------------------------------------------
 # resampling and mirroring (any SMPLXPose sequence)
 # ---------------------------------------------------------------------------------------------------
-def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Quaternion slerp ``(...,4)`` x ``(...,4)`` with weights ``(...,1)``, shortest path."""
-    dot = (q0 * q1).sum(-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot).clip(max=1.0)
-    theta = np.arccos(dot)
-    s = np.sin(theta)
-    near = s < 1e-6
-    s_safe = np.where(near, 1.0, s)
-    a = np.where(near, 1.0 - w, np.sin((1.0 - w) * theta) / s_safe)
-    b = np.where(near, w, np.sin(w * theta) / s_safe)
-    q = a * q0 + b * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
-    """Resample a ``T``-frame sequence from ``src_fps`` to ``dst_fps`` over the same time span.
-
-    Rotations (every axis-angle field) are slerped, ``transl`` and shape/expression are lerped.
-    Returns ``floor((T-1) * dst/src) + 1`` frames, the first at time 0.
-    """
-    if not (src_fps > 0 and dst_fps > 0):
-        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
-    T = pose.batch_size
-    n = int(math.floor((T - 1) * dst_fps / src_fps + 1e-6)) + 1
-    t = np.arange(n) * (src_fps / dst_fps)
-    i0 = np.minimum(np.floor(t).astype(int), T - 1)
-    i1 = np.minimum(i0 + 1, T - 1)
-    w = (t - i0)[:, None]
-    out: dict[str, np.ndarray] = {}
-    for k, v in pose.as_dict().items():
-        v64 = v.astype(np.float64)
-        if k in _ROT_FIELDS and not v.any():  # all-zero rotations (hands, face) stay zero
-            out[k] = np.zeros((n,) + v.shape[1:], np.float32)
-        elif k in _ROT_FIELDS:
-            shp = v64.shape
-            q = matrix_to_quaternion(axis_angle_to_matrix(_t(v64.reshape(T, -1, 3)))).numpy()  # (T,J,4)
-            qi = _slerp(q[i0], q[i1], w[:, :, None])
-            aa = matrix_to_axis_angle(quaternion_to_matrix(_t(qi))).numpy()
-            out[k] = aa.reshape((n,) + shp[1:]).astype(np.float32)
-        else:
-            out[k] = ((1.0 - w.reshape((n,) + (1,) * (v.ndim - 1))) * v64[i0]
-                      + w.reshape((n,) + (1,) * (v.ndim - 1)) * v64[i1]).astype(np.float32)
-    return SMPLXPose(**out)
-
-
 _MIRROR_PAIRS = [(_BP[f"left_{j}"], _BP[f"right_{j}"]) for j in ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "wrist")]
 
 
@@ -437,82 +372,6 @@ def mirror_pose(pose: SMPLXPose) -> SMPLXPose:
 # ---------------------------------------------------------------------------------------------------
 # AMASS-style sequences
 # ---------------------------------------------------------------------------------------------------
-_AMASS_POSE_KEYS = ("poses", "trans", "transl", "global_orient", "body_pose", "left_hand_pose", "right_hand_pose",
-                    "jaw_pose", "leye_pose", "reye_pose")
-
-
-def load_amass(
-    path: str | Path,
-    fps: float | None = None,
-    *,
-    z_up: bool = True,
-    with_betas: bool = False,
-    pelvis: Sequence[float] | None = None,
-) -> Motion:
-    """Read an AMASS-style SMPL-X (``poses (T,165)``) or SMPL-H (``(T,156)``) ``.npz`` sequence.
-
-    Args:
-        path: ``.npz`` with ``poses`` + ``trans`` (+ ``mocap_frame_rate`` or ``mocap_framerate``), or named
-            SMPL-X fields (``global_orient (T,3)``, ``body_pose (T,63|T,21,3)``, ..., ``transl``/``trans``).
-            Other keys (``gender``, ``dmpls``, ...) are ignored.
-        fps: resample to this rate; None keeps the file's rate. A file without a rate needs ``fps`` (it is
-            then taken as the file's own rate, no resampling).
-        z_up: the file's world is Z-up (AMASS): rotate root orientation and translation by -90 deg about X
-            so +Z becomes +Y.
-        with_betas: keep the file's ``betas`` (broadcast to every frame); off by default because the
-            default body has no shape space.
-        pelvis: the body's rest pelvis joint ``(3,)`` (file frame); makes the Z-up rotation exact about the
-            pelvis (``transl' = R (transl + pelvis) - pelvis``); without it ``transl' = R transl``.
-    Returns:
-        :class:`Motion` named after the file stem.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"AMASS sequence not found: {path}")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable .npz ({exc})") from None
-    with z:
-        data = {k: z[k] for k in z.files if k in _AMASS_POSE_KEYS}
-        rate = None
-        for k in ("mocap_frame_rate", "mocap_framerate", "fps"):
-            if k in z.files:
-                rate = float(np.asarray(z[k]).reshape(-1)[0])
-                break
-        betas = np.asarray(z["betas"]) if with_betas and "betas" in z.files else None
-    if not data:
-        raise ValueError(f"{path}: no pose fields; expected 'poses' (T,165|156) + 'trans', or named SMPL-X fields")
-    for k in ("poses", "body_pose"):
-        if k in data and np.ndim(data[k]) not in (2, 3):
-            raise ValueError(f"{path}: '{k}' must be a (T,...) sequence, got shape {list(np.shape(data[k]))}")
-    if betas is not None:
-        data["betas"] = betas.reshape(1, -1) if betas.ndim == 1 else betas
-    try:
-        pose = parse_pose(data)
-    except PoseError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-    if rate is None:
-        if fps is None:
-            raise ValueError(f"{path}: no mocap_frame_rate/mocap_framerate in the file; pass fps")
-        rate = float(fps)
-    if not rate > 0:
-        raise ValueError(f"{path}: frame rate must be positive, got {rate}")
-    if z_up:
-        R = _rot_x(-90.0)
-        pose.global_orient = _mat_to_aa(R[None] @ _aa_to_mat(pose.global_orient.astype(np.float64))).astype(np.float32)
-        t = pose.transl.astype(np.float64)
-        if pelvis is not None:
-            p = np.asarray(pelvis, np.float64).reshape(3)
-            pose.transl = ((t + p) @ R.T - p).astype(np.float32)
-        else:
-            pose.transl = (t @ R.T).astype(np.float32)
-    out_fps = rate
-    if fps is not None and abs(fps - rate) > 1e-6 * rate:
-        pose, out_fps = resample(pose, rate, fps), float(fps)
-    return Motion(name=path.stem, fps=out_fps, pose=pose)
-
-
 # ---------------------------------------------------------------------------------------------------
 # procedural static poses
 # ---------------------------------------------------------------------------------------------------

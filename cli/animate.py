@@ -1,0 +1,88 @@
+"""``closet animate``: clothe a motion sequence with an outfit bundle (resumable, deterministic)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def animate(
+    motion: str = typer.Argument(..., help="AMASS-style SMPL-X .npz (poses/trans or named fields), a posed-vertex "
+                                           "sequence (T,V,3) as .npy or .npz ('vertices'), or a DeepMimic clip name "
+                                           "(walk, run, walker/turn_left0, ...)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder; the same command resumes an interrupted run."),
+    outfit: str = typer.Option(None, help="Outfit name among the committed default bundles (default: the first)."),
+    bundle: Path = typer.Option(None, help="A bundle folder (instead of --outfit)."),
+    fps: float = typer.Option(30.0, help="Frame rate of the output (the motion is resampled); 0 keeps the file's."),
+    num_points: int = typer.Option(10_000, help="Points per frame (at most the bundle's maximum)."),
+    format: list[str] = typer.Option(["npz"], "--format", "-f", help="Sequence outputs, repeatable: npz (T,M,3), pc2 "
+                                                                    "(point cache), glb (animated glTF), ply (per frame)."),
+    mesh: bool = typer.Option(False, "--mesh", help="Also a Poisson mesh per frame (needs open3d)."),
+    workers: int = typer.Option(1, help="Worker processes (each loads the bundle once)."),
+    executor: str = typer.Option("local", help="local (processes on this machine) or ray."),
+    address: str = typer.Option(None, help="Ray cluster address for --executor ray (default: a local Ray)."),
+    preview: Path = typer.Option(None, help="Render the clothed sequence to this .mp4 or .gif."),
+    y_up: bool = typer.Option(False, "--y-up", help="AMASS-style pose files are already Y-up (default: Z-up, as AMASS)."),
+    max_frames: int = typer.Option(100_000, help="Refuse motions with more frames than this (after resampling)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar with frames/s and ETA."),
+) -> None:
+    """Clothe every frame of a motion and write the sequence: one file per frame while it runs (killed runs
+    continue where they stopped), then the sequence outputs; a JSON summary is printed at the end."""
+    from closet.export.bundle import BundleError, load_bundle
+    from closet.service.animation import FORMATS, AnimateOptions, AnimationError, load_motion, render_preview
+    from closet.service.animation import animate as run
+    from closet.service.settings import resolve_bundle_dirs
+
+    for f in format:
+        if f not in FORMATS:
+            raise typer.BadParameter(f"unknown format {f!r}; choose from {', '.join(FORMATS)}", param_hint="--format")
+    if executor not in ("local", "ray"):
+        raise typer.BadParameter(f"executor must be local or ray, got {executor!r}", param_hint="--executor")
+    try:
+        if bundle is not None:
+            b = load_bundle(bundle)
+        else:
+            bundles = [load_bundle(p) for p in resolve_bundle_dirs([])]
+            names = [x.name for x in bundles]
+            if outfit is not None and outfit not in names:
+                raise typer.BadParameter(f"no default outfit {outfit!r}; have {names}", param_hint="--outfit")
+            b = bundles[names.index(outfit)] if outfit else bundles[0]
+    except (BundleError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--bundle") from None
+    try:
+        m = load_motion(motion, b, fps=fps or None, z_up=not y_up, max_frames=max_frames)
+    except (AnimationError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="MOTION") from None
+    opts = AnimateOptions(num_points=num_points, formats=tuple(dict.fromkeys(format)), mesh=mesh, workers=workers,
+                          executor=executor, address=address)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=m.num_frames, desc=f"animate {m.name} ({b.name})", unit="frame", disable=not progress,
+               dynamic_ncols=True)
+
+    def on_progress(done: int, total: int) -> None:
+        bar.n = done
+        bar.refresh()
+
+    try:
+        st = run(b, m, out, opts, progress=on_progress)
+    except AnimationError as exc:
+        bar.close()
+        typer.echo(f"closet animate: {exc}", err=True)
+        raise typer.Exit(2) from None
+    bar.close()
+    summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "outputs": st.outputs,
+               "stats": st.stats}
+    if preview is not None:
+        try:
+            summary["preview"] = str(render_preview(out, preview))
+        except AnimationError as exc:
+            typer.echo(f"closet animate: {exc}", err=True)
+            raise typer.Exit(2) from None
+    typer.echo(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m closet.cli.animate`
+    typer.run(animate)

@@ -1,0 +1,221 @@
+"""Motion sequences as SMPL-X parameters: the :class:`Motion` holder, resampling, and AMASS-style files.
+
+numpy + scipy only (no torch), so the animation service reads and resamples uploads without the training
+stack. Rotations are SMPL-X axis-angle; resampling slerps them (shortest path) and lerps everything else.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .pose import FACE_FIELDS, PoseError, SMPLXPose, parse_pose
+
+__all__ = ["Motion", "ROTATION_FIELDS", "AMASS_KEYS", "resample", "load_amass", "save_amass", "loop_motion"]
+
+#: the SMPL-X fields that are axis-angle rotations
+ROTATION_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose") + FACE_FIELDS
+#: keys of an AMASS-style ``.npz`` that carry the pose (others, e.g. ``gender``, ``dmpls``, are ignored)
+AMASS_KEYS: tuple[str, ...] = ("poses", "trans", "transl", "global_orient", "body_pose", "left_hand_pose",
+                               "right_hand_pose") + FACE_FIELDS
+
+
+@dataclass
+class Motion:
+    """A motion clip: ``pose`` holds ``T`` frames of SMPL-X parameters sampled at ``fps`` frames/s."""
+
+    name: str
+    fps: float
+    pose: SMPLXPose
+    loop: bool = False
+
+    @property
+    def num_frames(self) -> int:
+        return self.pose.batch_size
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.num_frames - 1) / self.fps
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Quaternion slerp ``(...,4)`` x ``(...,4)`` with weights ``(...,1)``, shortest path."""
+    dot = (q0 * q1).sum(-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot).clip(max=1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    near = s < 1e-6
+    s_safe = np.where(near, 1.0, s)
+    a = np.where(near, 1.0 - w, np.sin((1.0 - w) * theta) / s_safe)
+    b = np.where(near, w, np.sin(w * theta) / s_safe)
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def resample_times(num_frames: int, src_fps: float, dst_fps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where ``floor((T-1) dst/src) + 1`` frames at ``dst_fps`` fall on a ``T``-frame sequence at ``src_fps``:
+    ``i0, i1 (n,)`` the neighbouring source frames and ``w (n,)`` the weight of ``i1``."""
+    if not (src_fps > 0 and dst_fps > 0 and math.isfinite(src_fps) and math.isfinite(dst_fps)):
+        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
+    n = int(math.floor((num_frames - 1) * dst_fps / src_fps + 1e-6)) + 1
+    t = np.arange(n) * (src_fps / dst_fps)
+    i0 = np.minimum(np.floor(t).astype(int), num_frames - 1)
+    i1 = np.minimum(i0 + 1, num_frames - 1)
+    return i0, i1, t - i0
+
+
+def lerp_frames(x: np.ndarray, i0: np.ndarray, i1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Linear interpolation of a ``(T, ...)`` sequence at :func:`resample_times`, in float64."""
+    x = np.asarray(x, np.float64)
+    ww = w.reshape((-1,) + (1,) * (x.ndim - 1))
+    return (1.0 - ww) * x[i0] + ww * x[i1]
+
+
+def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
+    """Resample a ``T``-frame sequence from ``src_fps`` to ``dst_fps`` over the same time span.
+
+    Rotations (every axis-angle field) are slerped, ``transl`` and shape/expression are lerped.
+    Returns ``floor((T-1) * dst/src) + 1`` frames, the first at time 0.
+    """
+    T = pose.batch_size
+    i0, i1, w = resample_times(T, src_fps, dst_fps)
+    n = len(i0)
+    out: dict[str, np.ndarray] = {}
+    for k, v in pose.as_dict().items():
+        if k in ROTATION_FIELDS and not v.any():  # all-zero rotations (hands, face) stay zero
+            out[k] = np.zeros((n,) + v.shape[1:], np.float32)
+        elif k in ROTATION_FIELDS:
+            shp = v.shape
+            q = Rotation.from_rotvec(v.astype(np.float64).reshape(-1, 3)).as_quat().reshape(T, -1, 4)
+            qi = _slerp(q[i0], q[i1], w[:, None, None])
+            out[k] = Rotation.from_quat(qi.reshape(-1, 4)).as_rotvec().reshape((n,) + shp[1:]).astype(np.float32)
+        else:
+            out[k] = lerp_frames(v, i0, i1, w).astype(np.float32)
+    return SMPLXPose(**out)
+
+
+def _rotate_root(pose: SMPLXPose, R: np.ndarray, pelvis: np.ndarray | None) -> SMPLXPose:
+    """Turn the whole sequence by ``R`` about the world origin (or exactly about ``pelvis``)."""
+    go = Rotation.from_matrix(R) * Rotation.from_rotvec(pose.global_orient.astype(np.float64))
+    pose.global_orient = go.as_rotvec().astype(np.float32)
+    t = pose.transl.astype(np.float64)
+    if pelvis is not None:
+        p = np.asarray(pelvis, np.float64).reshape(3)
+        pose.transl = ((t + p) @ R.T - p).astype(np.float32)
+    else:
+        pose.transl = (t @ R.T).astype(np.float32)
+    return pose
+
+
+def load_amass(
+    path: str | Path,
+    fps: float | None = None,
+    *,
+    z_up: bool = True,
+    with_betas: bool = False,
+    pelvis: Sequence[float] | None = None,
+) -> Motion:
+    """Read an AMASS-style SMPL-X (``poses (T,165)``) or SMPL-H (``(T,156)``) ``.npz`` sequence.
+
+    Args:
+        path: ``.npz`` with ``poses`` + ``trans`` (+ ``mocap_frame_rate`` or ``mocap_framerate``), or named
+            SMPL-X fields (``global_orient (T,3)``, ``body_pose (T,63|T,21,3)``, ..., ``transl``/``trans``).
+            Other keys (``gender``, ``dmpls``, ...) are ignored.
+        fps: resample to this rate; None keeps the file's rate. A file without a rate needs ``fps`` (it is
+            then taken as the file's own rate, no resampling).
+        z_up: the file's world is Z-up (AMASS): rotate root orientation and translation by -90 deg about X
+            so +Z becomes +Y.
+        with_betas: keep the file's ``betas`` (broadcast to every frame); off by default because the
+            default body has no shape space.
+        pelvis: the body's rest pelvis joint ``(3,)`` (file frame); makes the Z-up rotation exact about the
+            pelvis (``transl' = R (transl + pelvis) - pelvis``); without it ``transl' = R transl``.
+    Returns:
+        :class:`Motion` named after the file stem.
+    Raises:
+        FileNotFoundError, or ValueError naming the problem (unreadable file, no pose keys, bad shapes, no rate).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"AMASS sequence not found: {path}")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path.name}: not a readable .npz ({exc})") from None
+    if not hasattr(z, "files"):
+        raise ValueError(f"{path.name}: a bare .npy array, not an .npz with named pose fields")
+    try:
+        with z:
+            data = {k: z[k] for k in z.files if k in AMASS_KEYS}
+            rate = None
+            for k in ("mocap_frame_rate", "mocap_framerate", "fps"):
+                if k in z.files:
+                    rate = float(np.asarray(z[k], np.float64).reshape(-1)[0])
+                    break
+            betas = np.asarray(z["betas"]) if with_betas and "betas" in z.files else None
+    except (ValueError, OSError, TypeError, IndexError) as exc:  # object arrays (pickles), corrupt members
+        raise ValueError(f"{path.name}: unreadable field ({exc})") from None
+    if not data:
+        raise ValueError(f"{path.name}: no pose fields; expected 'poses' (T,165|156) + 'trans', or named SMPL-X fields")
+    for k in ("poses", "body_pose"):
+        if k in data and np.ndim(data[k]) not in (2, 3):
+            raise ValueError(f"{path.name}: '{k}' must be a (T,...) sequence, got shape {list(np.shape(data[k]))}")
+    if betas is not None:
+        data["betas"] = betas.reshape(1, -1) if betas.ndim == 1 else betas
+    try:
+        pose = parse_pose(data)
+    except PoseError as exc:
+        raise ValueError(f"{path.name}: {exc}") from None
+    if rate is None:
+        if fps is None:
+            raise ValueError(f"{path.name}: no mocap_frame_rate/mocap_framerate in the file; pass fps")
+        rate = float(fps)
+    if not (rate > 0 and math.isfinite(rate)):
+        raise ValueError(f"{path.name}: frame rate must be positive, got {rate}")
+    if z_up:
+        pose = _rotate_root(pose, Rotation.from_euler("x", -90, degrees=True).as_matrix(), pelvis)
+    out_fps = rate
+    if fps is not None and abs(fps - rate) > 1e-6 * rate:
+        pose, out_fps = resample(pose, rate, fps), float(fps)
+    return Motion(name=path.stem, fps=out_fps, pose=pose)
+
+
+def loop_motion(motion: Motion, seconds: float) -> Motion:
+    """Repeat a looping clip (last frame = first pose, moved) for ``seconds``, carrying the root forward:
+    cycle ``k`` is translated by ``k`` times the clip's horizontal root displacement, so a walk keeps
+    travelling. Frames ``0 .. T-2`` make one period."""
+    T = motion.num_frames
+    if T < 2:
+        raise ValueError(f"{motion.name}: a clip of {T} frame(s) cannot loop")
+    n = int(round(seconds * motion.fps)) + 1
+    period = T - 1
+    idx = np.arange(n) % period
+    k = (np.arange(n) // period).astype(np.float64)
+    pose = SMPLXPose(**{name: np.ascontiguousarray(v[idx]) for name, v in motion.pose.as_dict().items()})
+    d = motion.pose.transl[T - 1].astype(np.float64) - motion.pose.transl[0]
+    d[1] = 0.0  # travel over the ground (Y up), not up or down
+    pose.transl = (pose.transl + k[:, None] * d).astype(np.float32)
+    return Motion(name=f"{motion.name}_{seconds:g}s", fps=motion.fps, pose=pose, loop=False)
+
+
+def save_amass(motion: Motion, path: str | Path, *, z_up: bool = True) -> Path:
+    """Write an AMASS-style SMPL-X ``.npz``: ``poses (T,165)``, ``trans (T,3)``, ``mocap_framerate``,
+    ``gender``; with ``z_up`` in AMASS's Z-up world (what :func:`load_amass` turns back)."""
+    p = motion.pose
+    if z_up:
+        p = _rotate_root(SMPLXPose(**{k: v.copy() for k, v in p.as_dict().items()}),
+                         Rotation.from_euler("x", 90, degrees=True).as_matrix(), None)
+    T = p.batch_size
+    poses = np.concatenate([p.global_orient, p.body_pose.reshape(T, -1), p.jaw_pose, p.leye_pose, p.reye_pose,
+                            p.left_hand_pose.reshape(T, -1), p.right_hand_pose.reshape(T, -1)], 1)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, poses=poses.astype(np.float32), trans=p.transl.astype(np.float32),
+             mocap_framerate=np.float64(motion.fps), gender=np.array("neutral"))
+    return path

@@ -1,0 +1,633 @@
+"""Clothing a moving person: a motion sequence in, a clothed sequence out (onnxruntime + numpy; no torch
+unless a DeepMimic clip is named).
+
+Inputs (:func:`load_motion`):
+
+* AMASS-style SMPL-X ``.npz``: ``poses (T,165)`` or ``(T,156)`` + ``trans`` (+ ``betas``,
+  ``mocap_framerate``), or named SMPL-X fields; Z-up worlds are turned Y-up (``z_up``);
+* posed-vertex sequences ``(T,V,3)`` in the bundle's body topology: a ``.npy``, or an ``.npz`` with a
+  ``vertices`` array (and optionally ``fps``);
+* a DeepMimic clip by name (``walk``, ``walker/turn_left0``, ...; needs the ``synth`` extra).
+
+Everything is resampled to the requested frame rate (rotations slerped, translations and vertices
+lerped; :mod:`closet.model.body.sequence`).
+
+A run (:func:`animate`) writes one file per frame into ``<out>/frames/`` (atomically: a temporary file,
+then a rename), so a run that is killed continues where it stopped and never loses or duplicates a frame.
+Each frame is computed on its own (batch 1, fixed point set), so the result does not depend on how frames
+were spread over workers or interrupted: the same input and options give the same bytes. ``state.json``
+records the run's fingerprint (input digest, options, bundle), and a different run into the same folder
+is refused. When every frame is there the sequence outputs are assembled from the frame files:
+
+* ``sequence.npz``: ``points``/``normals (T,M,3)``, ``fps``, ``times (T,)``; point ``i`` is the same
+  surface sample in every frame (the bundle's fixed query points), so per-point tracks are meaningful;
+* ``sequence.pc2``: a PC2 point cache (Blender, Maya, Houdini, 3ds Max read it);
+* ``sequence.glb``: an animated glTF 2.0 point cloud (one node per frame, shown in turn by a stepped
+  scale animation, which every glTF viewer plays);
+* ``ply/`` per-frame PLY point clouds, and with ``mesh`` per-frame Poisson meshes in ``mesh/``.
+
+Local workers are processes that each load the bundle once; the Ray executor runs the same worker as a
+Ray actor per worker, which writes its frames to the output folder and returns their paths.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..export.bundle import Bundle, load_bundle
+from ..model.body.pose import SMPLXPose, check_pose_fields
+from ..model.body.sequence import lerp_frames, load_amass, resample_times
+from .codecs import encode_glb, encode_npz, encode_ply_points
+
+FORMATS = ("npz", "pc2", "glb", "ply")
+STATE_FILE = "state.json"
+
+
+class AnimationError(ValueError):
+    """A motion or a run that cannot be done; the message says what and where (file, field, frame)."""
+
+
+# =====================================================================================================
+# inputs
+# =====================================================================================================
+@dataclass
+class MotionInput:
+    """A motion to clothe: ``pose`` (``T`` frames of SMPL-X parameters) or ``vertices (T,V,3)`` float32,
+    sampled at ``fps``."""
+
+    name: str
+    fps: float
+    pose: SMPLXPose | None = None
+    vertices: np.ndarray | None = None
+
+    @property
+    def kind(self) -> str:
+        return "pose" if self.pose is not None else "vertices"
+
+    @property
+    def num_frames(self) -> int:
+        return self.pose.batch_size if self.pose is not None else int(self.vertices.shape[0])
+
+    def frame(self, t: int) -> SMPLXPose | np.ndarray:
+        return self.pose[t] if self.pose is not None else self.vertices[t : t + 1]
+
+
+#: how far a motion may travel from the origin (float32 keeps 0.1 mm resolution up to about 1 km)
+MAX_TRAVEL_M = 1000.0
+
+
+def _body_range_error(v: np.ndarray, max_extent: float, first: int = 0) -> str | None:
+    """Why bodies ``(T,V,3)`` are implausible, or None: each must lie within ``max_extent`` m of its own
+    centroid (catches unit errors: millimetres give bodies 1,000x too large) and within ``MAX_TRAVEL_M`` of
+    the origin (a walk may travel, but float32 loses resolution far away)."""
+    c = v.mean(1, keepdims=True)
+    ext = np.abs(v - c).reshape(len(v), -1).max(1)
+    far = np.abs(v).reshape(len(v), -1).max(1)
+    for t in range(len(v)):
+        if ext[t] > max_extent:
+            return (f"frame {first + t}: the body spans {ext[t]:.3g} m from its centre; bodies must lie within "
+                    f"{max_extent:g} m of it (units are metres)")
+        if far[t] > MAX_TRAVEL_M:
+            return f"frame {first + t}: the body reaches {far[t]:.3g} m from the origin (at most {MAX_TRAVEL_M:g} m)"
+    return None
+
+
+def _vertex_motion(name: str, v, fps_file: float | None, fps: float | None, bundle: Bundle, max_abs: float) -> MotionInput:
+    v = np.asarray(v)
+    V = bundle.body.num_vertices
+    if v.dtype.kind not in "fiu" or v.ndim != 3 or v.shape[1:] != (V, 3):
+        raise AnimationError(f"{name}: a vertex sequence must be numbers of shape (T,{V},3) for body "
+                             f"{bundle.body.name!r}, got {v.dtype.str} {list(v.shape)}")
+    if v.shape[0] < 1:
+        raise AnimationError(f"{name}: no frames")
+    with np.errstate(over="ignore", invalid="ignore"):
+        v32 = v.astype(np.float32)
+    bad = np.flatnonzero(~np.isfinite(v32).reshape(len(v32), -1).all(1))
+    if len(bad):
+        raise AnimationError(f"{name}: frame {int(bad[0])} has NaN or infinite coordinates (after float32 conversion)")
+    err = _body_range_error(v32, max_abs)
+    if err:
+        raise AnimationError(f"{name}: {err}")
+    src = fps_file or fps
+    if src is None:
+        raise AnimationError(f"{name}: a vertex sequence has no frame rate; pass fps (or store 'fps' in the .npz)")
+    out_fps = float(src)
+    if fps is not None and abs(fps - src) > 1e-6 * src:
+        i0, i1, w = resample_times(len(v32), src, fps)
+        v32, out_fps = lerp_frames(v32, i0, i1, w).astype(np.float32), float(fps)
+    return MotionInput(name, out_fps, vertices=np.ascontiguousarray(v32))
+
+
+def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *, z_up: bool = True,
+                max_frames: int | None = None, max_abs_coordinate: float = 10.0) -> MotionInput:
+    """Read a motion for ``bundle``'s body (see the module docstring for the accepted inputs).
+
+    Args:
+        source: a file path or a DeepMimic clip name.
+        fps: output frame rate (None: the file's own).
+        z_up: AMASS-style pose files live in a Z-up world (AMASS): turn them Y-up.
+        max_frames: refuse longer motions (after resampling).
+    Raises:
+        AnimationError (a ValueError) naming the file and the problem; FileNotFoundError for a missing file.
+    """
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise AnimationError(f"fps must be a positive number, got {fps}")
+    path = Path(source)
+    name = path.name
+    if path.suffix == ".npy" and path.is_file():
+        try:
+            v = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise AnimationError(f"{name}: not a readable .npy ({exc})") from None
+        m = _vertex_motion(name, v, None, fps, bundle, max_abs_coordinate)
+    elif path.suffix == ".npz" and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                keys = set(z.files)
+                vkey = next((k for k in ("vertices", "verts", "body_vertices") if k in keys), None)
+                v = z[vkey] if vkey else None
+                fps_file = float(np.asarray(z["fps"], np.float64).reshape(-1)[0]) if vkey and "fps" in keys else None
+        except (ValueError, OSError, EOFError, TypeError, IndexError, AttributeError) as exc:
+            raise AnimationError(f"{name}: not a readable .npz ({exc})") from None
+        if v is not None:
+            m = _vertex_motion(name, v, fps_file, fps, bundle, max_abs_coordinate)
+        else:
+            try:
+                mo = load_amass(path, fps=fps, z_up=z_up, with_betas=bundle.body.num_betas > 0)
+            except ValueError as exc:
+                raise AnimationError(str(exc)) from None
+            m = MotionInput(path.stem, mo.fps, pose=mo.pose)
+    elif path.suffix in (".npy", ".npz"):
+        raise FileNotFoundError(f"motion file not found: {path}")
+    else:
+        try:
+            from ..model.data.motions import DEEPMIMIC_CLIPS, load_deepmimic
+        except ImportError as exc:  # pragma: no cover - the synth extra is missing
+            raise AnimationError(f"{source!r} is not a .npz/.npy file; DeepMimic clips by name need the synth extra "
+                                 f"({exc})") from None
+        if str(source) not in DEEPMIMIC_CLIPS:
+            raise AnimationError(f"{source!r}: not a .npz/.npy motion file and not a DeepMimic clip "
+                                 f"({', '.join(DEEPMIMIC_CLIPS)})")
+        mo = load_deepmimic(str(source), fps=fps or 30.0)
+        m = MotionInput(str(source).replace("/", "-"), mo.fps, pose=mo.pose)
+    if m.pose is not None:
+        if m.pose.body_pose.shape[1] != bundle.body.body_joints:
+            raise AnimationError(f"{name}: body_pose has {m.pose.body_pose.shape[1]} joints, body {bundle.body.name!r} "
+                                 f"takes {bundle.body.body_joints}")
+        try:
+            check_pose_fields(m.pose, bundle.body.pose_inputs, bundle.body.name, bundle.body.num_betas)
+        except ValueError as exc:
+            raise AnimationError(f"{name}: {exc}") from None
+    if max_frames is not None and m.num_frames > max_frames:
+        raise AnimationError(f"{name}: {m.num_frames} frames at {m.fps:g} fps; at most {max_frames} are allowed")
+    return m
+
+
+def motion_digest(m: MotionInput) -> str:
+    """sha256 of the resampled motion's arrays (what the frames are computed from)."""
+    h = hashlib.sha256()
+    arrays = m.pose.as_dict() if m.pose is not None else {"vertices": m.vertices}
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode() + str(a.shape).encode() + a.dtype.str.encode() + a.tobytes())
+    h.update(repr(float(m.fps)).encode())
+    return h.hexdigest()
+
+
+# =====================================================================================================
+# one frame
+# =====================================================================================================
+def clothe_frame(bundle: Bundle, motion: MotionInput, t: int, num_points: int, max_abs: float = 10.0,
+                 max_fit_residual: float = 3e-3) -> dict[str, np.ndarray]:
+    """Frame ``t``: ``points``/``normals (M,3)`` and ``body_vertices (V,3)`` float32, and for vertex inputs
+    the joint-transform fit residual ``fit_rms (1,)`` (metres). Raises :class:`AnimationError` for a frame
+    whose body or output is not finite, out of range, or (vertex inputs) not a posing of the bundle's body."""
+    if motion.pose is not None:
+        v, A = bundle.pose_to_body(motion.frame(t))
+        if not (np.isfinite(v).all() and np.isfinite(A).all()):
+            raise AnimationError(f"{motion.name}: frame {t}: the posed body is not finite (check global_orient, "
+                                 "body_pose and transl of that frame)")
+        err = _body_range_error(v, max_abs, first=t)
+        if err:
+            raise AnimationError(f"{motion.name}: {err} (check global_orient, body_pose and transl of that frame)")
+        extra = {}
+    else:
+        v = motion.frame(t)
+        A, fit = bundle.transforms_from_vertices(v)
+        if not float(fit.rms[0]) <= max_fit_residual:
+            raise AnimationError(f"{motion.name}: frame {t}: the joint transforms recovered from the vertices reproduce "
+                                 f"them only to {float(fit.rms[0]):.3g} m RMS (tolerance {max_fit_residual:g} m): not a "
+                                 f"posing of body {bundle.body.name!r} (another shape, vertex order, or not LBS)")
+        extra = {"fit_rms": np.asarray(fit.rms, np.float32).reshape(1)}
+    pts, nrm = bundle.clothe(v, A, num_points)
+    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
+        raise AnimationError(f"{motion.name}: frame {t}: the model produced non-finite points")
+    return {"points": pts[0], "normals": nrm[0], "body_vertices": np.asarray(v[0], np.float32), **extra}
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def frame_path(out: Path, t: int) -> Path:
+    return Path(out) / "frames" / f"{t:06d}.npz"
+
+
+def _read_frame(out: Path, t: int) -> dict[str, np.ndarray]:
+    with np.load(frame_path(out, t), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+# =====================================================================================================
+# runs
+# =====================================================================================================
+@dataclass
+class AnimateOptions:
+    """What a run computes (all of it enters the fingerprint except the executor settings)."""
+
+    num_points: int = 10_000
+    formats: tuple[str, ...] = ("npz",)
+    mesh: bool = False
+    mesh_depth: int = 8
+    max_abs_coordinate: float = 10.0
+    max_fit_residual_m: float = 3e-3
+    workers: int = 1
+    executor: str = "local"  #: "local" | "ray"
+    address: str | None = None  #: Ray cluster address (None: start a local Ray)
+
+    def fingerprint_fields(self) -> dict:
+        d = asdict(self)
+        for k in ("workers", "executor", "address"):
+            d.pop(k)
+        d["formats"] = sorted(d["formats"])
+        return d
+
+
+@dataclass
+class RunState:
+    fingerprint: str
+    frames: int
+    fps: float
+    name: str
+    kind: str
+    num_points: int
+    formats: list[str]
+    mesh: bool
+    done: bool = False
+    outputs: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+
+def run_fingerprint(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> str:
+    blob = json.dumps({"motion": motion_digest(motion), "clothe": bundle.manifest["files"]["clothe.onnx"],
+                       "body": bundle.manifest["files"]["body.onnx"], "options": opts.fingerprint_fields()},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def read_state(out: str | Path) -> RunState | None:
+    p = Path(out) / STATE_FILE
+    if not p.is_file():
+        return None
+    return RunState(**json.loads(p.read_text()))
+
+
+def _write_state(out: Path, st: RunState) -> None:
+    _atomic_write(out / STATE_FILE, json.dumps(asdict(st), indent=1, sort_keys=True).encode())
+
+
+def frames_done(out: str | Path, total: int) -> list[int]:
+    d = Path(out) / "frames"
+    if not d.is_dir():
+        return []
+    have = {int(p.stem) for p in d.glob("[0-9]*.npz") if p.stem.isdigit()}
+    return sorted(t for t in have if t < total)
+
+
+def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], out: Path, opts: AnimateOptions,
+                   on_frame: Callable[[int], None] | None = None, cancelled: Callable[[], bool] | None = None) -> list[str]:
+    """Compute and write the given frames (skipping those already written); returns their paths."""
+    paths = []
+    for t in frames:
+        if cancelled is not None and cancelled():
+            break
+        p = frame_path(out, t)
+        if not p.is_file():
+            f = clothe_frame(bundle, motion, t, opts.num_points, opts.max_abs_coordinate, opts.max_fit_residual_m)
+            if opts.mesh:
+                _write_mesh(out, t, f)
+            _atomic_write(p, encode_npz(f))
+        elif opts.mesh and not (Path(out) / "mesh" / f"{t:06d}.ply").is_file():
+            _write_mesh(out, t, _read_frame(out, t))
+        paths.append(str(p))
+        if on_frame is not None:
+            on_frame(t)
+    return paths
+
+
+def _write_mesh(out: Path, t: int, f: dict) -> None:
+    from . import meshing
+    from .codecs import encode_mesh
+
+    v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=8)
+    _atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", v, faces, n))
+
+
+# ---- workers ----------------------------------------------------------------------------------------
+def _worker_main(args) -> list[str]:
+    """A local worker process: load the bundle once, compute its frames."""
+    bundle_path, motion, frames, out, opts, threads = args
+    bundle = load_bundle(bundle_path, threads=threads)
+    return compute_frames(bundle, motion, frames, Path(out), opts)
+
+
+class _RayFrameWorker:
+    """The Ray actor: one bundle per worker, frames written to the shared output folder, paths returned."""
+
+    def __init__(self, bundle_path: str, threads: int):
+        self.bundle = load_bundle(bundle_path, threads=threads)
+
+    def run(self, motion: MotionInput, frames: list[int], out: str, opts: AnimateOptions) -> list[str]:
+        return compute_frames(self.bundle, motion, frames, Path(out), opts)
+
+
+def _chunks(todo: list[int], workers: int) -> list[list[int]]:
+    """Consecutive frames in chunks small enough that every worker gets several (load balance) and large
+    enough that a chunk's overhead does not matter (at most 32 frames)."""
+    size = max(1, min(32, len(todo) // (4 * workers)))
+    return [todo[i : i + size] for i in range(0, len(todo), size)]
+
+
+def _run_parallel(bundle: Bundle, motion: MotionInput, todo: list[int], out: Path, opts: AnimateOptions,
+                  progress: Callable[[int], None]) -> None:
+    cores = os.cpu_count() or 1
+    threads = max(1, cores // max(1, opts.workers))
+    chunks = _chunks(todo, opts.workers)
+    if opts.executor == "ray":
+        try:
+            import ray
+        except ImportError as exc:
+            raise AnimationError(f"--executor ray needs the ray extra (pip install 'closet[ray]'): {exc}") from None
+        started = False
+        if not ray.is_initialized():
+            ray.init(address=opts.address, num_cpus=None if opts.address else cores, include_dashboard=False,
+                     log_to_driver=False)
+            started = True
+        try:
+            actor = ray.remote(num_cpus=threads)(_RayFrameWorker)
+            workers = [actor.remote(str(bundle.path), threads) for _ in range(opts.workers)]
+            motion_ref = ray.put(motion)
+            pending = {}
+            queue = list(chunks)
+            for w in workers:
+                if queue:
+                    c = queue.pop(0)
+                    pending[w.run.remote(motion_ref, c, str(out), opts)] = (w, c)
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                w, c = pending.pop(ready[0])
+                ray.get(ready[0])
+                progress(len(c))
+                if queue:
+                    c = queue.pop(0)
+                    pending[w.run.remote(motion_ref, c, str(out), opts)] = (w, c)
+        finally:
+            if started:
+                ray.shutdown()
+        return
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    with ProcessPoolExecutor(opts.workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(_worker_main, (str(bundle.path), motion, c, str(out), opts, threads)): c for c in chunks}
+        while futs:
+            finished, _ = wait(list(futs), return_when=FIRST_COMPLETED)
+            for f in finished:
+                c = futs.pop(f)
+                f.result()
+                progress(len(c))
+
+
+def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateOptions,
+            progress: Callable[[int, int], None] | None = None, cancelled: Callable[[], bool] | None = None) -> RunState:
+    """Clothe every frame of ``motion`` into ``out`` and assemble the sequence outputs (resumable).
+
+    ``progress(done, total)`` is called as frames complete; ``cancelled()`` is polled between frames (local,
+    single worker). Raises :class:`AnimationError` when ``out`` holds another run."""
+    out = Path(out)
+    for f in opts.formats:
+        if f not in FORMATS:
+            raise AnimationError(f"unknown format {f!r}; choose from {', '.join(FORMATS)}")
+    if not 1 <= opts.num_points <= bundle.max_points:
+        raise AnimationError(f"num_points must be in [1, {bundle.max_points}] for outfit {bundle.name!r}, got {opts.num_points}")
+    if opts.workers < 1:
+        raise AnimationError(f"workers must be at least 1, got {opts.workers}")
+    if opts.mesh:
+        from . import meshing
+
+        if not meshing.available():
+            raise AnimationError("--mesh needs Poisson reconstruction (open3d), which is not available here")
+    fp = run_fingerprint(bundle, motion, opts)
+    T = motion.num_frames
+    st = read_state(out)
+    if st is not None and st.fingerprint != fp:
+        raise AnimationError(f"{out} holds another run (other input, options or outfit); use another --out or delete it")
+    if st is None:
+        if out.exists() and any(out.iterdir()):
+            raise AnimationError(f"{out} exists and is not an animation folder; use another --out")
+        st = RunState(fp, T, motion.fps, motion.name, motion.kind, opts.num_points, sorted(opts.formats), opts.mesh)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_state(out, st)
+    have = set(frames_done(out, T))
+    todo = [t for t in range(T) if t not in have]
+    done = T - len(todo)
+    if progress:
+        progress(done, T)
+    t0 = time.perf_counter()
+
+    def step(n: int = 1) -> None:
+        nonlocal done
+        done += n
+        if progress:
+            progress(done, T)
+
+    if opts.mesh and not todo:
+        todo_mesh = [t for t in range(T) if not (out / "mesh" / f"{t:06d}.ply").is_file()]
+        compute_frames(bundle, motion, todo_mesh, out, opts)
+    if todo and (opts.workers > 1 or opts.executor == "ray"):
+        _run_parallel(bundle, motion, todo, out, opts, step)
+    elif todo:
+        compute_frames(bundle, motion, todo, out, opts, on_frame=lambda _t: step(), cancelled=cancelled)
+    if len(frames_done(out, T)) < T:  # cancelled
+        return st
+    seconds = time.perf_counter() - t0
+    st.outputs = assemble(out, motion, opts)
+    st.stats = {**sequence_stats(out, T, motion.fps), "compute_seconds_this_run": round(seconds, 3),
+                "frames_this_run": len(todo)}
+    st.done = True
+    _write_state(out, st)
+    return st
+
+
+# =====================================================================================================
+# sequence outputs
+# =====================================================================================================
+def _stack(out: Path, T: int, key: str) -> np.ndarray:
+    return np.stack([_read_frame(out, t)[key] for t in range(T)])
+
+
+def encode_pc2(points: np.ndarray, fps: float, start_frame: float = 0.0) -> bytes:
+    """PC2 point cache: ``POINTCACHE2\\0``, version 1, point count, start frame, sample rate (frames per
+    sample), sample count, then ``(T,M,3)`` little-endian float32."""
+    p = np.ascontiguousarray(points, "<f4")
+    T, M = p.shape[:2]
+    return struct.pack("<12siiffi", b"POINTCACHE2\0", 1, M, float(start_frame), 1.0, T) + p.tobytes()
+
+
+def decode_pc2(blob: bytes) -> np.ndarray:
+    """The ``(T,M,3)`` float32 points of a PC2 file (the inverse of :func:`encode_pc2`)."""
+    sig, ver, M, _start, _rate, T = struct.unpack_from("<12siiffi", blob)
+    if sig != b"POINTCACHE2\0" or ver != 1:
+        raise ValueError("not a PC2 file")
+    return np.frombuffer(blob, "<f4", count=T * M * 3, offset=32).reshape(T, M, 3)
+
+
+def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float) -> bytes:
+    """A glTF 2.0 point-cloud flipbook: node ``t`` holds frame ``t`` and a stepped scale animation shows it
+    (scale 1) only during ``[t/fps, (t+1)/fps)``."""
+    import json as _json
+
+    T = len(points)
+    base = encode_glb([{"positions": points[t], "normals": normals[t], "name": f"frame{t:06d}"} for t in range(T)])
+    # re-open the container to add the animation (times and scales in a second buffer view)
+    jlen = struct.unpack_from("<I", base, 12)[0]
+    gltf = _json.loads(base[20 : 20 + jlen])
+    blen = struct.unpack_from("<I", base, 20 + jlen)[0]
+    blob = bytearray(base[28 + jlen : 28 + jlen + blen])
+    times = (np.arange(T + 1, dtype="<f4") / np.float32(fps))
+    sampler_in = len(gltf["accessors"])
+    for arr, kind in ((times, "SCALAR"),):
+        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": int(arr.nbytes)})
+        blob.extend(arr.tobytes())
+        gltf["accessors"].append({"bufferView": len(gltf["bufferViews"]) - 1, "componentType": 5126, "count": int(arr.shape[0]),
+                                  "type": kind, "min": [float(arr.min())], "max": [float(arr.max())]})
+    channels, samplers = [], []
+    for t in range(T):
+        s = np.zeros((T + 1, 3), "<f4")
+        s[t] = 1.0
+        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": int(s.nbytes)})
+        blob.extend(s.tobytes())
+        gltf["accessors"].append({"bufferView": len(gltf["bufferViews"]) - 1, "componentType": 5126, "count": T + 1,
+                                  "type": "VEC3"})
+        samplers.append({"input": sampler_in, "output": len(gltf["accessors"]) - 1, "interpolation": "STEP"})
+        channels.append({"sampler": t, "target": {"node": t, "path": "scale"}})
+        gltf["nodes"][t]["scale"] = [1.0, 1.0, 1.0] if t == 0 else [0.0, 0.0, 0.0]
+    gltf["animations"] = [{"name": "clothed", "samplers": samplers, "channels": channels}]
+    gltf["buffers"] = [{"byteLength": len(blob)}]
+    js = _json.dumps(gltf, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return b"".join([struct.pack("<4sII", b"glTF", 2, total), struct.pack("<I4s", len(js), b"JSON"), js,
+                     struct.pack("<I4s", len(blob), b"BIN\x00"), bytes(blob)])
+
+
+def assemble(out: Path, motion: MotionInput, opts: AnimateOptions) -> dict[str, str]:
+    """Write the sequence outputs of a finished run from its frame files; returns ``{format: relative path}``."""
+    T = motion.num_frames
+    pts, nrm = _stack(out, T, "points"), _stack(out, T, "normals")
+    outputs: dict[str, str] = {}
+    times = (np.arange(T) / motion.fps).astype(np.float32)
+    if "npz" in opts.formats:
+        _atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(motion.fps),
+                                                        "times": times}))
+        outputs["npz"] = "sequence.npz"
+    if "pc2" in opts.formats:
+        _atomic_write(out / "sequence.pc2", encode_pc2(pts, motion.fps))
+        outputs["pc2"] = "sequence.pc2"
+    if "glb" in opts.formats:
+        _atomic_write(out / "sequence.glb", encode_animated_glb(pts, nrm, motion.fps))
+        outputs["glb"] = "sequence.glb"
+    if "ply" in opts.formats:
+        for t in range(T):
+            _atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t]))
+        outputs["ply"] = "ply/"
+    if opts.mesh:
+        outputs["mesh"] = "mesh/"
+    return outputs
+
+
+def sequence_stats(out: Path, T: int, fps: float) -> dict:
+    """Temporal jitter: mean per-point acceleration magnitude (m/s^2, central second differences at the
+    run's frame rate) of the clothed points and of the body's own vertices, and their ratio."""
+    if T < 3:
+        return {}
+    pts = _stack(out, T, "points").astype(np.float64)
+    body = _stack(out, T, "body_vertices").astype(np.float64)
+
+    def acc(x):
+        return np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1) * fps**2
+
+    a_c, a_b = acc(pts), acc(body)
+    return {"accel_clothed_mean": float(a_c.mean()), "accel_clothed_p95": float(np.percentile(a_c, 95)),
+            "accel_body_mean": float(a_b.mean()), "accel_body_p95": float(np.percentile(a_b, 95)),
+            "accel_ratio": float(a_c.mean() / max(a_b.mean(), 1e-12))}
+
+
+# =====================================================================================================
+# preview
+# =====================================================================================================
+def render_preview(out: str | Path, path: str | Path, size: tuple[int, int] = (360, 480), view: str = "front",
+                   max_points: int = 20_000) -> Path:
+    """Render the finished run in ``out`` to ``.mp4`` (imageio-ffmpeg's bundled ffmpeg) or ``.gif``
+    (Pillow), with one camera framing the whole sequence."""
+    from ..model.viz.render import frame_bounds, render_points
+
+    out, path = Path(out), Path(path)
+    st = read_state(out)
+    if st is None or len(frames_done(out, st.frames)) < st.frames:
+        raise AnimationError(f"{out}: the run is not finished; nothing to preview")
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise AnimationError(f"preview must be .mp4 or .gif, got {path.name}")
+    T = st.frames
+    pts = _stack(out, T, "points")
+    nrm = _stack(out, T, "normals")
+    step = max(1, pts.shape[1] // max_points)
+    bounds = frame_bounds(pts[:, ::step].reshape(-1, 3), view=view)
+    frames = [render_points(pts[t, ::step], "garment", nrm[t, ::step], view=view, size=size, bounds=bounds)
+              for t in range(T)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        ims = [Image.fromarray(f) for f in frames]
+        ims[0].save(tmp, save_all=True, append_images=ims[1:], duration=int(round(1000 / st.fps)), loop=0)
+    else:
+        try:
+            import imageio.v2 as imageio
+        except ImportError as exc:
+            raise AnimationError(f".mp4 previews need the animate extra (pip install 'closet[animate]'): {exc}") from None
+        w = imageio.get_writer(str(tmp), fps=st.fps, codec="libx264", quality=7, macro_block_size=8,
+                               ffmpeg_log_level="error")
+        try:
+            for f in frames:
+                w.append_data(f)
+        finally:
+            w.close()
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,286 @@
+"""Animation: motion inputs, resumable deterministic runs, sequence outputs (npz, PC2, animated GLB, PLY),
+temporal statistics, previews, the CLI (killed with SIGKILL and resumed) and the Ray executor."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_service_http import service_bundle_dir
+
+from closet.export.bundle import load_bundle, read_ply_points
+from closet.model.body.pose import SMPLXPose
+from closet.model.body.sequence import Motion, load_amass, loop_motion, save_amass
+from closet.service.animation import (
+    AnimateOptions,
+    AnimationError,
+    animate,
+    decode_pc2,
+    load_motion,
+    read_state,
+    render_preview,
+    sequence_stats,
+)
+
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    return load_bundle(service_bundle_dir(tmp_path_factory))
+
+
+def _walk(T: int = 9, fps: float = 30.0, seed: int = SEED) -> Motion:
+    """A seeded walking-like motion whose root turns and travels (Y-up)."""
+    rng = np.random.default_rng(seed)
+    p = SMPLXPose.zeros(T)
+    t = np.arange(T) / fps
+    p.body_pose[:, 0, 0] = 0.5 * np.sin(2 * np.pi * t)  # hips swing
+    p.body_pose[:, 1, 0] = -0.5 * np.sin(2 * np.pi * t)
+    p.body_pose[:, 3, 0] = 0.4 * (1 + np.sin(2 * np.pi * t))  # knees
+    p.body_pose += rng.normal(size=p.body_pose.shape).astype(np.float32) * 0.02
+    p.global_orient[:, 1] = 0.3 * t  # turning
+    p.transl[:, 2] = 1.2 * t  # travelling forward
+    return Motion("walk", fps, p)
+
+
+def _amass(tmp_path, T: int = 9, name: str = "walk.npz") -> Path:
+    return save_amass(_walk(T), tmp_path / name)
+
+
+# ---- inputs ------------------------------------------------------------------------------------------
+def test_amass_files_round_trip_and_resample(tmp_path):
+    m = _walk(9)
+    path = save_amass(m, tmp_path / "a.npz")
+    with np.load(path) as z:
+        assert z["poses"].shape == (9, 165) and float(z["mocap_framerate"]) == 30.0
+    back = load_amass(path)  # Z-up on disk, Y-up again after loading
+    for k in ("global_orient", "body_pose", "transl"):
+        np.testing.assert_allclose(getattr(back.pose, k), getattr(m.pose, k), atol=1e-5)
+    half = load_amass(path, fps=15)
+    assert half.num_frames == 5 and half.fps == 15
+    np.testing.assert_allclose(half.pose.transl[2], m.pose.transl[4], atol=1e-5)  # every 2nd frame exactly
+    looped = loop_motion(m, 1.0)
+    assert looped.num_frames == 31
+    d = m.pose.transl[8] - m.pose.transl[0]
+    d[1] = 0
+    np.testing.assert_allclose(looped.pose.transl[8], m.pose.transl[0] + d, atol=1e-6)  # cycle 2 starts moved on
+
+
+def test_load_motion_inputs_and_errors(tmp_path, bundle):
+    V = bundle.body.num_vertices
+    m = load_motion(_amass(tmp_path), bundle, fps=30)
+    assert m.kind == "pose" and m.num_frames == 9
+    verts, _ = bundle.pose_to_body(m.pose)
+    np.save(tmp_path / "v.npy", verts)
+    mv = load_motion(tmp_path / "v.npy", bundle, fps=30)
+    assert mv.kind == "vertices" and mv.vertices.shape == (9, V, 3)
+    np.savez(tmp_path / "v.npz", vertices=verts, fps=np.float32(60))
+    assert load_motion(tmp_path / "v.npz", bundle, fps=30).num_frames == 5  # 60 -> 30 fps
+    np.testing.assert_allclose(load_motion(tmp_path / "v.npz", bundle, fps=30).vertices[1], verts[2], atol=1e-6)
+    cases = {
+        "garbage.npz": (b"not a zip at all", "not a readable .npz"),
+        "shape.npy": (None, re.escape(f"shape (T,{V},3)")),
+        "nan.npy": (None, "frame 3 has NaN"),
+        "mm.npy": (None, "the body spans"),
+    }
+    (tmp_path / "garbage.npz").write_bytes(cases["garbage.npz"][0])
+    np.save(tmp_path / "shape.npy", np.zeros((4, V + 1, 3), np.float32))
+    bad = verts.copy()
+    bad[3, 10] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    np.save(tmp_path / "mm.npy", verts * 1000)  # millimetres
+    for name, (_, msg) in cases.items():
+        with pytest.raises(AnimationError, match=msg):
+            load_motion(tmp_path / name, bundle, fps=30)
+    np.savez(tmp_path / "nofps.npz", vertices=verts)
+    with pytest.raises(AnimationError, match="no frame rate"):
+        load_motion(tmp_path / "nofps.npz", bundle, fps=None)
+    with pytest.raises(AnimationError, match="at most 5 are allowed"):
+        load_motion(_amass(tmp_path), bundle, fps=30, max_frames=5)
+    jaw = _walk(4)
+    jaw.pose.jaw_pose[:] = 0.2
+    with pytest.raises(AnimationError, match="jaw_pose"):
+        load_motion(save_amass(jaw, tmp_path / "jaw.npz"), bundle)
+    with pytest.raises(AnimationError, match="not a DeepMimic clip"):
+        load_motion("no_such_clip", bundle)
+    with pytest.raises(FileNotFoundError):
+        load_motion(tmp_path / "missing.npz", bundle)
+    obj = tmp_path / "pickle.npz"
+    np.savez(obj, vertices=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(AnimationError, match="not a readable .npz"):
+        load_motion(obj, bundle)
+
+
+# ---- runs --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, bundle):
+    tmp = tmp_path_factory.mktemp("anim")
+    m = load_motion(_amass(tmp), bundle, fps=30)
+    out = tmp / "run"
+    st = animate(bundle, m, out, AnimateOptions(num_points=300, formats=("npz", "pc2", "glb", "ply")))
+    return m, out, st
+
+
+def test_run_outputs_match_the_bundle_frame_by_frame(run_dir, bundle):
+    m, out, st = run_dir
+    assert st.done and st.frames == 9 and set(st.outputs) == {"npz", "pc2", "glb", "ply"}
+    with np.load(out / "sequence.npz") as z:
+        pts, nrm, fps = z["points"], z["normals"], float(z["fps"])
+    assert pts.shape == (9, 300, 3) and fps == 30.0
+    for t in (0, 4, 8):  # independent: the bundle called directly on that frame
+        v, A = bundle.pose_to_body(m.pose[t])
+        p, n = bundle.clothe(v, A, 300)
+        np.testing.assert_array_equal(pts[t], p[0])
+        np.testing.assert_array_equal(nrm[t], n[0])
+    np.testing.assert_array_equal(decode_pc2((out / "sequence.pc2").read_bytes()), pts)
+    hdr = struct.unpack_from("<12siiffi", (out / "sequence.pc2").read_bytes())
+    assert hdr[0] == b"POINTCACHE2\0" and hdr[2] == 300 and hdr[5] == 9
+    ply_p, ply_n = read_ply_points(out / "ply" / "000004.ply")
+    np.testing.assert_array_equal(ply_p, pts[4])
+
+
+def test_animated_glb_is_a_playable_flipbook(run_dir):
+    _, out, _ = run_dir
+    blob = (out / "sequence.glb").read_bytes()
+    magic, version, total = struct.unpack_from("<4sII", blob)
+    assert magic == b"glTF" and version == 2 and total == len(blob)
+    jlen = struct.unpack_from("<I", blob, 12)[0]
+    g = json.loads(blob[20 : 20 + jlen])
+    assert len(g["nodes"]) == 9 and len(g["animations"][0]["channels"]) == 9
+    bin_off = 20 + jlen + 8
+    acc = g["accessors"]
+    s = g["animations"][0]["samplers"][4]
+    assert s["interpolation"] == "STEP"
+
+    def read(i, comps):
+        a, v = acc[i], g["bufferViews"][acc[i]["bufferView"]]
+        return np.frombuffer(blob, "<f4", count=a["count"] * comps, offset=bin_off + v["byteOffset"]).reshape(a["count"], comps)
+
+    times, scale = read(s["input"], 1)[:, 0], read(s["output"], 3)
+    np.testing.assert_allclose(times[:3], [0, 1 / 30, 2 / 30], rtol=1e-6)
+    assert (scale[:, 0] > 0).nonzero()[0].tolist() == [4]  # node 4 visible only during frame 4
+    pos = read(g["meshes"][4]["primitives"][0]["attributes"]["POSITION"], 3)
+    with np.load(out / "sequence.npz") as z:
+        np.testing.assert_array_equal(pos, z["points"][4])
+
+
+def test_runs_are_deterministic_resumable_and_refuse_other_runs(run_dir, bundle, tmp_path):
+    m, out, _ = run_dir
+    ref = (out / "sequence.npz").read_bytes()
+    opts = AnimateOptions(num_points=300, formats=("npz", "pc2", "glb", "ply"))
+    # an interrupted run: some frames missing, a stale temporary file, no sequence outputs yet
+    part = tmp_path / "part"
+    animate(bundle, m, part, opts)
+    for t in (2, 5, 6):
+        (part / "frames" / f"{t:06d}.npz").unlink()
+    (part / "sequence.npz").unlink()
+    (part / "frames" / ".000005.npz.123.tmp").write_bytes(b"half a frame")
+    seen = []
+    st = animate(bundle, m, part, opts, progress=lambda d, n: seen.append(d))
+    assert st.stats["frames_this_run"] == 3 and seen[0] == 6 and seen[-1] == 9
+    assert (part / "sequence.npz").read_bytes() == ref
+    assert (part / "sequence.glb").read_bytes() == (out / "sequence.glb").read_bytes()
+    # two workers give the same bytes
+    two = tmp_path / "two"
+    animate(bundle, m, two, AnimateOptions(num_points=300, formats=("npz",), workers=2))
+    assert (two / "sequence.npz").read_bytes() == ref
+    with pytest.raises(AnimationError, match="holds another run"):
+        animate(bundle, m, out, AnimateOptions(num_points=301, formats=("npz",)))
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.txt").write_text("not mine")
+    with pytest.raises(AnimationError, match="not an animation folder"):
+        animate(bundle, m, tmp_path / "other", opts)
+    with pytest.raises(AnimationError, match="num_points must be in"):
+        animate(bundle, m, tmp_path / "n", AnimateOptions(num_points=10**7))
+    with pytest.raises(AnimationError, match="unknown format"):
+        animate(bundle, m, tmp_path / "f", AnimateOptions(formats=("mp3",)))
+
+
+def test_clothing_follows_the_travelling_root(run_dir, bundle):
+    """Root travel and turning are a rigid motion of the whole frame: frame 8 equals frame 8's pose with
+    the root zeroed, moved rigidly (the canonical frame at work in a sequence)."""
+    from scipy.spatial.transform import Rotation
+
+    m, out, _ = run_dir
+    with np.load(out / "sequence.npz") as z:
+        p8 = z["points"][8]
+    still = SMPLXPose(**{k: v.copy() for k, v in m.pose[8].as_dict().items()})  # [8] is a view
+    go, tr = still.global_orient[0].astype(np.float64), still.transl[0].astype(np.float64)
+    still.global_orient[:] = 0
+    still.transl[:] = 0
+    v, A = bundle.pose_to_body(still)
+    p0, _ = bundle.clothe(v, A, 300)
+    j0 = np.asarray(bundle.manifest["canonical"]["rest_root"])
+    R = Rotation.from_rotvec(go).as_matrix()
+    np.testing.assert_allclose(p8, (p0[0] - j0) @ R.T + j0 + tr, atol=1e-4)
+
+
+def test_temporal_statistics_against_a_direct_computation(run_dir):
+    _, out, st = run_dir
+    with np.load(out / "sequence.npz") as z:
+        pts = z["points"].astype(np.float64)
+    acc = np.linalg.norm(pts[2:] - 2 * pts[1:-1] + pts[:-2], axis=-1) * 30.0**2
+    assert st.stats["accel_clothed_mean"] == pytest.approx(acc.mean(), rel=1e-9)
+    assert st.stats == {**sequence_stats(out, 9, 30.0), "compute_seconds_this_run": st.stats["compute_seconds_this_run"],
+                        "frames_this_run": 9}
+    assert 0 < st.stats["accel_ratio"] < 10
+
+
+def test_preview_gif(run_dir, tmp_path):
+    from PIL import Image
+
+    _, out, _ = run_dir
+    path = render_preview(out, tmp_path / "p.gif", size=(120, 160))
+    im = Image.open(path)
+    assert im.n_frames == 9 and im.size == (120, 160)
+    im.seek(4)
+    arr = np.asarray(im.convert("RGB"))
+    assert (arr.min(-1) < 200).mean() > 0.02  # the body is drawn, not a blank frame
+    with pytest.raises(AnimationError, match=".mp4 or .gif"):
+        render_preview(out, tmp_path / "p.avi")
+
+
+# ---- the CLI: SIGKILL mid-run, then the same command again ---------------------------------------------
+def test_cli_resumes_after_sigkill_with_identical_bytes(tmp_path, bundle):
+    motion = save_amass(_walk(40), tmp_path / "walk40.npz")
+    cmd = [sys.executable, "-m", "closet.cli.animate", str(motion), "--bundle", str(bundle.path), "--num-points", "300",
+           "--format", "npz", "--format", "pc2", "--no-progress"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    ref = tmp_path / "ref"
+    subprocess.run(cmd + ["--out", str(ref)], check=True, capture_output=True, env=env, timeout=300)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    t0 = time.time()
+    while time.time() - t0 < 120 and len(list((out / "frames").glob("*.npz")) if (out / "frames").is_dir() else []) < 5:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    written = len(list((out / "frames").glob("*.npz")))
+    assert 5 <= written < 40 and not (out / "sequence.npz").exists(), written
+    r = subprocess.run(cmd + ["--out", str(out)], check=True, capture_output=True, text=True, env=env, timeout=300)
+    summary = json.loads(r.stdout)
+    assert summary["stats"]["frames_this_run"] == 40 - written
+    for name in ("sequence.npz", "sequence.pc2"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes()
+    assert read_state(out).done
+    bad = subprocess.run([sys.executable, "-m", "closet.cli.animate", str(tmp_path / "nope.npz"), "--out",
+                          str(tmp_path / "x"), "--bundle", str(bundle.path)], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "motion file not found" in bad.stderr
+
+
+def test_ray_executor_matches_local(run_dir, bundle, tmp_path):
+    pytest.importorskip("ray")
+    m, out, _ = run_dir
+    st = animate(bundle, m, tmp_path / "ray", AnimateOptions(num_points=300, formats=("npz",), workers=2, executor="ray"))
+    assert st.done
+    assert (tmp_path / "ray" / "sequence.npz").read_bytes() == (out / "sequence.npz").read_bytes()
