@@ -24,6 +24,8 @@ def animate(
     executor: str = typer.Option("local", help="local (processes on this machine) or ray."),
     address: str = typer.Option(None, help="Ray cluster address for --executor ray (default: a local Ray)."),
     preview: Path = typer.Option(None, help="Render the clothed sequence to this .mp4 or .gif."),
+    preview_view: str = typer.Option("front", help="Camera of the preview: front, side, back, left or right "
+                                                   "(it follows the body)."),
     y_up: bool = typer.Option(False, "--y-up", help="AMASS-style pose files are already Y-up (default: Z-up, as AMASS)."),
     max_frames: int = typer.Option(100_000, help="Refuse motions with more frames than this (after resampling)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar with frames/s and ETA."),
@@ -38,6 +40,8 @@ def animate(
     for f in format:
         if f not in FORMATS:
             raise typer.BadParameter(f"unknown format {f!r}; choose from {', '.join(FORMATS)}", param_hint="--format")
+    if preview_view not in ("front", "side", "back", "left", "right"):
+        raise typer.BadParameter(f"unknown view {preview_view!r}", param_hint="--preview-view")
     if executor not in ("local", "ray"):
         raise typer.BadParameter(f"executor must be local or ray, got {executor!r}", param_hint="--executor")
     try:
@@ -77,7 +81,7 @@ def animate(
                "stats": st.stats}
     if preview is not None:
         try:
-            summary["preview"] = str(render_preview(out, preview))
+            summary["preview"] = str(render_preview(out, preview, view=preview_view))
         except AnimationError as exc:
             typer.echo(f"closet animate: {exc}", err=True)
             raise typer.Exit(2) from None

@@ -594,7 +594,8 @@ def sequence_stats(out: Path, T: int, fps: float) -> dict:
 def render_preview(out: str | Path, path: str | Path, size: tuple[int, int] = (360, 480), view: str = "front",
                    max_points: int = 20_000) -> Path:
     """Render the finished run in ``out`` to ``.mp4`` (imageio-ffmpeg's bundled ffmpeg) or ``.gif``
-    (Pillow), with one camera framing the whole sequence."""
+    (Pillow). The camera follows the body (each frame centred on its points) at one zoom for the whole
+    sequence, so a walk that travels metres stays in the picture at a constant scale."""
     from ..model.viz.render import frame_bounds, render_points
 
     out, path = Path(out), Path(path)
@@ -607,8 +608,9 @@ def render_preview(out: str | Path, path: str | Path, size: tuple[int, int] = (3
     pts = _stack(out, T, "points")
     nrm = _stack(out, T, "normals")
     step = max(1, pts.shape[1] // max_points)
-    bounds = frame_bounds(pts[:, ::step].reshape(-1, 3), view=view)
-    frames = [render_points(pts[t, ::step], "garment", nrm[t, ::step], view=view, size=size, bounds=bounds)
+    per = [frame_bounds(pts[t, ::step], view=view) for t in range(T)]
+    half = max(h for _, h in per)
+    frames = [render_points(pts[t, ::step], "garment", nrm[t, ::step], view=view, size=size, bounds=(per[t][0], half))
               for t in range(T)]
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
