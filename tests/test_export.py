@@ -172,3 +172,25 @@ def test_face_poses_are_refused_on_bodies_without_face_joints(exported):
         check_pose_fields(parse_pose({"betas": [1, 2]}), ("global_orient",), "b", 1)
     with pytest.raises(PoseError, match="expression"):
         check_pose_fields(parse_pose({"expression": [1]}), ("global_orient",), "b", 0)
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu", "silu"])
+def test_decoder_activations_export_with_parity(act, tmp_path):
+    from closet.model.network.decoder import make_activation
+
+    body = load_body_model("anny-10pc")
+    torch.manual_seed(SEED)
+    model = ClosetModel(ClosetConfig.small(decoder_activation=act), body.rest_vertices, body.faces).eval()
+    acts = {type(m) for m in model.pose_decoder.modules()}
+    assert type(make_activation(act)) in acts and torch.nn.Softplus not in acts
+    path = export_bundle(model, body, tmp_path / act, outfit=act, num_points=400, seed=1, torchscript=False)
+    bundle = load_bundle(path)
+    v, A = bundle.pose_to_body(SMPLXPose.zeros(1))
+    pts, _ = bundle.clothe(v, A)
+    fi, b = query_points(model.template, model.faces, 400, seed=1)
+    with torch.no_grad():  # zero pose: the canonical frame is a shift by the rest pelvis
+        j0 = body.rest_joints[0]
+        out = model(torch.as_tensor(v) - j0, body.vertex_frames(torch.as_tensor(A)), torch.zeros(1, dtype=torch.long), fi, b)
+    np.testing.assert_allclose(pts, (out["points"] + j0).numpy(), atol=1e-4)
+    with pytest.raises(ValueError, match="unknown activation"):
+        ClosetModel(ClosetConfig.small(decoder_activation="tanh"), body.rest_vertices, body.faces)

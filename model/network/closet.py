@@ -127,6 +127,7 @@ class ClosetConfig:
     norm: str = "bn"  #: encoder norm: "bn" | "gn" | "none"
     decoder_hidden: int = 256
     decoder_norm: str = "bn"
+    decoder_activation: str = "softplus"  #: POP's Softplus; "relu" | "leaky_relu" | "silu" (decoder.ACTIVATIONS)
     pointnet_widths: dict = field(default_factory=lambda: {"local": (64, 64), "global": (64, 128, 1024), "head": (512, 256, 128)})
 
     def to_dict(self) -> dict:
@@ -203,11 +204,12 @@ class ClosetModel(nn.Module):
         else:
             raise ValueError(f"unknown encoder {c.encoder!r} (pointnet2 | pointnet)")
         if c.etd:
-            self.garment_decoder: PopDecoder | None = PopDecoder(c.garment_dim + 3, c.decoder_hidden, norm=c.decoder_norm)
+            self.garment_decoder: PopDecoder | None = PopDecoder(c.garment_dim + 3, c.decoder_hidden, norm=c.decoder_norm,
+                                                               act=c.decoder_activation)
         else:
             self.garment_decoder = None
         pose_dec_in = c.pose_dim + 3 + (c.garment_dim if (c.pose_decoder_garment or not c.etd) else 0)
-        self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm)
+        self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm, act=c.decoder_activation)
         if c.normal_prior_space not in ("rest", "posed"):
             raise ValueError(f"normal_prior_space must be 'rest' or 'posed', got {c.normal_prior_space!r}")
         if c.normal_prior:

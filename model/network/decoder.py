@@ -2,7 +2,8 @@
 
 Architecture (POP, ICCV 2021, ``ShapeDecoder``; facts from its paper and repository, code not copied):
 
-* a per-point MLP; every hidden layer is ``Linear -> BatchNorm -> Softplus``;
+* a per-point MLP; every hidden layer is ``Linear -> BatchNorm -> Softplus`` (the activation is a
+  parameter here: ``ACTIVATIONS``; POP's Softplus is the default);
 * trunk: ``C_in -> 256 -> 256 -> 256 -> 256``, then the *input* is concatenated again with the trunk
   output (DeepSDF-style skip) for layer 5: ``256 + C_in -> 256``;
 * two branches of ``256 -> 256 -> 256 -> 3`` each: the local displacement ``r`` and the unnormalised
@@ -12,11 +13,12 @@ About 0.6M parameters for ``C_in = 132`` (POP's input). Here ``C_in`` is the sur
 query point's *rest-template position* ``p^t`` (3, in metres, raw: the first layer's BatchNorm takes care
 of scale), as in the paper's Eq. 3 ``D(phi(p^t), p^t)``.
 
-Implementation: ``Linear`` on ``(B, M, C)`` - one GEMM per layer, which is the fastest spelling on CPU
-(measured here, 50K x 256 -> 256 on 2 threads: ``Linear`` 73 ms, ``Conv1d(k=1)`` on ``(1, C, M)`` 179 ms)
-and exports to ONNX as ``MatMul``/``Gemm``. Softplus costs about as much as a 256-wide layer's GEMM on
-this CPU (43 ms vs 25 ms for ReLU on the same tensor), so it is ~40% of the decoder's time. :func:`fuse_batchnorm_` folds every eval-mode
-BatchNorm into the preceding ``Linear`` for inference/export.
+Implementation: the points are flattened to one ``(B*M, C)`` matrix, so every layer is one 2D ``Linear``
+(a GEMM; faster on CPU than ``Conv1d(k=1)`` on ``(1, C, M)``), which exports to ONNX as ``Gemm`` and lets
+onnxruntime fuse the bias and the activation into it where it has a fused kernel (ReLU, LeakyReLU);
+Softplus and SiLU are separate elementwise passes over every activation (compared in
+``bench/bench_activation.py``). :func:`fuse_batchnorm_` folds every eval-mode BatchNorm into the preceding
+``Linear`` for inference/export.
 """
 
 from __future__ import annotations
@@ -24,7 +26,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["LinearBlock", "PopDecoder", "fold_batchnorm", "fuse_batchnorm_", "make_norm"]
+__all__ = ["ACTIVATIONS", "LinearBlock", "PopDecoder", "fold_batchnorm", "fuse_batchnorm_", "make_activation", "make_norm"]
+
+#: decoder activations: POP's Softplus, and the ones onnxruntime runs fused or cheaply
+ACTIVATIONS = ("softplus", "relu", "leaky_relu", "silu")
+
+
+def make_activation(kind: str) -> nn.Module:
+    """``"relu"``, ``"softplus"`` (beta 1), ``"leaky_relu"`` (slope 0.01), ``"silu"`` or ``"none"``."""
+    acts = {"relu": lambda: nn.ReLU(inplace=True), "softplus": nn.Softplus, "leaky_relu": lambda: nn.LeakyReLU(0.01),
+            "silu": nn.SiLU, "none": nn.Identity}
+    if kind not in acts:
+        raise ValueError(f"unknown activation {kind!r} ({' | '.join(acts)})")
+    return acts[kind]()
 
 
 def make_norm(kind: str, channels: int) -> nn.Module:
@@ -43,21 +57,14 @@ class LinearBlock(nn.Module):
     """``Linear -> norm -> activation`` on the last dimension of a ``(..., C)`` tensor.
 
     The norm sees the flattened ``(N, C)`` matrix, so BatchNorm statistics are over all points of the
-    batch (POP's and PointNet++'s convention). ``act``: ``"relu"``, ``"softplus"`` or ``"none"``.
+    batch (POP's and PointNet++'s convention). ``act``: see :func:`make_activation`.
     """
 
     def __init__(self, c_in: int, c_out: int, norm: str = "bn", act: str = "relu"):
         super().__init__()
         self.linear = nn.Linear(c_in, c_out, bias=True)
         self.norm = make_norm(norm, c_out)
-        if act == "relu":
-            self.act: nn.Module = nn.ReLU(inplace=True)
-        elif act == "softplus":
-            self.act = nn.Softplus()
-        elif act == "none":
-            self.act = nn.Identity()
-        else:
-            raise ValueError(f"unknown activation {act!r}")
+        self.act = make_activation(act)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.linear(x)
@@ -105,6 +112,7 @@ class PopDecoder(nn.Module):
         branch_layers: hidden layers per branch after the trunk (2 in POP), then the linear output layer.
         norm: ``"bn"`` (POP) | ``"gn"`` | ``"none"``.
         out_dims: output widths of the two branches.
+        act: hidden-layer activation (``ACTIVATIONS``; POP: ``"softplus"``).
     """
 
     def __init__(
@@ -115,10 +123,10 @@ class PopDecoder(nn.Module):
         branch_layers: int = 2,
         norm: str = "bn",
         out_dims: tuple[int, int] = (3, 3),
+        act: str = "softplus",
     ):
         super().__init__()
         self.in_channels = in_channels
-        act = "softplus"
         trunk = [LinearBlock(in_channels, hidden, norm, act)]
         trunk += [LinearBlock(hidden, hidden, norm, act) for _ in range(trunk_layers - 1)]
         self.trunk = nn.Sequential(*trunk)
@@ -129,11 +137,13 @@ class PopDecoder(nn.Module):
         self.out_n = nn.Linear(hidden, out_dims[1])
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # (B*M, C): 2D GEMMs (see the module docstring)
         h = self.trunk(x)
         h = self.skip(torch.cat([h, x], -1))
         r = self.out_r(self.branch_r(h))
         n = self.out_n(self.branch_n(h))
-        return r, n
+        return r.reshape(*lead, r.shape[-1]), n.reshape(*lead, n.shape[-1])
 
     @torch.no_grad()
     def zero_output_(self) -> None:
