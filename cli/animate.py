@@ -28,6 +28,12 @@ def animate(
                                                    "(it follows the body)."),
     y_up: bool = typer.Option(False, "--y-up", help="AMASS-style pose files are already Y-up (default: Z-up, as AMASS)."),
     max_frames: int = typer.Option(100_000, help="Refuse motions with more frames than this (after resampling)."),
+    max_fit_residual_m: float = typer.Option(3e-3, help="Vertex sequences: refuse a frame whose joint-transform fit "
+                                                        "leaves more than this RMS residual (metres)."),
+    max_extent_m: float = typer.Option(10.0, help="Refuse a frame whose body spans more than this from its centre "
+                                                  "(metres; catches unit errors)."),
+    threads: int = typer.Option(0, help="onnxruntime threads per worker (0: all cores for one worker, shared "
+                                        "evenly between several)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar with frames/s and ETA."),
 ) -> None:
     """Clothe every frame of a motion and write the sequence: one file per frame while it runs (killed runs
@@ -46,9 +52,9 @@ def animate(
         raise typer.BadParameter(f"executor must be local or ray, got {executor!r}", param_hint="--executor")
     try:
         if bundle is not None:
-            b = load_bundle(bundle)
+            b = load_bundle(bundle, threads=threads)
         else:
-            bundles = [load_bundle(p) for p in resolve_bundle_dirs([])]
+            bundles = [load_bundle(p, threads=threads) for p in resolve_bundle_dirs([])]
             names = [x.name for x in bundles]
             if outfit is not None and outfit not in names:
                 raise typer.BadParameter(f"no default outfit {outfit!r}; have {names}", param_hint="--outfit")
@@ -56,27 +62,33 @@ def animate(
     except (BundleError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--bundle") from None
     try:
-        m = load_motion(motion, b, fps=fps or None, z_up=not y_up, max_frames=max_frames)
+        m = load_motion(motion, b, fps=fps or None, z_up=not y_up, max_frames=max_frames,
+                        max_abs_coordinate=max_extent_m)
     except (AnimationError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc), param_hint="MOTION") from None
     opts = AnimateOptions(num_points=num_points, formats=tuple(dict.fromkeys(format)), mesh=mesh, workers=workers,
-                          executor=executor, address=address)
-    from tqdm.auto import tqdm
+                          executor=executor, address=address, max_abs_coordinate=max_extent_m,
+                          max_fit_residual_m=max_fit_residual_m, threads=threads)
+    bar = None
+    if progress:  # tqdm only when a bar is shown (the serving image runs jobs without it)
+        from tqdm.auto import tqdm
 
-    bar = tqdm(total=m.num_frames, desc=f"animate {m.name} ({b.name})", unit="frame", disable=not progress,
-               dynamic_ncols=True)
+        bar = tqdm(total=m.num_frames, desc=f"animate {m.name} ({b.name})", unit="frame", dynamic_ncols=True)
 
     def on_progress(done: int, total: int) -> None:
-        bar.n = done
-        bar.refresh()
+        if bar is not None:
+            bar.n = done
+            bar.refresh()
 
     try:
         st = run(b, m, out, opts, progress=on_progress)
     except AnimationError as exc:
-        bar.close()
+        if bar is not None:
+            bar.close()
         typer.echo(f"closet animate: {exc}", err=True)
         raise typer.Exit(2) from None
-    bar.close()
+    if bar is not None:
+        bar.close()
     summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "outputs": st.outputs,
                "stats": st.stats}
     if preview is not None:

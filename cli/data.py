@@ -78,6 +78,24 @@ def _label_colors(labels):
     return cols
 
 
+def _empty_split_message(root: Path, outfit: str, split: str) -> str:
+    """Why ``render`` found nothing: a missing dataset or outfit is a ``--root``/``--outfit`` problem; an
+    existing outfit whose split is empty is a ``--split`` one (e.g. a dataset synthesised from training
+    clips only), and the message says which clips are test clips and which splits do have frames."""
+    from closet.model.data.motions import DEFAULT_TEST_CLIPS
+    from closet.model.data.packed import scan_names
+
+    if not (root / outfit).is_dir():
+        return f"no outfit folder {root / outfit} (check --root and --outfit)"
+    have = {s: len(scan_names(root, outfit, s)) for s in ("train", "test", "val") if (root / outfit / s).is_dir()}
+    found = ", ".join(f"{s}: {n} frames" for s, n in have.items() if n) or "no split has frames"
+    msg = f"the {split!r} split of outfit {outfit!r} under {root} has no frames ({found})."
+    if split == "test":
+        msg += (f" Test frames come from the held-out clips {', '.join(DEFAULT_TEST_CLIPS)} (or `closet data synth "
+                "--test-clips`); synthesise them, or pick another --split.")
+    return msg
+
+
 @app.command()
 def render(
     root: Path = typer.Option(..., help="Dataset root."),
@@ -97,7 +115,7 @@ def render(
 
     names = scan_names(root, outfit, split)
     if not names:
-        raise typer.BadParameter(f"no frames under {root / outfit / split}", param_hint="--root")
+        raise typer.BadParameter(_empty_split_message(root, outfit, split), param_hint="--split")
     sel = np.unique(np.linspace(0, len(names) - 1, min(frames, len(names))).round().astype(int))
     gpath = root / outfit / "garment.npz"
     garment = Garment.load(gpath) if gpath.is_file() else None

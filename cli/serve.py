@@ -46,6 +46,13 @@ def serve(
                                                         "(default: 30)."),
     warmup: bool = typer.Option(None, "--warmup/--no-warmup", help="Run each outfit once before reporting ready "
                                                                   "(default: on)."),
+    jobs: bool = typer.Option(None, "--jobs/--no-jobs", help="Serve the jobs API /v1/jobs (animating motion "
+                                                             "sequences in child processes) (default: on)."),
+    jobs_dir: Path = typer.Option(None, help="Folder the jobs live in, one server per folder (default: "
+                                             "~/.cache/closet/jobs)."),
+    jobs_workers: int = typer.Option(None, help="Jobs run at once, each a child process (default: 1)."),
+    jobs_max_frames: int = typer.Option(None, help="Frames per job after resampling; beyond: 422 (default: 9000)."),
+    jobs_max_queued: int = typer.Option(None, help="Jobs waiting to run; beyond: 429 (default: 16)."),
     log_level: str = typer.Option(None, help="uvicorn/closet log level (default: info)."),
 ) -> None:
     """Serve the outfit bundles over HTTP: POST /v1/outfits/{name}/clothe, the KServe/Triton v2 subset under
@@ -60,7 +67,9 @@ def serve(
             max_batch=max_batch, max_wait_ms=max_wait_ms, max_batch_points=max_batch_points, queue_size=queue_size, request_timeout_s=request_timeout_s,
             onnx_threads=onnx_threads, onnx_spinning=onnx_spinning, blas_threads=blas_threads,
             poisson_depth=poisson_depth, max_fit_residual_m=max_fit_residual_m, api_keys=keys, drain_delay_s=drain_delay_s,
-            shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level)
+            shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level, jobs_enabled=jobs,
+            jobs_dir=jobs_dir, jobs_workers=jobs_workers, jobs_max_frames=jobs_max_frames,
+            jobs_max_queued=jobs_max_queued)
     except ValueError as exc:  # pydantic.ValidationError is a ValueError
         raise typer.BadParameter(str(exc)) from None
     try:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import numpy as np
 
 from ..model.body.frozen_format import read_frozen, topology_sha256
 from ..model.body.pose import BODY_FIELDS, SMPLXPose, check_pose_fields
-from ..model.ops.frames import FitResidual, lbs_residual, recover_joint_transforms
+from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
 
 BUNDLE_FORMAT = "closet-bundle/2"
 #: what the format numbers mean; /1 graphs fed world-space bodies to the network (no canonical frame)
@@ -156,26 +157,40 @@ class Bundle:
         self.threads = threads
         self.spinning = spinning
         self._sessions: dict = {}
+        self._lock = threading.Lock()  # session creation and replacement (warm-up and requests run in threads)
         self._template = None
+        self._recovery: JointRecovery | None = None
 
     # ---- graphs --------------------------------------------------------------------------------
     def configure(self, threads: int = 0, spinning: bool | None = None) -> None:
         """Set the onnxruntime session options; sessions are re-created on their next use."""
-        if (threads, spinning) != (self.threads, self.spinning):
-            self.threads, self.spinning, self._sessions = threads, spinning, {}
+        with self._lock:
+            if (threads, spinning) != (self.threads, self.spinning):
+                self.threads, self.spinning, self._sessions = threads, spinning, {}
+
+    def open_sessions(self) -> None:
+        """Create both onnxruntime sessions now (the service does so at load, before any request or warm-up)."""
+        for graph in ("body", "clothe"):
+            self.session(graph)
 
     def session(self, graph: str):
-        if graph not in self._sessions:
-            import onnxruntime as ort
+        """The onnxruntime session of ``graph``, created once: concurrent first calls (warm-up in one thread,
+        a request in another) wait for the one creation instead of each building their own."""
+        sess = self._sessions.get(graph)
+        if sess is not None:
+            return sess
+        with self._lock:
+            if graph not in self._sessions:
+                import onnxruntime as ort
 
-            opts = ort.SessionOptions()
-            if self.threads:
-                opts.intra_op_num_threads = self.threads
-            if self.spinning is not None:  # busy-waiting worker threads: faster alone, slower on shared cores
-                opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
-            self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
-                                                         providers=["CPUExecutionProvider"])
-        return self._sessions[graph]
+                opts = ort.SessionOptions()
+                if self.threads:
+                    opts.intra_op_num_threads = self.threads
+                if self.spinning is not None:  # busy-waiting worker threads: faster alone, slower on shared cores
+                    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
+                self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
+                                                             providers=["CPUExecutionProvider"])
+            return self._sessions[graph]
 
     def pose_to_body(self, pose: SMPLXPose) -> tuple[np.ndarray, np.ndarray]:
         """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32).
@@ -198,9 +213,17 @@ class Bundle:
         """Posed vertices ``(B,V,3)`` -> joint transforms ``(B,J,4,4)`` float32 and their fit residual per pose
         (see ``ops.frames``). The recovery always yields transforms; only the residual says whether the
         vertices were an LBS posing of this body (not another shape, vertex order or a non-LBS deformation)."""
-        A, res = recover_joint_transforms(vertices, self.rest_vertices, self.weights, self.parents,
-                                          return_residual=True)
+        A, res = self.recovery().recover(vertices, return_residual=True)
         return A.astype(np.float32), res
+
+    def recovery(self) -> JointRecovery:
+        """The body's :class:`~closet.model.ops.frames.JointRecovery` (its pose-independent moments are
+        computed once, on first use)."""
+        if self._recovery is None:
+            with self._lock:
+                if self._recovery is None:
+                    self._recovery = JointRecovery(self.rest_vertices, self.weights, self.parents)
+        return self._recovery
 
     def fit_residual(self, vertices: np.ndarray, joint_transforms: np.ndarray) -> FitResidual:
         """How well given joint transforms ``(B,J,4,4)`` skin this body's rest mesh onto ``vertices (B,V,3)``:

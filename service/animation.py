@@ -269,10 +269,11 @@ class AnimateOptions:
     workers: int = 1
     executor: str = "local"  #: "local" | "ray"
     address: str | None = None  #: Ray cluster address (None: start a local Ray)
+    threads: int = 0  #: onnxruntime threads per worker (0: the cores shared evenly between the workers)
 
     def fingerprint_fields(self) -> dict:
         d = asdict(self)
-        for k in ("workers", "executor", "address"):
+        for k in ("workers", "executor", "address", "threads"):
             d.pop(k)
         d["formats"] = sorted(d["formats"])
         return d
@@ -376,7 +377,7 @@ def _chunks(todo: list[int], workers: int) -> list[list[int]]:
 def _run_parallel(bundle: Bundle, motion: MotionInput, todo: list[int], out: Path, opts: AnimateOptions,
                   progress: Callable[[int], None]) -> None:
     cores = os.cpu_count() or 1
-    threads = max(1, cores // max(1, opts.workers))
+    threads = opts.threads or max(1, cores // max(1, opts.workers))
     chunks = _chunks(todo, opts.workers)
     if opts.executor == "ray":
         try:

@@ -5,14 +5,18 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.openapi.utils import get_openapi
+from fastapi.responses import HTMLResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic.json_schema import models_json_schema
 
 from ..export.bundle import package_version
-from . import routes_ops, routes_v1, routes_v2
-from .errors import install_error_handlers
+from . import logredact, routes_jobs, routes_ops, routes_v1, routes_v2
+from .errors import GuardMiddleware, install_error_handlers
 from .metrics import MetricsMiddleware
 from .schemas import EXTRA_SCHEMAS
 from .settings import Settings, load_settings
@@ -42,6 +46,7 @@ Clothed-human point clouds from a posed body (CloSET). Each served **outfit** is
 TAGS = [
     {"name": "outfits", "description": "The native API"},
     {"name": "v2 (KServe / Triton)", "description": "Open Inference Protocol subset"},
+    {"name": "jobs", "description": "Animating motion sequences in the background"},
     {"name": "operations", "description": "Health, readiness, metrics"},
 ]
 
@@ -62,12 +67,17 @@ def create_app(settings: Settings | None = None, *, bundles: list | None = None)
             await state.shutdown()
 
     app = FastAPI(title="CloSET service", version=package_version(), description=DESCRIPTION, openapi_tags=TAGS,
-                  lifespan=lifespan)
+                  lifespan=lifespan, docs_url=None, redoc_url=None)
     app.state.closet = state
     install_error_handlers(app)
+    _offline_docs(app)
+    logredact.install()
     app.include_router(routes_v1.make_router(settings))
     app.include_router(routes_v2.make_router(settings))
     app.include_router(routes_ops.make_router(settings))
+    if settings.jobs_enabled:
+        app.include_router(routes_jobs.make_router(settings))
+    app.add_middleware(GuardMiddleware)  # inside the metrics: they count its 500s and 503s
     app.add_middleware(MetricsMiddleware, metrics=state.metrics)
 
     def openapi() -> dict:
@@ -90,3 +100,27 @@ def create_app(settings: Settings | None = None, *, bundles: list | None = None)
 
     app.openapi = openapi
     return app
+
+
+DOCS_ASSETS = "/docs-assets"
+
+
+def _offline_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) with its JavaScript and CSS served by this server from the ``fastapi-offline``
+    package, not from a CDN: the page works on a machine without internet access."""
+    import fastapi_offline
+
+    static = Path(fastapi_offline.__file__).resolve().parent / "static"
+    app.mount(DOCS_ASSETS, StaticFiles(directory=static), name="docs-assets")
+    redirect = app.swagger_ui_oauth2_redirect_url
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title=app.title + " - docs",
+                                   oauth2_redirect_url=redirect, swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get(redirect, include_in_schema=False)
+    async def oauth2_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()

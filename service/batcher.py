@@ -119,12 +119,13 @@ class MicroBatcher:
         self._running = 0  # batches being computed
         self._arriving = 0  # announced requests not yet queued (see Arrival)
         self._ewma_s = 0.0  # smoothed seconds per batch, for Retry-After
+        self._pending: set[Job] = set()  # submitted jobs whose caller still waits (see abort)
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
         if self._tasks:
             return
-        self._queue = asyncio.Queue(self.queue_size)
+        self._queue = asyncio.Queue()  # bounded by submit: continuations of admitted requests may exceed it
         self._executor = ThreadPoolExecutor(self.workers, thread_name_prefix=f"closet-{self.name}")
         self._closed = False
         self._tasks = [asyncio.create_task(self._worker(), name=f"{self.name}-worker{i}") for i in range(self.workers)]
@@ -177,21 +178,22 @@ class MicroBatcher:
         return Arrival(self)
 
     async def submit(self, payload: Any, size: int, deadline: float, arrival: Arrival | None = None,
-                     points: int = 0) -> tuple[Any, Job]:
+                     points: int = 0, continuation: bool = False) -> tuple[Any, Job]:
         """Queue one job of ``size`` poses (``points``: poses x output points, for the work cap); returns
-        ``(result, job)`` (``job`` has the timings)."""
+        ``(result, job)`` (``job`` has the timings). A ``continuation`` (a later chunk of a request that was
+        already admitted) is queued even when the queue is full: only new requests get :class:`Overloaded`."""
         try:
             if self._closed or self._queue is None:
                 raise Draining("not accepting work")
             loop = asyncio.get_running_loop()
+            if not continuation and self._queue.qsize() >= self.queue_size:
+                raise Overloaded(self.retry_after())
             job = Job(payload, size, deadline, loop.create_future(), points)
-            try:
-                self._queue.put_nowait(job)
-            except asyncio.QueueFull:
-                raise Overloaded(self.retry_after()) from None
+            self._queue.put_nowait(job)
         finally:
             if arrival is not None:
                 arrival.close()
+        self._pending.add(job)
         try:
             result = await asyncio.wait_for(asyncio.shield(job.future), max(0.0, deadline - loop.time()))
         except TimeoutError:
@@ -202,7 +204,20 @@ class MicroBatcher:
         except asyncio.CancelledError:  # the client went away: skip it if it has not started
             job.abandoned = True
             raise
+        finally:
+            self._pending.discard(job)
         return result, job
+
+    def abort(self) -> int:
+        """Answer every waiting caller now with :class:`Draining` (the server's shutdown timeout is nearly
+        over): queued jobs are then skipped, running ones finish unobserved. Returns how many were waiting."""
+        n = 0
+        for job in list(self._pending):
+            if not job.future.done():
+                job.abandoned = True
+                job.future.set_exception(Draining("shutdown timeout"))
+                n += 1
+        return n
 
     # ---- workers -------------------------------------------------------------------------------
     def _expire(self, job: Job, now: float) -> bool:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import struct
 
 import numpy as np
@@ -119,24 +120,42 @@ def fit_header(fit) -> dict[str, str]:
 # ---- decoding --------------------------------------------------------------------------------------
 
 
+class _ConstantToken(ValueError):
+    pass
+
+
 def _refuse_constant(token: str):
-    raise ValueError(f"{token} is not allowed in JSON input (numbers must be finite)")
+    raise _ConstantToken(f"{token} is not allowed in JSON input (numbers must be finite)")
+
+
+#: integer literals longer than this are read as floats: no integer the API takes is near it, and Python's
+#: int() refuses more than 4,300 digits while float() of hundreds of digits overflows
+_MAX_INT_DIGITS = 30
+
+
+def _parse_int(text: str):
+    # huge literals become inf (or a large float) and are refused later with the usual non-finite message
+    return int(text) if len(text) <= _MAX_INT_DIGITS else float(text)
 
 
 def decode_json(body: bytes):
-    """Parse JSON strictly: NaN/Infinity tokens, invalid UTF-8 and pathological nesting are 400s."""
+    """Parse JSON strictly: NaN/Infinity tokens (422), invalid UTF-8, malformed JSON and pathological nesting
+    (400). Integer literals of any length are read without error (very long ones as floats, see
+    :func:`_parse_int`), so a 400-digit number is the same 422 as ``1e400``."""
     if not body.strip():
         raise ApiError(400, "empty request body", field="body")
     try:
-        return json.loads(body, parse_constant=_refuse_constant)
+        return json.loads(body, parse_constant=_refuse_constant, parse_int=_parse_int)
     except RecursionError:
         raise ApiError(400, "JSON nested too deeply", field="body") from None
     except UnicodeDecodeError:
         raise ApiError(400, "JSON body is not valid UTF-8", field="body") from None
     except json.JSONDecodeError as exc:
         raise ApiError(400, f"malformed JSON: {exc.msg} at line {exc.lineno} column {exc.colno}", field="body") from None
-    except ValueError as exc:  # from _refuse_constant
+    except _ConstantToken as exc:
         raise ApiError(422, str(exc), field="body") from None
+    except ValueError:  # pragma: no cover - nothing else in json.loads raises it; never echo its text
+        raise ApiError(400, "malformed JSON", field="body") from None
 
 
 def decode_npy(body: bytes, field: str = "body") -> np.ndarray:
@@ -151,13 +170,17 @@ def decode_npy(body: bytes, field: str = "body") -> np.ndarray:
         elif version in ((2, 0), (3, 0)):
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
         else:
-            raise ValueError(f"unsupported .npy version {version}")
-    except ValueError as exc:
-        raise ApiError(400, f"not a valid .npy file ({exc})", field=field) from None
+            raise ValueError("unsupported .npy version")
+    except Exception:  # numpy parses the header with ast/tokenize: ValueError, SyntaxError,
+        # tokenize.TokenError, ... all mean a bad header; their text quotes the header, so it is not echoed
+        raise ApiError(400, "not a valid .npy file (bad magic string or header; versions 1.0-3.0 are read)",
+                       field=field) from None
     if dtype.hasobject or dtype.kind != "f" or dtype.itemsize not in (2, 4, 8) or dtype.fields is not None:
-        raise ApiError(422, f"dtype must be float32 (float16/float64 are converted), got {dtype.str}", field=field)
-    count = int(np.prod(shape, dtype=np.int64)) if len(shape) else 1
-    if len(shape) > 4 or count * dtype.itemsize != len(body) - f.tell():
+        raise ApiError(422, f"dtype must be float32 (float16/float64 are converted), got {dtype.str[:16]}", field=field)
+    if len(shape) > 4:
+        raise ApiError(400, f".npy array has {len(shape)} dimensions; (V,3) or (B,V,3) is expected", field=field)
+    count = math.prod(int(s) for s in shape)  # Python ints: a product beyond int64 must not wrap around
+    if count * dtype.itemsize != len(body) - f.tell():
         raise ApiError(400, f".npy data length {len(body) - f.tell()} bytes does not match its header "
                             f"(shape {list(shape)}, {dtype.str})", field=field)
     try:
@@ -169,7 +192,7 @@ def decode_npy(body: bytes, field: str = "body") -> np.ndarray:
 
 def decode_raw_float32(body: bytes, shape: tuple[int, ...], field: str = "body") -> np.ndarray:
     """Raw little-endian float32, row-major; the byte length must equal ``prod(shape) * 4`` exactly."""
-    need = int(np.prod(shape, dtype=np.int64)) * 4
+    need = math.prod(int(s) for s in shape) * 4  # Python ints: no int64 wrap-around
     if len(body) != need:
         dims = "x".join(str(s) for s in shape)
         raise ApiError(400, f"body is {len(body)} bytes; a {dims} little-endian float32 array is {need} bytes",

@@ -6,40 +6,72 @@ well-sampled garment it only opens holes), and always the largest (edge-)connect
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import importlib.util
+import logging
 from functools import lru_cache
 
 import numpy as np
 
 from .errors import ApiError
 
-INSTALL_HINT = ("install the optional mesh extra: `pip install open3d-cpu==0.20.0` (`pip install 'closet[mesh]'`) "
-                "and, on Debian/Ubuntu, `apt-get install -y libusb-1.0-0`")
+log = logging.getLogger("closet.service")
+
+#: for the server log and the operator; never sent to clients (the 501 names no files or commands)
+INSTALL_HINT = "install the optional mesh extra: pip install 'closet[mesh]' (open3d-cpu 0.20 and libusb-package)"
 MIN_DEPTH, MAX_DEPTH = 6, 10
+UNAVAILABLE_MESSAGE = ("output=mesh is not available on this server: its optional Poisson meshing component is not "
+                       "installed or cannot be loaded (the server log says why); ask for points instead")
+
+
+def preload_libusb() -> str | None:
+    """Make ``libusb-1.0.so.0`` loadable for open3d without a system package: when the system has none,
+    load the copy that PyPI's ``libusb-package`` ships, globally (``RTLD_GLOBAL``), so the dynamic linker
+    resolves open3d's dependency on it. Returns the file loaded, ``"system"``, or None when neither exists."""
+    if ctypes.util.find_library("usb-1.0"):
+        return "system"
+    try:
+        import libusb_package
+    except ImportError:
+        return None
+    path = libusb_package.get_library_path() if hasattr(libusb_package, "get_library_path") else None
+    if path is None:
+        return None
+    ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+    return str(path)
 
 
 @lru_cache(maxsize=1)
 def _open3d():
-    """The open3d module, or the reason it cannot be used."""
+    """The open3d module, or the reason it cannot be used (for the log: it names files)."""
     if importlib.util.find_spec("open3d") is None:
         return None, "open3d is not installed"
+    try:
+        preload_libusb()
+    except OSError as exc:  # pragma: no cover - a broken libusb-package install
+        log.warning("loading libusb-package's libusb failed: %s", exc)
     try:
         import open3d
 
         return open3d, None
     except (ImportError, OSError) as exc:  # e.g. libusb-1.0.so.0 missing
-        return None, f"open3d cannot be imported ({exc})"
+        return None, f"open3d is installed but cannot be imported ({exc})"
 
 
 def available() -> bool:
     return _open3d()[0] is not None
 
 
-def require() -> None:
+def unavailable_reason() -> str | None:
+    """Why ``output=mesh`` cannot run here (None when it can), with what to install: for logs and test skips."""
     mod, why = _open3d()
-    if mod is None:
-        raise ApiError(501, f"output=mesh is not available on this server: {why}; {INSTALL_HINT}", field="output",
-                       code="mesh_unavailable")
+    return None if mod is not None else f"{why}; {INSTALL_HINT}"
+
+
+def require() -> None:
+    if _open3d()[0] is None:
+        raise ApiError(501, UNAVAILABLE_MESSAGE, field="output", code="mesh_unavailable")
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray, depth: int = 8, trim_quantile: float = 0.0

@@ -15,17 +15,27 @@ def make_router(settings) -> APIRouter:
     router = APIRouter(tags=["operations"])
     metrics_deps = [] if settings.public_metrics else [Depends(require("metrics"))]
 
-    @router.get("/healthz", response_model=Health, summary="Liveness: the process serves HTTP")
+    @router.get("/healthz", response_model=Health, summary="Liveness: the process serves HTTP (HEAD too)")
     async def healthz() -> dict:
         return {"status": "ok"}
 
     @router.get("/readyz", response_model=Readiness,
-                summary="Readiness: false (503) until warm-up is done, and again while draining",
+                summary="Readiness: false (503) until warm-up is done, and again while draining (HEAD too)",
                 responses={503: {"model": Readiness, "description": "not ready (warming up, draining, warm-up failed)"}})
     async def readyz(state: ServiceState = Depends(get_state)):
         body = {"ready": state.ready, "reason": state.not_ready_reason(),
                 "outfits": {n: o.warm for n, o in state.outfits.items()}}
         return JSONResponse(body, status_code=200 if state.ready else 503)
+
+    # HEAD on the probes (load balancers use it): the same status, no body; not listed in the OpenAPI
+    # document, where it would repeat the GET operations
+    @router.head("/healthz", include_in_schema=False)
+    async def healthz_head() -> Response:
+        return Response(status_code=200, media_type="application/json")
+
+    @router.head("/readyz", include_in_schema=False)
+    async def readyz_head(state: ServiceState = Depends(get_state)) -> Response:
+        return Response(status_code=200 if state.ready else 503, media_type="application/json")
 
     @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
                 dependencies=metrics_deps,

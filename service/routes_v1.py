@@ -76,16 +76,21 @@ def _server_timing(**ms: float) -> str:
     return ", ".join(f"{k};dur={v * 1000:.2f}" for k, v in ms.items() if v is not None)
 
 
-def _point_output_check(fmt: str, batch: int, batched: bool, n: int, V: int, include_body: bool, cap: int) -> None:
+def _point_output_check(fmt: str, batch: int, batched: bool, n: int, V: int, include_body: bool, cap: int,
+                        body_cap: int) -> None:
     if fmt == "ply" and batch > 1:
         raise ApiError(406, f"application/x-ply holds one point cloud; for a batch of {batch} ask for "
                             "application/x-npz or model/gltf-binary", field="accept")
     if fmt == "json":
-        count = batch * (n + (V if include_body else 0))
+        count = batch * n
         if count > cap:
             raise ApiError(406, f"application/json is limited to {cap} output points per request ({count} "
                                 "requested); ask for application/x-npz, application/x-ply or model/gltf-binary, or "
                                 "fewer points (?num_points=)", field="accept")
+        if include_body and batch * V > body_cap:  # the body has its own limit: one full body is 13,718 vertices
+            raise ApiError(406, f"application/json with include_body is limited to {body_cap} body vertices per "
+                                f"request ({batch} x {V} requested); ask for application/x-npz (it always holds "
+                                "body_vertices) or send fewer poses", field="include_body")
 
 
 def fit_arrays(res: ClotheResult, batched: bool) -> dict[str, np.ndarray]:
@@ -142,7 +147,8 @@ def make_router(settings) -> APIRouter:
                            **errors(401, 403, 404, 406, 422)})
     async def get_template(request: Request, name: str = _name(),
                            format: Literal["npz", "ply", "glb", "json"] | None = Query(
-                               None, description="override the Accept header"),
+                               None, description="override the Accept header: npz (application/x-npz), ply "
+                                                 "(application/x-ply), glb (model/gltf-binary) or json"),
                            state: ServiceState = Depends(get_state)) -> Response:
         outfit = state.outfit(name)
         fmt = codecs.negotiate(request.headers.get("accept"), format, POINT_FORMATS, "npz")
@@ -183,7 +189,9 @@ def make_router(settings) -> APIRouter:
                                        description="points per pose, at most the outfit's max_points (default)"),
         output: Literal["points", "mesh"] = Query("points", description="points, or a Poisson mesh of them"),
         format: Literal["npz", "ply", "glb", "json", "obj"] | None = Query(
-            None, description="override the Accept header"),
+            None, description="override the Accept header: npz (application/x-npz), ply (application/x-ply), glb "
+                              "(model/gltf-binary), json (application/json, small results) for points; ply, glb, obj "
+                              "(model/obj) or npz for output=mesh"),
         depth: int | None = Query(None, ge=meshing.MIN_DEPTH, le=meshing.MAX_DEPTH,
                                   description=f"Poisson octree depth (mesh only; default {settings.poisson_depth})"),
         trim: float = Query(0.0, ge=0.0, le=0.5, description="mesh only: drop vertices below this density quantile "
@@ -219,11 +227,13 @@ def make_router(settings) -> APIRouter:
             else:
                 fmt = codecs.negotiate(accept, format, POINT_FORMATS, "npz")
                 _point_output_check(fmt, inp.batch, inp.batched, n, outfit.body.num_vertices, include_body,
-                                    settings.json_max_points)
+                                    settings.json_max_points, settings.json_max_body_vertices)
             media = parse[0] or ""  # vertex inputs are "vertices" in JSON and "body" in binary, as in validation
             field = None if inp.kind == "pose" else \
                 ("vertices" if media in codecs.JSON_TYPES or media.endswith("+json") else "body")
-            res, job = await state.clothe(outfit, ClotheJob(inp, n, field=field), deadline, arrival)
+            cjob = ClotheJob(inp, n, field=field)
+            state.check_work(outfit, cjob)
+            res, job = await state.clothe(outfit, cjob, deadline, arrival)
         headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(job.batch_size), **codecs.fit_header(res.fit)}
         if output == "mesh":
             extra = {"body_vertices": res.body_vertices[0], **fit_arrays(res, False)}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Request
@@ -155,7 +156,7 @@ def parse_infer(raw: bytes, header_len: str | None) -> tuple[dict, dict[str, np.
         if dt not in DTYPES:
             raise ApiError(400, f"{field}: datatype must be FP32 (FP16/FP64 accepted), got {str(dt)[:16]!r}",
                            field=field + ".datatype")
-        count = int(np.prod(shape, dtype=np.int64))
+        count = math.prod(shape)  # Python ints: a shape whose product overflows int64 must not wrap to 0
         params = _params(t, field + ".parameters")
         if "binary_data_size" in params:
             size = params["binary_data_size"]
@@ -243,6 +244,14 @@ def make_router(settings) -> APIRouter:
     async def ready(state: ServiceState = Depends(get_state)):
         return JSONResponse({"ready": state.ready}, status_code=200 if state.ready else 503)
 
+    @router.head("/health/live", include_in_schema=False)
+    async def live_head() -> Response:
+        return Response(status_code=200, media_type="application/json")
+
+    @router.head("/health/ready", include_in_schema=False)
+    async def ready_head(state: ServiceState = Depends(get_state)) -> Response:
+        return Response(status_code=200 if state.ready else 503, media_type="application/json")
+
     async def _metadata(name: str, state: ServiceState, version: str | None = None) -> dict:
         o = state.outfit(name)
         if version is not None and version != MODEL_VERSION:
@@ -307,6 +316,7 @@ def make_router(settings) -> APIRouter:
                                     "(num_points)", field="outputs")
             job_in = ClotheJob(inp, n, field="inputs.body_vertices" if inp.kind == "vertices" else "inputs",
                                transforms_field="inputs.joint_transforms")
+            state.check_work(o, job_in)
             res, job = await state.clothe(o, job_in, deadline, arrival)
         arrays = {"points": res.points, "normals": res.normals, "body_vertices": res.body_vertices}
         if not inp.batched:

@@ -7,15 +7,64 @@ A second signal forces the exit."""
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
 
+import h11
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from . import logredact
 from .settings import Settings
 
 log = logging.getLogger("closet.service")
+
+#: what the HTTP parser refuses before the app sees a request (h11's status hint -> our error code)
+PROTOCOL_ERRORS = {400: "bad_request", 413: "body_too_large", 414: "uri_too_long", 431: "headers_too_large",
+                   505: "http_version_not_supported"}
+PROTOCOL_MESSAGE = ("invalid HTTP request: malformed request line or header (e.g. a NUL byte), a bad or negative "
+                    "Content-Length, or a request line and headers over {limit} bytes")
+
+
+class _HintedConnection(h11.Connection):
+    """h11's connection, remembering the status its last protocol error suggests (431: headers too large)."""
+
+    error_status = 400
+
+    def next_event(self):
+        try:
+            return super().next_event()
+        except h11.RemoteProtocolError as exc:
+            self.error_status = exc.error_status_hint if exc.error_status_hint in PROTOCOL_ERRORS else 400
+            raise
+
+
+class JsonH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with the service's JSON error body for requests the parser refuses (bad or
+    negative ``Content-Length``, oversize request line or headers, NUL in a header): uvicorn's own answer
+    is ``text/plain``. The connection is closed after it, as uvicorn does."""
+
+    def __init__(self, config, server_state, app_state, _loop=None):
+        super().__init__(config, server_state, app_state, _loop)
+        limit = config.h11_max_incomplete_event_size
+        self._event_limit = limit if limit is not None else h11._connection.DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
+        self.conn = _HintedConnection(h11.SERVER, self._event_limit)
+
+    def send_400_response(self, msg: str) -> None:
+        status = getattr(self.conn, "error_status", 400)
+        code = PROTOCOL_ERRORS.get(status, "bad_request")
+        message = PROTOCOL_MESSAGE.format(limit=self._event_limit)
+        body = json.dumps({"error": {"code": code, "message": message, "field": None}}).encode()
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                   (b"connection", b"close")]
+        try:
+            for event in (h11.Response(status_code=status, headers=headers), h11.Data(data=body), h11.EndOfMessage()):
+                self.transport.write(self.conn.send(event))
+        except h11.LocalProtocolError:  # pragma: no cover - a response had already started on this connection
+            pass
+        self.transport.close()
 
 
 class ClosetServer(uvicorn.Server):
@@ -47,14 +96,37 @@ class ClosetServer(uvicorn.Server):
         else:
             self.should_exit = True
 
+    async def shutdown(self, sockets=None) -> None:
+        """uvicorn's shutdown, with the requests still waiting when ``shutdown_timeout_s`` is nearly over
+        answered with the JSON 503 first (``ServiceState.abort_waiting``): uvicorn would cancel them and
+        answer its plain-text 500."""
+        import asyncio
+
+        loop = asyncio.get_running_loop()
+        grace = self.config.timeout_graceful_shutdown
+        handle = None
+        if grace is not None:
+            handle = loop.call_later(max(0.0, grace - ABORT_MARGIN_S), self.closet_state.abort_waiting)
+        try:
+            await super().shutdown(sockets)
+        finally:
+            if handle is not None:
+                handle.cancel()
+
+
+#: how long before uvicorn's graceful-shutdown timeout the waiting requests are answered 503
+ABORT_MARGIN_S = 0.5
+
 
 def build_server(settings: Settings, app=None, **config_kwargs) -> ClosetServer:
     from .app import create_app
 
     app = app if app is not None else create_app(settings)
+    config_kwargs.setdefault("http", JsonH11Protocol)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                             timeout_graceful_shutdown=int(max(1, settings.shutdown_timeout_s)), lifespan="on",
                             proxy_headers=False, server_header=False, **config_kwargs)
+    logredact.install()  # after uvicorn configured its loggers
     return ClosetServer(config, app.state.closet, settings.drain_delay_s)
 
 

@@ -34,6 +34,7 @@ MIB = 1 << 20
 DEFAULT_BODY_LIMITS = {
     "clothe": 32 * MIB,  # JSON vertices of the full 13,718-vertex body are ~0.8 MB per pose; binary 165 KB
     "v2_infer": 32 * MIB,
+    "jobs": 256 * MIB,  # POST /v1/jobs: a motion file (AMASS poses ~0.7 KB per frame; vertex sequences far more)
     "default": 64 * 1024,  # any other route (none of them reads a body)
 }
 
@@ -91,7 +92,15 @@ class Settings(BaseModel):
     max_wait_ms: float = Field(5.0, ge=0, le=1000, description="how long an idle worker waits to fill a batch")
     max_batch_points: int = Field(16384, ge=0, le=100_000_000, description="a batch stops growing at this many "
                                   "output points (poses x points; 0: no cap): on a CPU batching pays for small "
-                                  "requests only, and large ones would just wait for each other")
+                                  "requests only, and large ones would just wait for each other. A larger request "
+                                  "runs in chunks of this size (at least one pose), queued one after the other, so "
+                                  "small requests keep flowing and no model call is larger")
+    max_request_points: int = Field(400_000, ge=0, le=1_000_000_000, description="work one request may ask for, "
+                                    "in output points: poses x points, plus vertex_pose_points per pose whose joint "
+                                    "transforms are recovered; beyond: 422 request_too_large (0: no cap)")
+    vertex_pose_points: int = Field(2_500, ge=0, le=10_000_000, description="the work of recovering one pose's "
+                                    "joint transforms from its vertices, counted in output points (for "
+                                    "max_request_points and max_batch_points)")
     queue_size: int = Field(64, ge=1, le=100_000, description="requests waiting for a worker; beyond: 429")
     workers_threads: int = Field(1, ge=1, le=64, description="batches run concurrently (threads)")
     request_timeout_s: float = Field(30.0, gt=0, le=3600, description="deadline from arrival; beyond: 504")
@@ -103,7 +112,7 @@ class Settings(BaseModel):
                               "small solves; 0: leave as is)")
     # inputs and outputs
     max_body_bytes: dict[str, int] = Field(default_factory=lambda: dict(DEFAULT_BODY_LIMITS),
-                                           description="request body limit per route: clothe, v2_infer, default")
+                                           description="request body limit per route: clothe, v2_infer, jobs, default")
     max_abs_coordinate: float = Field(10.0, gt=0, description="posed bodies (sent as vertices, or posed from pose "
                                       "parameters) beyond this many metres: 422")
     max_fit_residual_m: float = Field(0.003, gt=0, description="vertex inputs: refuse (422) when the joint "
@@ -111,6 +120,8 @@ class Settings(BaseModel):
                                       "skinning of the outfit's body only to worse than this RMS, in metres "
                                       "(another body shape, vertex order or a non-LBS mesh; see docs/api.md)")
     json_max_points: int = Field(5000, ge=1, description="application/json only up to this many output points")
+    json_max_body_vertices: int = Field(65_536, ge=0, description="application/json with include_body: at most "
+                                        "this many body vertices (poses x vertices; counted apart from the points)")
     # meshing (optional extra)
     poisson_depth: int = Field(8, ge=6, le=10, description="default Poisson octree depth")
     poisson_max_depth: int = Field(10, ge=6, le=10, description="largest depth a request may ask for")
@@ -123,6 +134,20 @@ class Settings(BaseModel):
     drain_delay_s: float = Field(0.0, ge=0, le=600, description="after SIGTERM: stay up, not ready, this long")
     shutdown_timeout_s: float = Field(30.0, gt=0, le=3600, description="graceful-shutdown budget for in-flight work")
     log_level: str = "info"
+    # animation jobs (/v1/jobs, closet.service.jobs)
+    jobs_enabled: bool = Field(True, description="serve the jobs API (/v1/jobs): motion sequences clothed in the "
+                               "background by child processes")
+    jobs_dir: Path = Field(default_factory=lambda: Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+                           / "closet" / "jobs", description="where jobs live, one folder each (created on demand); "
+                           "one server process per folder")
+    jobs_workers: int = Field(1, ge=1, le=64, description="jobs run at once (child processes), in arrival order")
+    jobs_max_frames: int = Field(9000, ge=1, le=10_000_000, description="frames per job, after resampling; beyond: 422")
+    jobs_max_queued: int = Field(16, ge=1, le=100_000, description="jobs waiting to run; beyond: 429")
+    jobs_poll_s: float = Field(0.25, gt=0, le=10, description="how often running jobs' progress (frame files) is read")
+    jobs_keepalive_s: float = Field(5.0, gt=0, le=300, description="job event streams: a keep-alive comment after "
+                                    "this long without an event")
+    jobs_kill_after_s: float = Field(5.0, ge=0, le=300, description="shutdown: SIGKILL a job's child this long after "
+                                     "its SIGTERM (the job resumes at the next start)")
 
     @field_validator("max_body_bytes")
     @classmethod

@@ -41,6 +41,11 @@ class ClotheJob:
     num_points: int
     field: str | None = None
     transforms_field: str = "joint_transforms"
+    #: a chunk of a larger request (see ``ServiceState.clothe``): its first pose's index in the request, and
+    #: the request's pose count, so that messages name the request's poses
+    offset: int = 0
+    total: int | None = None
+    recovery_points: int = 0  # work of one joint-transform recovery, in points (set by ServiceState)
 
     @property
     def input_field(self) -> str:
@@ -52,11 +57,30 @@ class ClotheJob:
 
     def pose_field(self, k: int, name: str) -> str:
         prefix = self.input_field
-        return f"poses.{k}.{name}" if prefix == "poses" else f"{prefix}.{name}"
+        return f"poses.{k + self.offset}.{name}" if prefix == "poses" else f"{prefix}.{name}"
 
     def where(self, k: int) -> str:
         """``"pose k of B: "`` for a request of several poses, else nothing."""
-        return f"pose {k} of {self.input.batch}: " if self.input.batch > 1 else ""
+        total = self.input.batch if self.total is None else self.total
+        return f"pose {k + self.offset} of {total}: " if total > 1 else ""
+
+    @property
+    def work_points(self) -> int:
+        """The work this job asks for, in output points: poses x points, plus ``vertex_pose_points`` per pose
+        of a vertex input without transforms (its joint-transform recovery)."""
+        return self.input.batch * (self.num_points + self.recovery_points)
+
+    def chunk(self, a: int, b: int) -> ClotheJob:
+        """Poses ``a:b`` of this job as a job of their own (same point count and field names)."""
+        i = self.input
+        part = ClotheInput(i.kind, b - a, i.batched,
+                           vertices=None if i.vertices is None else i.vertices[a:b],
+                           joint_transforms=None if i.joint_transforms is None else i.joint_transforms[a:b],
+                           pose=None if i.pose is None else i.pose[a:b])
+        job = ClotheJob(part, self.num_points, self.field, self.transforms_field, self.offset + a,
+                        self.input.batch if self.total is None else self.total)
+        job.recovery_points = self.recovery_points
+        return job
 
 
 @dataclass
@@ -65,6 +89,28 @@ class ClotheResult:
     normals: np.ndarray  # (b,n,3)
     body_vertices: np.ndarray  # (b,V,3)
     fit: FitResidual | None = None  # vertex inputs: the LBS fit residual per pose (metres)
+
+    @staticmethod
+    def concat(parts: list[ClotheResult]) -> ClotheResult:
+        if len(parts) == 1:
+            return parts[0]
+        fit = None
+        if parts[0].fit is not None:
+            fit = FitResidual(np.concatenate([np.atleast_1d(p.fit.rms) for p in parts]),
+                              np.concatenate([np.atleast_1d(p.fit.max) for p in parts]))
+        return ClotheResult(np.concatenate([p.points for p in parts]), np.concatenate([p.normals for p in parts]),
+                            np.concatenate([p.body_vertices for p in parts]), fit)
+
+
+@dataclass
+class RunInfo:
+    """Timings of a request that ran as one or more chunks: queue and compute seconds summed over its
+    chunks, and the most poses of any model call it ran in (``X-Batch-Size``)."""
+
+    queue_s: float = 0.0
+    compute_s: float = 0.0
+    batch_size: int = 0
+    chunks: int = 0
 
 
 #: pose fields that are axis-angle rotations (radians)
@@ -133,6 +179,9 @@ class Outfit:
     def __init__(self, bundle: Bundle, settings: Settings, metrics: Metrics):
         self.bundle = bundle
         bundle.configure(settings.onnx_threads, settings.onnx_spinning)  # for bundles opened elsewhere
+        # created now, before warm-up and requests run in their threads
+        bundle.open_sessions()
+        bundle.recovery()
         self.name = bundle.name
         self.settings = settings
         self.version = bundle.manifest["files"]["clothe.onnx"][:12]
@@ -346,6 +395,11 @@ class ServiceState:
         self._mesh_executor: ThreadPoolExecutor | None = None
         self._mesh_slots = 0
         self.metrics.ready.set_function(lambda: 1.0 if self.ready else 0.0)
+        self.jobs = None  # the animation jobs' store and runner (closet.service.jobs)
+        if settings.jobs_enabled:
+            from .jobs import JobRunner
+
+            self.jobs = JobRunner(settings, self.outfits)
 
     # ---- readiness -----------------------------------------------------------------------------
     @property
@@ -376,6 +430,8 @@ class ServiceState:
         self.blas.apply()
         for o in self.outfits.values():
             await o.batcher.start()
+        if self.jobs is not None:
+            await self.jobs.start()
         self._mesh_executor = ThreadPoolExecutor(1, thread_name_prefix="closet-mesh")
         self.started = True
         if self.settings.warmup:
@@ -395,8 +451,17 @@ class ServiceState:
                 self.warm_error = f"{o.name}: {exc}"[:300]
                 return
 
+    def abort_waiting(self) -> None:
+        """The graceful-shutdown timeout is nearly over: every request still waiting for a result gets the JSON
+        503 now, instead of being cancelled by the server (see ``server.ClosetServer.shutdown``)."""
+        n = sum(o.batcher.abort() for o in self.outfits.values())
+        if n:
+            log.warning("shutdown timeout: answered %d waiting request(s) with 503", n)
+
     async def shutdown(self) -> None:
         self.begin_drain()
+        if self.jobs is not None:
+            await self.jobs.stop()
         timeout = self.settings.shutdown_timeout_s
         await asyncio.gather(*(o.batcher.close(timeout) for o in self.outfits.values()))
         if self._warm_task is not None and not self._warm_task.done():
@@ -413,17 +478,63 @@ class ServiceState:
             raise ApiError(404, f"no outfit {name[:100]!r}; served: {sorted(self.outfits)}", field="name")
         return o
 
+    def check_work(self, outfit: Outfit, job: ClotheJob) -> None:
+        """Refuse (422 ``request_too_large``) a request asking for more than ``max_request_points`` of work:
+        poses x points, plus ``vertex_pose_points`` per pose whose joint transforms must be recovered."""
+        job.recovery_points = self.recovery_points(job)
+        cap = self.settings.max_request_points
+        work = job.work_points
+        if cap and work > cap:
+            i = job.input
+            field = "num_points" if i.batch == 1 else job.input_field
+            extra = f" + {job.recovery_points} per pose for the joint-transform recovery" if job.recovery_points else ""
+            raise ApiError(422, f"this request asks for {i.batch} pose(s) x ({job.num_points} points{extra}) = {work} "
+                                f"points of work; at most {cap} per request on this server: send fewer poses per "
+                                "request or fewer points (?num_points=)", field=field, code="request_too_large")
+
+    def recovery_points(self, job: ClotheJob) -> int:
+        i = job.input
+        return self.settings.vertex_pose_points if i.kind == "vertices" and i.joint_transforms is None else 0
+
     async def clothe(self, outfit: Outfit, job: ClotheJob, deadline: float, arrival=None):
+        """Run a validated job and return ``(ClotheResult, RunInfo)``.
+
+        A job larger than ``max_batch_points`` (poses x points) runs as chunks of as many poses as fit (at
+        least one), one after the other, each queued behind whatever is already waiting: one request never
+        holds the worker for longer than one chunk while others wait, and no model call is larger than a
+        chunk (so neither is the memory it takes). Later chunks of an admitted request are not refused by a
+        full queue."""
+        job.recovery_points = self.recovery_points(job)
+        cap = self.settings.max_batch_points
+        per_pose = job.num_points + job.recovery_points
+        step = job.input.batch if not cap else max(1, cap // max(1, per_pose))
+        info = RunInfo()
+        parts: list[ClotheResult] = []
+        for a in range(0, job.input.batch, step):
+            part = job if step >= job.input.batch else job.chunk(a, min(job.input.batch, a + step))
+            res, j = await self._submit(outfit, part, deadline, arrival if a == 0 else None, continuation=a > 0)
+            parts.append(res)
+            info.queue_s += j.queue_s
+            info.compute_s += j.compute_s
+            info.batch_size = max(info.batch_size, j.batch_size)
+            info.chunks += 1
+        return ClotheResult.concat(parts), info
+
+    async def _submit(self, outfit: Outfit, job: ClotheJob, deadline: float, arrival, continuation: bool):
         try:
             return await outfit.batcher.submit(job, job.input.batch, deadline, arrival,
-                                               points=job.input.batch * job.num_points)
+                                               points=job.input.batch * (job.num_points + job.recovery_points),
+                                               continuation=continuation)
         except Overloaded as exc:
             self.metrics.rejected.labels(outfit.name, "queue_full").inc()
             raise ApiError(429, f"server busy: {outfit.batcher.qsize} requests queued; retry after "
                                 f"{exc.retry_after} s", headers={"Retry-After": str(exc.retry_after)}) from None
-        except Draining:
+        except Draining as exc:
             self.metrics.rejected.labels(outfit.name, "draining").inc()
-            raise ApiError(503, "shutting down: not accepting new work", headers={"Retry-After": "1"}) from None
+            why = ("the request did not finish within the shutdown timeout" if str(exc) == "shutdown timeout"
+                   else "not accepting new work")
+            raise ApiError(503, f"shutting down: {why}; retry on another instance",
+                           headers={"Retry-After": "1"}) from None
         except DeadlineExceeded:
             self.metrics.rejected.labels(outfit.name, "deadline").inc()
             raise ApiError(504, f"no result within the {self.settings.request_timeout_s:g} s deadline") from None
@@ -461,6 +572,7 @@ def _preload_encoders() -> None:
     try:
         import trimesh  # noqa: F401
 
-        meshing.available()
+        if not meshing.available():
+            log.warning("output=mesh answers 501 on this server: %s", meshing.unavailable_reason())
     except Exception:  # pragma: no cover - the mesh path reports its own errors
         log.exception("preloading the mesh libraries failed")

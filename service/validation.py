@@ -137,7 +137,8 @@ def parse_json_request(obj, body: BodyInfo, limits: Limits) -> ClotheInput:
         raise ApiError(422, "body must be a JSON object with one of 'vertices', 'pose' or 'poses'", field="body")
     unknown = sorted(set(obj) - set(JSON_KEYS))
     if unknown:
-        raise ApiError(422, f"unknown field(s) {unknown[:5]}; known: {list(JSON_KEYS)}", field=str(unknown[0])[:64])
+        names = [str(k)[:64] for k in unknown[:5]]  # client-chosen keys: quoted only in part
+        raise ApiError(422, f"unknown field(s) {names}; known: {list(JSON_KEYS)}", field=names[0])
     given = [k for k in ("vertices", "pose", "poses") if k in obj]
     if len(given) != 1:
         raise ApiError(422, "give exactly one of 'vertices', 'pose' or 'poses'", field="body")

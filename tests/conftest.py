@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
 import torch
 
+# servers started by tests keep their animation jobs in a throw-away cache, never the user's own
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="closet-test-cache-")
 torch.set_num_threads(1)  # the CI box has 2 cores; KD-tree workers and BLAS would oversubscribe
 
 #: SMPL-X kinematic tree, body + jaw + eyes (joints 0-24); hands 25-54 follow in smplx_parents()

@@ -28,6 +28,7 @@ def test_parse_fills_zeros_and_reshapes():
         ({"body_pose": [0.0] * 60}, "body_pose: expected"),
         ({"global_orient": [float("nan"), 0, 0]}, "NaN or infinite"),
         ({"global_orient": [1e300, 0, 0]}, "NaN or infinite"),  # finite float64, inf after the float32 cast
+        ({"transl": [10**400, 0, 0]}, "NaN or infinite"),  # a Python int beyond float64: no OverflowError escapes
         ({"global_orient": ["a", 0, 0]}, "not an array of numbers"),
         ({"body_pose": [[0, 0, 0], [0, 0]]}, "ragged|not an array"),
         ({"left_hand": [0] * 45}, "unknown pose field"),

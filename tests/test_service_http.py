@@ -45,12 +45,17 @@ def service_bundle_dir(tmp_path_factory):
 class LiveServer:
     """uvicorn in a thread on a free loopback port; ``with`` waits for readiness and stops it after."""
 
-    def __init__(self, settings: Settings, bundles=None, wait_ready: bool = True):
+    def __init__(self, settings: Settings, bundles=None, wait_ready: bool = True, production: bool = False):
         self.app = create_app(settings, bundles=bundles)
         self.sock = socket.socket()
         self.sock.bind(("127.0.0.1", 0))
         self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
+        if production:  # closet serve's own server: JSON parser errors, the shutdown sequence, log redaction
+            from closet.service.server import build_server
+
+            self.server = build_server(settings, self.app)
+        else:
+            self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
         self.wait_ready = wait_ready
 
@@ -299,7 +304,7 @@ def test_template(http, bundle):
     assert http.get("/v1/outfits/nope/template").status_code == 404
 
 
-@pytest.mark.skipif(not meshing.available(), reason="open3d (mesh extra) not installed; CI installs it")
+@pytest.mark.skipif(not meshing.available(), reason=f"output=mesh unavailable: {meshing.unavailable_reason()}")
 def test_mesh_output(http):
     import trimesh
 
@@ -418,11 +423,15 @@ def test_bad_input(http, case):
 
 
 def test_mesh_without_open3d_answers_501(http, monkeypatch):
-    monkeypatch.setattr(meshing, "_open3d", lambda: (None, "open3d is not installed"))
+    monkeypatch.setattr(meshing, "_open3d", lambda: (None, "open3d cannot be imported (libusb-1.0.so.0: cannot open)"))
     r = http.post(CLOTHE, params={"output": "mesh"}, json={"pose": {}})
     assert r.status_code == 501, r.text
     err = _error(r)
-    assert err["code"] == "mesh_unavailable" and "open3d-cpu" in err["message"] and "libusb" in err["message"]
+    assert err["code"] == "mesh_unavailable" and err["field"] == "output"
+    # the client learns that meshing is unavailable, not the server's library files or install commands
+    for leak in ("open3d", "libusb", ".so", "pip ", "apt"):
+        assert leak not in err["message"], err["message"]
+    assert "libusb" in meshing.unavailable_reason() and "pip install" in meshing.unavailable_reason()  # the log's text
 
 
 def test_unknown_outfit_and_route(http):

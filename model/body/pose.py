@@ -114,8 +114,10 @@ class SMPLXPose:
 def _to_float32(name: str, value) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise PoseError(f"{name}: not an array of numbers ({exc})") from None
+    except OverflowError:  # a Python int beyond float64 (hundreds of digits)
+        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)") from None
+    except (TypeError, ValueError):  # numpy's message quotes the offending value: not echoed
+        raise PoseError(f"{name}: not an array of numbers") from None
     if arr.dtype == object:
         raise PoseError(f"{name}: ragged or non-numeric array")
     with np.errstate(over="ignore"):

@@ -1,0 +1,340 @@
+"""The jobs API: animating motion sequences (``/v1/jobs``). Uploads are validated before a job exists;
+jobs run as child processes (:mod:`closet.service.jobs`) and survive server restarts."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Any, Literal
+
+from fastapi import APIRouter, Depends, Path, Query, Request
+from fastapi.responses import FileResponse, Response, StreamingResponse
+from pydantic import BaseModel, Field
+
+from . import codecs, meshing
+from .animation import FORMATS
+from .auth import require
+from .deps import check_declared_length, get_state
+from .errors import ApiError
+from .jobs import FINAL_STATES, NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner
+from .schemas import ErrorBody
+from .state import ServiceState
+
+#: points per frame when the request does not say (at most the outfit's maximum)
+DEFAULT_NUM_POINTS = 10_000
+JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
+
+
+# ---- documents -------------------------------------------------------------------------------------
+class JobOptions(BaseModel):
+    fps: float | None = Field(..., description="output frame rate (the motion is resampled); null: the file's own")
+    num_points: int = Field(..., description="clothed points per frame")
+    formats: list[str] = Field(..., description="sequence outputs, in the requested order: npz, pc2, glb, ply")
+    mesh: bool = Field(..., description="also a Poisson mesh per frame")
+    z_up: bool = Field(..., description="AMASS-style pose files were read as Z-up (turned Y-up)")
+
+
+class JobInput(BaseModel):
+    kind: Literal["pose", "vertices"] = Field(..., description="SMPL-X pose parameters or posed vertices")
+    media_type: str
+    bytes: int = Field(..., description="size of the upload")
+    sha256: str = Field(..., description="sha256 of the upload (hex)")
+    frames: int | None = Field(None, description="frames in the file, before resampling")
+    fps: float | None = Field(None, description="the frame rate stored in the file (null: none)")
+
+
+class JobDocument(BaseModel):
+    id: str = Field(..., description="32 hex digits", examples=["3f2a0c5e9b7d4e1f8a6b2c0d9e8f7a6b"])
+    url: str
+    events: str = Field(..., description="the job's server-sent event stream")
+    state: Literal["queued", "running", "done", "failed", "cancelled"]
+    outfit: str
+    options: JobOptions
+    input: JobInput
+    fps: float = Field(..., description="frame rate of the output")
+    frames_total: int
+    frames_done: int = Field(..., description="frame files written so far (resumed runs keep theirs)")
+    eta_s: float | None = Field(None, description="running: seconds until every frame is written, from the frame "
+                                                  "rate observed in this run (null until it is known)")
+    frames_per_s: float | None = Field(None, description="running: the observed frame rate")
+    created: str = Field(..., description="ISO 8601, UTC")
+    started: str | None = Field(None, description="when the latest run started")
+    finished: str | None = None
+    runs: int = Field(..., description="child processes started for this job (more than 1: it was resumed)")
+    error: str | None = Field(None, description="failed: why, with the tail of the animate process's stderr")
+    exit_code: int | None = Field(None, description="failed: the animate process's exit status (negative: signal)")
+    result: str | None = Field(None, description="done: download URL of the first output")
+    results: dict[str, str] = Field(default_factory=dict, description="done: download URL per output")
+    stats: dict[str, Any] | None = Field(None, description="done: the run's statistics (temporal jitter: mean and "
+                                                           "p95 per-point acceleration of the clothed points and of "
+                                                           "the body, m/s^2, and their ratio)")
+
+
+class JobList(BaseModel):
+    jobs: list[JobDocument]
+
+
+_TEXT = {
+    400: "Unreadable upload (not a .npz/.npy, corrupt archive, bad .npy header, body that does not match its "
+         "Content-Type), empty body, or a Content-Length that is not an integer",
+    401: "Missing or unknown API key (only when the server has keys); see WWW-Authenticate",
+    403: "The API key lacks this route's scope",
+    404: "No such job (or deleted), or an unknown outfit (field outfit)",
+    409: "The job is not done (yet): no result to download",
+    413: "Upload larger than the jobs body limit (max_body_bytes.jobs), also counted uncompressed for a .npz",
+    415: "Content-Type is not application/x-npz, application/x-npy or application/octet-stream",
+    422: "Invalid parameters or motion: unknown format, num_points out of range, wrong shape for the outfit's body, "
+         "no frame rate (field fps), too many frames (code too_many_frames), Python objects in the file (code "
+         "pickle_refused), vertices that are not a posing of the outfit's body (code fit_residual_too_large); "
+         "a malformed job id",
+    429: "Job queue full (jobs_max_queued); retry after the Retry-After seconds",
+    501: "mesh=true without the optional mesh extra (open3d) installed",
+    503: "Shutting down, or the jobs folder is used by another server process",
+}
+
+
+def _errors(*codes: int) -> dict[int | str, dict]:
+    return {c: {"model": ErrorBody, "description": _TEXT[c]} for c in codes}
+
+
+_binary = {"schema": {"type": "string", "format": "binary"}}
+UPLOAD_BODY = {
+    "required": True,
+    "description": "The motion file itself (no multipart).",
+    "content": {
+        "application/x-npz": {**_binary, "description": "AMASS-style SMPL-X poses (poses (T,165|156), trans, "
+                                                       "mocap_frame_rate; or named SMPL-X fields), or a posed-vertex "
+                                                       "sequence under 'vertices' (T,V,3) with optional 'fps'"},
+        "application/x-npy": {**_binary, "description": "a posed-vertex sequence (T,V,3) in the outfit's body "
+                                                       "topology; needs ?fps= as its frame rate"},
+        "application/octet-stream": {**_binary, "description": "either of the above, told apart by its first bytes"},
+    },
+}
+RESULT_200 = {
+    "description": "The output file of a done job",
+    "content": {
+        "application/x-npz": {**_binary, "description": "sequence.npz: points, normals (T,M,3), fps, times (T,)"},
+        "application/octet-stream": {**_binary, "description": "sequence.pc2: PC2 point cache"},
+        "model/gltf-binary": {**_binary, "description": "sequence.glb: animated glTF point cloud"},
+        "application/zip": {**_binary, "description": "ply/ (per-frame PLY point clouds) or mesh/ (per-frame Poisson "
+                                                     "meshes), stored with fixed timestamps"},
+    },
+}
+EVENTS_200 = {
+    "description": "text/event-stream: `event: progress` with the job document whenever its state or frames_done "
+                   "changes (first at once), a `: keep-alive` comment after jobs_keepalive_s without events, and a "
+                   "final `event: done`, `failed` or `cancelled` with the document; the stream also ends when the "
+                   "server shuts down (reconnect: it starts with the current document again)",
+    "content": {"text/event-stream": {"schema": {"type": "string"}}},
+}
+
+
+def _job_id():
+    return Path(..., description="the job id (32 hex digits)", pattern=JOB_ID_PATTERN, max_length=32)
+
+
+def _runner(state: ServiceState) -> JobRunner:
+    runner = getattr(state, "jobs", None)
+    if runner is None:
+        raise ApiError(404, "the jobs API is disabled on this server (jobs_enabled)")
+    return runner
+
+
+def _job(runner: JobRunner, job_id: str):
+    job = runner.get(job_id)
+    if job is None:
+        raise ApiError(404, f"no job {job_id}", field="job_id")
+    return job
+
+
+def _formats(values: list[str]) -> list[str]:
+    out: list[str] = []
+    for v in values:
+        for f in (x.strip().lower() for x in v.split(",")):
+            if not f:
+                continue
+            if f not in FORMATS:
+                raise ApiError(422, f"format {f[:20]!r} is not an animation output; choose from {', '.join(FORMATS)} "
+                                    "(repeat format= or separate them by commas)", field="format")
+            if f not in out:
+                out.append(f)
+    if not out:
+        raise ApiError(422, f"no output format; choose from {', '.join(FORMATS)}", field="format")
+    return out
+
+
+def _sse(event: str, data: dict) -> str:
+    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'), allow_nan=False)}\n\n"
+
+
+def make_router(settings) -> APIRouter:
+    router = APIRouter(prefix="/v1", tags=["jobs"])
+    limit = settings.body_limit("jobs")
+
+    @router.post("/jobs", status_code=202, response_model=JobDocument, summary="Animate a motion sequence",
+                 description=(
+                     "The body is the motion file itself: an AMASS-style SMPL-X `.npz`, or a posed-vertex sequence "
+                     "(`.npz` with `vertices`, or `.npy` (T,V,3)) in the outfit's body topology. It is validated "
+                     "before the job exists (a refused upload leaves nothing behind); the job then runs in the "
+                     "background, resumably. Answers 202 with `Location: /v1/jobs/{id}` and the job document. "
+                     f"Limits: {limit} bytes per upload, {settings.jobs_max_frames} frames per job (after "
+                     f"resampling), {settings.jobs_max_queued} queued jobs."),
+                 dependencies=[Depends(require("infer"))],
+                 responses={202: {"description": "Accepted: the job document",
+                                  "headers": {"Location": {"description": "the job's URL", "schema": {"type": "string"}}}},
+                            **_errors(400, 401, 403, 404, 413, 415, 422, 429, 501, 503)},
+                 openapi_extra={"requestBody": UPLOAD_BODY})
+    async def create_job(
+        request: Request,
+        response: Response,
+        outfit: str | None = Query(None, max_length=200, description="outfit name (GET /v1/outfits); may be left out "
+                                                                      "when the server serves one outfit"),
+        format: list[str] = Query(["npz"], description=f"outputs, repeatable or comma-separated: {', '.join(FORMATS)}"),
+        fps: float = Query(30.0, ge=0, le=1000, description="output frame rate (the motion is resampled); 0 keeps "
+                                                             "the file's own"),
+        num_points: int | None = Query(None, ge=1, le=100_000_000, description="points per frame (default: "
+                                       f"{DEFAULT_NUM_POINTS} or the outfit's maximum if smaller)"),
+        z_up: bool = Query(True, description="AMASS-style pose files are Z-up (AMASS); false: already Y-up"),
+        mesh: bool = Query(False, description="also a Poisson mesh per frame (needs the mesh extra)"),
+        state: ServiceState = Depends(get_state),
+    ) -> dict:
+        runner = _runner(state)
+        if state.draining:
+            raise ApiError(503, "shutting down: not accepting jobs", headers={"Retry-After": "1"})
+        if outfit is None:
+            if len(state.outfits) != 1:
+                raise ApiError(422, f"outfit is required: this server serves {sorted(state.outfits)}", field="outfit")
+            outfit = next(iter(state.outfits))
+        o = state.outfits.get(outfit)
+        if o is None:
+            raise ApiError(404, f"no outfit {outfit[:100]!r}; served: {sorted(state.outfits)}", field="outfit")
+        fmts = _formats(format)
+        n = min(DEFAULT_NUM_POINTS, o.max_points) if num_points is None else num_points
+        if not 1 <= n <= o.max_points:
+            raise ApiError(422, f"num_points must be in [1, {o.max_points}] for outfit {outfit!r}, got {n}",
+                           field="num_points")
+        if mesh and not meshing.available():
+            raise ApiError(501, "mesh=true needs Poisson reconstruction (open3d, the mesh extra), which this server "
+                                "does not have", field="mesh")
+        media = codecs.media_type(request.headers.get("content-type")) or ""
+        if media in NPZ_TYPES:
+            container = "npz"
+        elif media in NPY_TYPES:
+            container = "npy"
+        elif media in SNIFF_TYPES:
+            container = "sniff"
+        else:
+            raise ApiError(415, f"Content-Type {media[:100] or '(none)'} is not a motion file; send "
+                                "application/x-npz, application/x-npy or application/octet-stream",
+                           field="content-type")
+        check_declared_length(request, limit)
+        options = {"fps": float(fps) or None, "num_points": int(n), "formats": fmts, "mesh": bool(mesh),
+                   "z_up": bool(z_up)}
+        runner.reserve_slot()
+        try:
+            job = await runner.submit(request.stream(), container, media, outfit, options, limit)
+        finally:
+            runner.release_slot()
+        response.headers["Location"] = f"/v1/jobs/{job.id}"
+        return runner.document(job)
+
+    @router.get("/jobs", response_model=JobList, summary="List the jobs (oldest first)",
+                dependencies=[Depends(require("read"))], responses=_errors(401, 403, 422))
+    async def list_jobs(
+        job_state: Literal["queued", "running", "done", "failed", "cancelled"] | None = Query(
+            None, alias="state", description="only jobs in this state"),
+        limit_: int = Query(1000, alias="limit", ge=1, le=100_000, description="at most this many (the newest)"),
+        state: ServiceState = Depends(get_state),
+    ) -> dict:
+        runner = _runner(state)
+        jobs = sorted(runner.jobs.values(), key=lambda j: (j.created, j.id))
+        if job_state is not None:
+            jobs = [j for j in jobs if j.state == job_state]
+        return {"jobs": [runner.document(j) for j in jobs[-limit_:]]}
+
+    @router.get("/jobs/{job_id}", response_model=JobDocument, summary="A job: state, progress, ETA, result",
+                dependencies=[Depends(require("read"))], responses=_errors(401, 403, 404, 422))
+    async def get_job(job_id: str = _job_id(), state: ServiceState = Depends(get_state)) -> dict:
+        runner = _runner(state)
+        return runner.document(_job(runner, job_id))
+
+    @router.get("/jobs/{job_id}/events", summary="A job's progress as server-sent events",
+                dependencies=[Depends(require("read"))], response_class=StreamingResponse,
+                responses={200: EVENTS_200, **_errors(401, 403, 404, 422)})
+    async def job_events(job_id: str = _job_id(), state: ServiceState = Depends(get_state)) -> StreamingResponse:
+        runner = _runner(state)
+        _job(runner, job_id)
+        keepalive = settings.jobs_keepalive_s
+
+        async def stream():
+            loop = asyncio.get_running_loop()
+            yield "retry: 2000\n\n"
+            last = None
+            sent = loop.time()
+            while True:
+                changed = runner.changed()  # taken before reading, so no change is missed
+                job = runner.get(job_id)
+                if job is None:
+                    return
+                doc = runner.document(job)
+                key = (doc["state"], doc["frames_done"])
+                if key != last:
+                    yield _sse("progress", doc)
+                    last, sent = key, loop.time()
+                if job.state in FINAL_STATES:
+                    yield _sse(job.state, doc)
+                    return
+                if runner.closing or state.draining:
+                    return
+                wait = min(1.0, max(0.01, keepalive - (loop.time() - sent)))
+                try:
+                    await asyncio.wait_for(changed.wait(), wait)
+                except TimeoutError:
+                    if loop.time() - sent >= keepalive:
+                        yield ": keep-alive\n\n"
+                        sent = loop.time()
+
+        return StreamingResponse(stream(), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+    @router.get("/jobs/{job_id}/result", summary="Download a done job's output",
+                dependencies=[Depends(require("read"))], response_class=Response,
+                responses={200: RESULT_200, **_errors(401, 403, 404, 409, 422)})
+    async def job_result(
+        job_id: str = _job_id(),
+        format: Literal["npz", "pc2", "glb", "ply", "mesh"] | None = Query(
+            None, description="which output (default: the first requested)"),
+        state: ServiceState = Depends(get_state),
+    ) -> Response:
+        runner = _runner(state)
+        job = _job(runner, job_id)
+        if job.state != "done":
+            raise ApiError(409, f"job {job_id} is {job.state}, not done: no result "
+                                f"({job.frames_done} of {job.frames_total} frames)", field="job_id", code="not_done")
+        have = list(job.options.get("formats", [])) + (["mesh"] if job.options.get("mesh") else [])
+        fmt = format or have[0]
+        if fmt not in have:
+            raise ApiError(404, f"job {job_id} has no {fmt} output; it has {', '.join(have)}", field="format")
+        path = await runner.result_file(job, fmt)
+        if not path.is_file():
+            raise ApiError(404, f"the {fmt} output of job {job_id} is missing on the server", field="format")
+        ext = "zip" if fmt in ("ply", "mesh") else RESULT_FILES[fmt].rsplit(".", 1)[-1]
+        name = f"{job.outfit}-{job_id[:8]}{'-' + fmt if ext == 'zip' else ''}.{ext}"
+        return FileResponse(path, media_type=RESULT_TYPES[fmt], filename=name,
+                            headers={"X-Frame-Count": str(job.frames_total),
+                                     "X-Point-Count": str(job.options["num_points"])})
+
+    @router.delete("/jobs/{job_id}", response_model=JobDocument, summary="Cancel a job, or delete a finished one",
+                   description="A queued or running job is cancelled (its process killed, its files removed) and "
+                               "answered with its document (state cancelled); a finished job (done, failed, "
+                               "cancelled) is deleted: 204, and 404 from then on.",
+                   dependencies=[Depends(require("infer"))],
+                   responses={204: {"description": "deleted"}, **_errors(401, 403, 404, 422)})
+    async def delete_job(job_id: str = _job_id(), state: ServiceState = Depends(get_state)):
+        runner = _runner(state)
+        job = await runner.cancel_or_delete(_job(runner, job_id))
+        if job is None:
+            return Response(status_code=204)
+        return runner.document(job)
+
+    return router
