@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(help="Body models: the embedded default (Anny) or your SMPL-X file.", no_args_is_help=True)
+app = typer.Typer(help="Body models: the embedded default (Anny) or your SMPL-X file.", no_args_is_help=True,
+                  rich_markup_mode=None)
 
 BODY_HELP = "Body model: 'anny' (default), 'anny-10pc', 'smplx' (CLOSET_SMPLX_MODEL), 'smplx:PATH' or a .npz path."
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 app = typer.Typer(help="Synthetic clothed-body data in the POP/ReSynth packed format: generate, inspect, render.",
-                  no_args_is_help=True)
+                  no_args_is_help=True, rich_markup_mode=None)
 
 BODY_HELP = "Body model: 'anny' (default, 13,718 vertices) or 'anny-10pc' (1,229, for quick runs)."
 

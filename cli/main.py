@@ -10,7 +10,7 @@ from .body import app as body_app
 from .serve import serve
 
 app = typer.Typer(help="CloSET: clothed humans as point clouds on a body surface (train, export, serve).",
-                  no_args_is_help=True, add_completion=False)
+                  no_args_is_help=True, add_completion=False, rich_markup_mode=None)  # plain click help: flags without metavars
 app.add_typer(body_app, name="body")
 app.command(name="train")(train_cmd.train)
 app.command(name="eval")(train_cmd.evaluate)

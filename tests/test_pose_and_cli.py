@@ -78,3 +78,20 @@ def test_cli_body_info_and_render(tmp_path):
     assert res.exit_code != 0 and "body_pose" in res.output
     for cmd in (["--help"], ["body", "--help"], ["body", "render", "--help"], ["body", "freeze", "--help"]):
         assert runner.invoke(app, cmd).exit_code == 0
+
+
+def test_every_command_has_plain_help():
+    """Every command answers --help with its options described: no empty help, no ``<bool>`` metavar on flags."""
+    import re
+
+    from closet.cli.main import app
+
+    runner = CliRunner()
+    cmds = [[], ["serve"], ["animate"], ["train"], ["eval"], ["export"], ["upgrade-bundle"], ["body", "info"],
+            ["body", "render"], ["data", "synth"], ["data", "motion"], ["data", "render"], ["data", "info"]]
+    for cmd in cmds:
+        res = runner.invoke(app, cmd + ["--help"], env={"COLUMNS": "160"})
+        assert res.exit_code == 0, (cmd, res.output)
+        assert "<bool>" not in res.output, cmd
+        opts = re.findall(r"^\s+(-[-\w]+)", res.output, re.M)
+        assert "--help" in opts and (len(opts) > 1 or not cmd), (cmd, res.output)
