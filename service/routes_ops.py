@@ -11,6 +11,19 @@ from .schemas import Health, Readiness, errors
 from .state import ServiceState
 
 
+def add_head_probes(router: APIRouter, live: str, ready: str) -> None:
+    """HEAD on the liveness and readiness probes (load balancers use it): the GET's status, no body; not in
+    the OpenAPI document, where it would repeat the GET operations."""
+
+    @router.head(live, include_in_schema=False)
+    async def live_head() -> Response:
+        return Response(status_code=200, media_type="application/json")
+
+    @router.head(ready, include_in_schema=False)
+    async def ready_head(state: ServiceState = Depends(get_state)) -> Response:
+        return Response(status_code=200 if state.ready else 503, media_type="application/json")
+
+
 def make_router(settings) -> APIRouter:
     router = APIRouter(tags=["operations"])
     metrics_deps = [] if settings.public_metrics else [Depends(require("metrics"))]
@@ -27,15 +40,7 @@ def make_router(settings) -> APIRouter:
                 "outfits": {n: o.warm for n, o in state.outfits.items()}}
         return JSONResponse(body, status_code=200 if state.ready else 503)
 
-    # HEAD on the probes (load balancers use it): the same status, no body; not listed in the OpenAPI
-    # document, where it would repeat the GET operations
-    @router.head("/healthz", include_in_schema=False)
-    async def healthz_head() -> Response:
-        return Response(status_code=200, media_type="application/json")
-
-    @router.head("/readyz", include_in_schema=False)
-    async def readyz_head(state: ServiceState = Depends(get_state)) -> Response:
-        return Response(status_code=200 if state.ready else 503, media_type="application/json")
+    add_head_probes(router, "/healthz", "/readyz")
 
     @router.get("/metrics", summary="Prometheus metrics", response_class=Response,
                 dependencies=metrics_deps,

@@ -26,6 +26,7 @@ from .auth import require
 from .codecs import decode_json, fit_header
 from .deps import get_state, read_body
 from .errors import ApiError
+from .routes_ops import add_head_probes
 from .schemas import (
     V2Live,
     V2ModelMetadata,
@@ -244,13 +245,7 @@ def make_router(settings) -> APIRouter:
     async def ready(state: ServiceState = Depends(get_state)):
         return JSONResponse({"ready": state.ready}, status_code=200 if state.ready else 503)
 
-    @router.head("/health/live", include_in_schema=False)
-    async def live_head() -> Response:
-        return Response(status_code=200, media_type="application/json")
-
-    @router.head("/health/ready", include_in_schema=False)
-    async def ready_head(state: ServiceState = Depends(get_state)) -> Response:
-        return Response(status_code=200 if state.ready else 503, media_type="application/json")
+    add_head_probes(router, "/health/live", "/health/ready")
 
     async def _metadata(name: str, state: ServiceState, version: str | None = None) -> dict:
         o = state.outfit(name)
