@@ -100,20 +100,22 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=50_000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--bundle", default="export/default/skirt")
+    ap.add_argument("--bundle", nargs="*", default=["export/default/skirt"], help="trained bundles for part B")
+    ap.add_argument("--no-activations", action="store_true", help="skip part A")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print(f"CPU: {cpu()}; {a.threads} threads; {a.points} points, batch 1\n")
-    rows = activation_table(a.points, a.threads, a.repeat)
-    base = rows[0][1]
-    print(f"A. decoder activation (default outfit's network, random weights; {rows[0][3] / 1e9:.1f} GFLOP per frame, "
-          f"floor {rows[0][2] * 1e3:.0f} ms)\n")
-    print("| activation | s / frame | x softplus | x GEMM floor |\n|---|---|---|---|")
-    for act, t, floor, _ in rows:
-        print(f"| {act} | {t:.3f} | {t / base:.2f} | {t / floor:.2f} |")
-    if a.bundle:
-        q = quantised_table(a.bundle, a.points, a.threads, a.repeat)
-        print(f"\nB. reduced precision on the trained bundle {a.bundle}\n")
+    if not a.no_activations:
+        rows = activation_table(a.points, a.threads, a.repeat)
+        base = rows[0][1]
+        print(f"A. decoder activation (default outfit's network, random weights; {rows[0][3] / 1e9:.1f} GFLOP per "
+              f"frame, floor {rows[0][2] * 1e3:.0f} ms)\n")
+        print("| activation | s / frame | x softplus | x GEMM floor |\n|---|---|---|---|")
+        for act, t, floor, _ in rows:
+            print(f"| {act} | {t:.3f} | {t / base:.2f} | {t / floor:.2f} |")
+    for bundle in a.bundle:
+        q = quantised_table(bundle, a.points, a.threads, a.repeat)
+        print(f"\nB. reduced precision on the trained bundle {bundle}\n")
         print("| graph | s / frame | x fp32 | max deviation (mm) | mean deviation (mm) |\n|---|---|---|---|---|")
         for name, t, dev, mean in q:
             print(f"| {name} | {t:.3f} | {t / q[0][1]:.2f} | {dev:.3f} | {mean:.4f} |")
