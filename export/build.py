@@ -46,8 +46,8 @@ def canonical_manifest(rest_root, root_name: str) -> dict:
 
 class GraphSoftplus(nn.Module):
     """``softplus(x) = relu(x) + log1p(exp(-|x|))``: the same function as ``nn.Softplus()`` (to ~1e-9 above its
-    threshold of 20), written with elementwise ops that onnxruntime vectorises; its own Softplus kernel took
-    59% of a 50K-point frame (448 ms against 142 ms for all MatMuls, measured with session profiling)."""
+    threshold of 20), written with elementwise ops that onnxruntime vectorises, because its own Softplus
+    kernel is scalar and dominates a 50K-point frame (``bench/bench_activation.py`` compares the activations)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.relu(x) + torch.log1p(torch.exp(-x.abs()))

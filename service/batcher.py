@@ -13,10 +13,9 @@ ones and stops the workers.
 
 Work cap: a job also carries its ``points`` (poses x output points) and a batch stops growing at
 ``max_batch_points`` (0: no cap; a larger job still runs, alone). On a CPU the model's cost is linear in
-poses x points with a per-call overhead of ~10-20 ms: batching pays for small requests and not for large
-ones, where it only multiplies the latency (measured on the default outfit, bare onnxruntime, 8 poses per
-call vs 8 calls: 1.5x at 256 points, ~1.1x at 2,000, 1.0x at 10,000, 0.84x at 50,000). See
-``bench/bench_service.py --sweep``.
+poses x points with a small fixed cost per call: batching pays for small requests and not for large ones,
+where it only multiplies the latency (measured by ``bench/bench_service.py --sweep``; numbers in
+``docs/api.md``).
 """
 
 from __future__ import annotations

@@ -149,8 +149,8 @@ def concat_poses(poses: list[SMPLXPose]) -> SMPLXPose:
 class BlasLimit:
     """numpy's BLAS thread count, limited while the service runs (threadpoolctl, when installed).
 
-    Joint-transform recovery is hundreds of small matrix products and solves; multi-threaded OpenBLAS
-    turns them 20x slower when the cores are shared (measured: 560 ms vs 29 ms per pose, decimated body)."""
+    Joint-transform recovery is many small matrix products and solves, which multi-threaded OpenBLAS makes
+    much slower, not faster, when the cores are shared with onnxruntime (``bench/bench_recovery.py``)."""
 
     def __init__(self, threads: int):
         self.threads = threads

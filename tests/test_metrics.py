@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -106,15 +105,15 @@ def test_evaluate_frames_and_nearest():
     np.testing.assert_allclose(d**2, D.min(1), rtol=1e-12, atol=0)
 
 
-def test_chamfer_pop_speed_50k():
+def test_chamfer_pop_at_evaluation_size():
+    """50K predicted against 40K scan points (the evaluation's sizes) runs and is finite; the time is measured
+    in bench/, not asserted here."""
     rng = np.random.default_rng(0)
     p = rng.random((50000, 3)).astype(np.float32)
     g = rng.random((40000, 3)).astype(np.float32)
     n = _unit(rng.normal(size=(40000, 3))).astype(np.float32)
-    t = time.perf_counter()
     r = chamfer_pop(p, _unit(rng.normal(size=(50000, 3))), g, n)
-    assert time.perf_counter() - t < 3.0  # ~0.1 s quiet; generous for a shared 2-core machine
-    assert np.isfinite(r["chamfer"])
+    assert all(np.isfinite(v) and v > 0 for v in (r["chamfer"], r["s2m"], r["m2s"]))
 
 
 # ---- losses -------------------------------------------------------------------------------------------

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import time
 
 import numpy as np
 import pytest
@@ -93,12 +92,9 @@ def test_template_index_deterministic_and_in_range(body):
         n_prev = n
 
 
-def test_fps_spread_prefix_and_speed(full_body):
+def test_fps_spread_and_prefix(full_body):
     v = full_body.rest_vertices.double().numpy()
-    t = time.perf_counter()
     idx = farthest_point_sampling(v, 2048)
-    elapsed = time.perf_counter() - t
-    assert elapsed < 2.0, f"FPS 13,718 -> 2,048 took {elapsed:.2f} s"
     assert len(np.unique(idx)) == 2048
     rng = np.random.default_rng(0)
     rand = rng.choice(len(v), 2048, replace=False)
@@ -107,9 +103,7 @@ def test_fps_spread_prefix_and_speed(full_body):
     sub = farthest_point_sampling(v[idx], 256, start=0)
     np.testing.assert_array_equal(sub, np.arange(256))
     # and the full index on the 13,718-vertex body has the paper's level sizes
-    t = time.perf_counter()
     ti = TemplateIndex(full_body.rest_vertices)
-    assert time.perf_counter() - t < 5.0
     assert ti.level_points == (2048, 1024, 512, 256, 128, 64)
 
 
@@ -361,7 +355,6 @@ def test_tiny_overfit(body):
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)  # the paper's 3e-4 is for 400 epochs, not 60 steps
     w = LossWeights()
     first = None
-    t0 = time.perf_counter()
     for _step in range(60):
         out = m(verts, vt, o, fidx, bary)
         loss, terms = closet_loss(out, gt, None, m.garment_code(o), w)
@@ -370,11 +363,10 @@ def test_tiny_overfit(body):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    elapsed = time.perf_counter() - t0
     with torch.no_grad():  # training mode: BatchNorm's running averages lag this fast a fit
         out = m(verts, vt, o, fidx, bary)
         _, last = closet_loss(out, gt, None, m.garment_code(o), w)
-    assert float(first["chamfer"]) / float(last["chamfer"]) > 10, (first, last, elapsed)
+    assert float(first["chamfer"]) / float(last["chamfer"]) > 10, (first, last)
     assert float(first["total"]) / float(last["total"]) > 3, (first, last)
 
 

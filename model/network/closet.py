@@ -54,8 +54,8 @@ constants; :meth:`ClosetModel.pose_branch` is the per-request part.
 Inference chunking: in eval mode the decoders run over the query points in chunks of
 ``ClosetModel.decode_chunk`` (16,384) points. The result is identical (the decoders are per point once
 BatchNorm uses running statistics), but 50K x 256 fp32 activations (51 MB each) are no longer allocated
-and page-faulted afresh for every layer: measured here, a 50K-point decoder pass went from 0.8-1.5 s to
-0.4-0.6 s on 2 threads. Chunking is off in training mode (BatchNorm needs the whole batch) and while
+and page-faulted afresh for every layer, which roughly halves a 50K-point decoder pass on CPU
+(``bench/bench_export.py``). Chunking is off in training mode (BatchNorm needs the whole batch) and while
 tracing/exporting (a traced loop would bake the point count in); set ``decode_chunk = 0`` to disable it.
 """
 

@@ -258,8 +258,8 @@ def recover_joint_transforms(
         weights: ``(V,J)`` skinning weights.
         parents: ``(J,)`` joint tree (a joint with no vertex of its own inherits its parent's transform).
         iterations: at most this many Gauss-Newton steps. A pose stops once a step changes none of its
-            joints by more than ``tol`` (radians / metres); steps shrink ~10x per iteration (measured on
-            the full Anny body: 0.38, 0.05, 7e-4, 2e-6, 2e-8), so 5 usually suffice. A residual floor
+            joints by more than ``tol`` (radians / metres); Gauss-Newton converges quadratically near the
+            solution, so a handful of steps usually suffice. A residual floor
             cannot be the test: from float32 vertices the residual stays at their rounding (~1e-7 m), and
             rotations of joints with few vertices barely move it.
         return_residual: also return the :class:`FitResidual` of the recovered transforms against ``posed``

@@ -15,8 +15,8 @@ Definitions (POP's ``test_seen_clo``; paper Sec. 4 "evaluation"; docs/method.md)
 The paper reports Chamfer in units of 1e-4 m^2 and the normal metric in units of 1e-1; :func:`summarize`
 applies those scales. "Max" is the largest per-frame value over the test frames.
 
-Nearest neighbours come from ``scipy.spatial.cKDTree`` with ``workers=-1`` (exact; 50K <-> 50K in about
-70 ms here; chunked ``torch.cdist`` is ~150x slower and its fp32 matmul trick returns wrong neighbours).
+Nearest neighbours come from ``scipy.spatial.cKDTree`` with ``workers=-1``: exact, and fast on CPU, where a
+chunked ``torch.cdist`` is far slower and its fp32 matmul trick returns wrong neighbours.
 Inputs are numpy arrays; everything is accumulated in float64.
 """
 
