@@ -65,12 +65,20 @@ def test_smplx_joint_transforms_reproduce_vertices_without_correctives(smplx_fil
     body = SMPLFamilyBody(smplx_file, dtype=torch.float64)
     pose = torch.randn(2, 55, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 0.3
     out = body(pose)
-    # LBS of (rest + correctives) with the returned transforms gives the vertices
-    from closet.model.ops.lbs import skin
-    from closet.model.ops.rotation import axis_angle_to_matrix
+    # independent: the correctives from the file's posedirs (SMPL-X: sum over joints 1.. of (R_j - I)), then
+    # per-vertex blend skinning with the returned transforms, all in numpy
+    from scipy.spatial.transform import Rotation
 
-    v_rest = body.rest_vertices + body.pose_correctives(axis_angle_to_matrix(pose))
-    assert torch.allclose(skin(v_rest, body.weights, out.joint_transforms), out.vertices, atol=1e-12)
+    with np.load(smplx_file) as z:
+        v_template, posedirs, W = z["v_template"], z["posedirs"], z["weights"]
+    A = out.joint_transforms.numpy()
+    for b in range(2):
+        R = Rotation.from_rotvec(pose[b].numpy()).as_matrix()  # (55,3,3)
+        feat = (R[1:] - np.eye(3)).reshape(-1)  # (9*54,)
+        v_rest = v_template + np.einsum("vck,k->vc", posedirs, feat)
+        T = np.einsum("vj,jab->vab", W, A[b])  # (V,4,4) blended transforms
+        ref = np.einsum("vab,vb->va", T[:, :3, :3], v_rest) + T[:, :3, 3]
+        np.testing.assert_allclose(out.vertices[b].numpy(), ref, atol=1e-10)
 
 
 def test_smplx_loader_paths_and_errors(tmp_path, smplx_file, monkeypatch):

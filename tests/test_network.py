@@ -193,7 +193,15 @@ def test_paper_config_sizes(body, full_body):
     s = m.parameter_summary()
     assert 11.0e6 < s["network"] < 12.5e6  # paper: 11.76M
     assert s["garment_codes"] == body.num_vertices * 64
-    assert 0.55e6 < s["pose_decoder"] < 0.62e6 and 0.55e6 < s["garment_decoder"] < 0.62e6  # POP: ~0.6M
+    # POP's decoder counted from its published layout (Linear + BatchNorm per hidden layer): trunk C->256->256
+    # ->256->256, skip 256+C->256, two branches 256->256->256->3
+    def pop(c: int, h: int = 256) -> int:
+        lin = lambda i, o: i * o + o  # noqa: E731
+        hidden = [(c, h), (h, h), (h, h), (h, h), (h + c, h)] + [(h, h)] * 4
+        return sum(lin(i, o) + 2 * o for i, o in hidden) + 2 * lin(h, 3)
+
+    assert s["pose_decoder"] == pop(64 + 64 + 3) and s["garment_decoder"] == pop(64 + 3)
+    assert 0.55e6 < s["pose_decoder"] < 0.62e6  # POP: about 0.6M
     verts, vt = _posed(body, B=2)
     fidx, bary = sample_fixed(body.rest_vertices, body.faces, 512)
     out = m(verts, vt, torch.zeros(2, dtype=torch.long), fidx, bary)

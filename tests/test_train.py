@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from closet.model.ops.sampling import sample_random, surface_points
 from closet.model.train.evaluate import evaluate, markdown_table, render_predictions, write_results
@@ -39,7 +40,9 @@ def test_loss_falls_and_outputs_written(tmp_path, small_body):
     first, last = hist[0]["chamfer"], min(h["chamfer"] for h in hist[-3:])
     assert last < first / 2, (first, last)
     run = tmp_path / "run"
-    assert (run / "log.csv").is_file() and (run / "curves.png").stat().st_size > 1000
+    assert (run / "log.csv").is_file()
+    curves = np.asarray(Image.open(run / "curves.png").convert("RGB"))
+    assert curves.shape[0] > 200 and curves.shape[1] > 300 and (curves.min(-1) < 128).mean() > 0.005  # axes and lines
     assert (run / "last.pt").is_file() and (run / "epoch_0010.pt").is_file()
     assert hist[-1]["normal_on"] == 1 and hist[0]["normal_on"] == 0
     model, ck, _ = load_checkpoint_model(run / "last.pt", body=small_body)
@@ -50,7 +53,10 @@ def test_loss_falls_and_outputs_written(tmp_path, small_body):
     assert "| closet |" in md.read_text()
     assert "closet" in markdown_table(res)
     png = render_predictions(model, small_body, frames, tmp_path / "eval" / "pred.png", n_frames=1, n_points=1000)
-    assert png.stat().st_size > 1000
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    red = (img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 40)  # the prediction's colour
+    green = (img[..., 1] > img[..., 0] + 20) & (img[..., 1] > img[..., 2] + 20)  # the scan's
+    assert red.mean() > 0.005 and green.mean() > 0.005, (red.mean(), green.mean())
 
 
 def test_training_is_deterministic_and_resumable(tmp_path, small_body):
