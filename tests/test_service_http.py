@@ -191,12 +191,20 @@ def test_pose_request_matches_bundle(http, bundle):
     z = _npz(r)
     assert r.headers["content-type"] == "application/x-npz" and r.headers["x-point-count"] == str(bundle.max_points)
     assert "infer;dur=" in r.headers["server-timing"] and r.headers["x-model-version"]
-    v, t = bundle.pose_to_body(parse_pose(pose))
-    p, n = bundle.clothe(v, t)
+    # independent of the service's compute path: the body posed by the torch body model, and the clothe graph
+    # run in a session of its own
+    import onnxruntime as ort
+
+    from closet.model.body import load_body_model
+
+    out = load_body_model("anny-10pc").forward_pose(parse_pose(pose))
+    v, t = out.vertices.detach().numpy(), out.joint_transforms.detach().numpy()
+    sess = ort.InferenceSession(str(bundle.path / "clothe.onnx"), providers=["CPUExecutionProvider"])
+    p, n = sess.run(None, {"body_vertices": v, "joint_transforms": t, "point_index": np.arange(bundle.max_points)})
     assert z["points"].shape == (bundle.max_points, 3) and z["body_vertices"].shape == (bundle.body.num_vertices, 3)
-    np.testing.assert_allclose(z["points"], p[0], atol=1e-5)
-    np.testing.assert_allclose(z["normals"], n[0], atol=1e-5)
-    np.testing.assert_allclose(z["body_vertices"], v[0], atol=1e-6)
+    np.testing.assert_allclose(z["body_vertices"], v[0], atol=1e-5)
+    np.testing.assert_allclose(z["points"], p[0], atol=1e-4)
+    np.testing.assert_allclose(z["normals"], n[0], atol=1e-3)
 
 
 def test_vertex_inputs_agree_with_pose_parameters(http, bundle):
