@@ -284,3 +284,19 @@ def test_ray_executor_matches_local(run_dir, bundle, tmp_path):
     st = animate(bundle, m, tmp_path / "ray", AnimateOptions(num_points=300, formats=("npz",), workers=2, executor="ray"))
     assert st.done
     assert (tmp_path / "ray" / "sequence.npz").read_bytes() == (out / "sequence.npz").read_bytes()
+
+
+def test_data_motion_writes_a_travelling_amass_walk(tmp_path):
+    pytest.importorskip("pybullet")
+    from typer.testing import CliRunner
+
+    from closet.cli.main import app
+
+    res = CliRunner().invoke(app, ["data", "motion", "walk", "--seconds", "2", "--out", str(tmp_path / "w.npz")])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.output)
+    m = load_amass(tmp_path / "w.npz")
+    assert m.num_frames == info["frames"] == 61 and m.fps == 30.0
+    travel = m.pose.transl[-1] - m.pose.transl[0]
+    assert 1.5 < np.linalg.norm(travel) < 2.5 and abs(travel[1]) < 0.05  # about 1 m/s over the ground (Y up)
+    assert CliRunner().invoke(app, ["data", "motion", "no_clip", "--out", str(tmp_path / "x.npz")]).exit_code != 0
