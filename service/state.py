@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..export.bundle import Bundle, load_bundle
-from ..model.body.pose import SMPLXPose
+from ..model.body.pose import POSE_FIELDS, SMPLXPose, concat_poses
 from ..model.ops.frames import FitResidual
 from . import meshing
 from .auth import KeyStore
@@ -24,10 +24,6 @@ from .settings import Settings, resolve_bundle_dirs
 from .validation import ClotheInput, Limits
 
 log = logging.getLogger("closet.service")
-
-POSE_KEYS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
-             "reye_pose", "transl", "betas", "expression")
-
 
 @dataclass
 class ClotheJob:
@@ -125,7 +121,7 @@ def pose_suspects(pose: SMPLXPose, row: int, max_abs_coordinate: float) -> list[
     """The fields of pose ``row`` to look at when its body is non-finite or out of range, largest first:
     every field beyond its plausible magnitude, or else the one closest to it. ``[(name, max |value|)]``."""
     scored = []
-    for name in POSE_KEYS:
+    for name in POSE_FIELDS:
         a = getattr(pose, name)[row]
         m = float(np.abs(a).max()) if a.size else 0.0
         if m > 0:
@@ -133,17 +129,6 @@ def pose_suspects(pose: SMPLXPose, row: int, max_abs_coordinate: float) -> list[
     scored.sort(key=lambda x: -x[0])  # stable: ties in the SMPL-X field order
     out = [(name, m) for score, name, m in scored if score > 1] or [(name, m) for _, name, m in scored[:1]]
     return out
-
-
-def concat_poses(poses: list[SMPLXPose]) -> SMPLXPose:
-    width = max(p.betas.shape[1] for p in poses)
-    out = {}
-    for k in POSE_KEYS:
-        parts = [getattr(p, k) for p in poses]
-        if k == "betas" and width:
-            parts = [np.pad(a, ((0, 0), (0, width - a.shape[1]))) for a in parts]
-        out[k] = np.concatenate(parts).astype(np.float32)
-    return SMPLXPose(**out)
 
 
 class BlasLimit:

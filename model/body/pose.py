@@ -222,11 +222,20 @@ def parse_pose_batch(items, body_joints: int = 21) -> SMPLXPose:
         widths = {getattr(p, name).shape[1] for p in parts} - {0}
         if len(widths) > 1:
             raise PoseError(f"poses disagree on the length of {name}: {sorted(widths)}")
-        w = widths.pop() if widths else 0
-        for p in parts:
-            if getattr(p, name).shape[1] == 0 and w:
-                setattr(p, name, np.zeros((p.batch_size, w), np.float32))
-    return SMPLXPose(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in POSE_FIELDS})
+    return concat_poses(parts)
+
+
+def concat_poses(poses: list[SMPLXPose]) -> SMPLXPose:
+    """Stack poses along the batch; ``betas``/``expression`` shorter than the widest are zero-padded (a
+    missing coefficient is a zero coefficient)."""
+    out = {}
+    for k in POSE_FIELDS:
+        parts = [getattr(p, k) for p in poses]
+        if POSE_FIELDS[k] is None:
+            w = max(a.shape[1] for a in parts)
+            parts = [np.pad(a, ((0, 0), (0, w - a.shape[1]))) for a in parts]
+        out[k] = np.concatenate(parts).astype(np.float32)
+    return SMPLXPose(**out)
 
 
 def load_pose_file(path: str, body_joints: int = 21) -> SMPLXPose:
