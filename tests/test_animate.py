@@ -300,3 +300,23 @@ def test_data_motion_writes_a_travelling_amass_walk(tmp_path):
     travel = m.pose.transl[-1] - m.pose.transl[0]
     assert 1.5 < np.linalg.norm(travel) < 2.5 and abs(travel[1]) < 0.05  # about 1 m/s over the ground (Y up)
     assert CliRunner().invoke(app, ["data", "motion", "no_clip", "--out", str(tmp_path / "x.npz")]).exit_code != 0
+
+
+def test_per_frame_poisson_meshes(run_dir, bundle, tmp_path):
+    from closet.service import meshing
+
+    if not meshing.available():
+        pytest.skip("Poisson meshing (open3d) is not available here")
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    m, _, _ = run_dir
+    short = type(m)(m.name, m.fps, pose=m.pose[0:3])
+    st = animate(bundle, short, tmp_path / "mesh", AnimateOptions(num_points=2000, formats=("npz",), mesh=True))
+    assert st.outputs["mesh"] == "mesh/"
+    for t in range(3):
+        mesh = trimesh.load(tmp_path / "mesh" / "mesh" / f"{t:06d}.ply", force="mesh")
+        assert len(mesh.faces) > 100
+        with np.load(tmp_path / "mesh" / "frames" / f"{t:06d}.npz") as z:  # the surface passes near the points
+            d, _ = cKDTree(mesh.vertices).query(z["points"])
+        assert np.median(d) < 0.02
