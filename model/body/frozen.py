@@ -21,16 +21,9 @@ import torch
 from ..ops.rotation import axis_angle_to_matrix, rotation_between
 from .base import BodyModel
 from .frozen_format import FORMAT, read_frozen, save_frozen  # noqa: F401  (re-exported)
+from .pose import SMPLX_JOINTS
 
 ASSETS = Path(__file__).resolve().parent / "assets"
-
-#: SMPL-X joint names in SMPL-X order (55)
-SMPLX_JOINTS = [
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
-    "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
-    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "jaw",
-    "left_eye_smplhf", "right_eye_smplhf",
-] + [f"{s}_{f}{k}" for s in ("left", "right") for f in ("index", "middle", "pinky", "ring", "thumb") for k in (1, 2, 3)]
 
 _MIXAMO_BODY = {
     "Hips": "pelvis", "LeftUpLeg": "left_hip", "RightUpLeg": "right_hip", "Spine": "spine1",

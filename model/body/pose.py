@@ -41,6 +41,15 @@ AMASS_SLICES = {
 }
 
 
+#: SMPL-X joint names in SMPL-X order (55): 0 pelvis, 1-21 body, 22 jaw, 23-24 eyes, 25-39 left hand, 40-54 right
+#: hand; the pose fields below name their parts
+SMPLX_JOINTS = [
+    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
+    "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
+    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "jaw",
+    "left_eye_smplhf", "right_eye_smplhf",
+] + [f"{s}_{f}{k}" for s in ("left", "right") for f in ("index", "middle", "pinky", "ring", "thumb") for k in (1, 2, 3)]
+
 #: the SMPL-X fields that drive every body model (rotations of the body and hands, and the translation)
 BODY_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
 #: the SMPL-X fields of the face joints; bodies without jaw and eye joints (SMPL-H, SMPL, Anny) have none

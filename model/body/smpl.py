@@ -22,7 +22,7 @@ import torch
 
 from ..ops.rotation import axis_angle_to_matrix
 from .base import BodyModel
-from .frozen import SMPLX_JOINTS
+from .pose import SMPLX_JOINTS
 
 REQUIRED = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "weights", "kintree_table")
 SMPL_JOINTS = SMPLX_JOINTS[:22] + ["left_hand", "right_hand"]
