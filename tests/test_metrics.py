@@ -160,7 +160,6 @@ def test_normal_and_regularization_terms():
 def test_closet_loss_weights_schedule_and_finite_grads():
     w = LossWeights()
     assert (w.lambda_p, w.lambda_n, w.lambda_rgl, w.lambda_pd, w.lambda_gc) == (2e4, 0.1, 2e3, 1.0, 5e-4)
-    assert not w.normal_on(249) and w.normal_on(250)
     g = torch.Generator().manual_seed(2)
     pts = (torch.randn(2, 300, 3, generator=g) * 0.3).requires_grad_(True)
     nrm = torch.nn.functional.normalize(torch.randn(2, 300, 3, generator=g), dim=-1).requires_grad_(True)

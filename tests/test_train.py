@@ -77,6 +77,8 @@ def test_config_round_trip_and_errors():
     cfg = TrainConfig(epochs=7)
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.normal_start_epoch() == 4
+    old = TrainConfig.from_dict({"epochs": 8, "loss": {"lambda_p": 1.0, "normal_start_epoch": 250}})  # a saved config
+    assert old.loss.lambda_p == 1.0 and old.normal_start_epoch() == 5 and not hasattr(old.loss, "normal_start_epoch")
     with pytest.raises(ValueError, match="unknown training settings"):
         TrainConfig.from_dict({"epochz": 3})
 

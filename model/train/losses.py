@@ -7,8 +7,8 @@
   note POP's *metric* uses point-to-plane for the prediction-to-scan side, see :mod:`.metrics`);
 * ``L_n`` - L1 between each predicted unit normal and the normal of its nearest scan point (Eq. 5),
   averaged over points *and components* (POP's ``F.l1_loss`` convention, identical to the metric's
-  ``normal_l1``); switched on from epoch 250 of 400 (the trainer's schedule is ``TrainConfig.normal_start``,
-  a fraction of its epochs; ``LossWeights.normal_start_epoch`` is the paper's number for callers of their own);
+  ``normal_l1``); the paper switches it on from epoch 250 of 400, the trainer at the fraction
+  ``TrainConfig.normal_start`` of its epochs (the one schedule; ``closet_loss`` takes ``use_normal``);
 * ``L_rgl = mean(r^2) + lambda_pd mean((r^p)^2) + lambda_gc mean(phi_gc^2)``, each ``mean`` taken over *every
   element*: ``r`` and ``r^p (B, M, 3)`` over batch, points and the three components, the garment codes
   ``phi_gc (B, V, C)`` over batch, vertices and channels. These are POP's definitions (``torch.mean(r**2)``
@@ -62,10 +62,6 @@ class LossWeights:
     lambda_rgl: float = 2e3
     lambda_pd: float = 1.0
     lambda_gc: float = 5e-4
-    normal_start_epoch: int = 250  #: L_n is used from this epoch on (of 400), as in POP
-
-    def normal_on(self, epoch: int) -> bool:
-        return epoch >= self.normal_start_epoch
 
 
 def _np64(x: torch.Tensor) -> np.ndarray:

@@ -68,7 +68,8 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown training settings: {', '.join(sorted(unknown))}")
         if "loss" in d and isinstance(d["loss"], dict):
-            d["loss"] = LossWeights(**d["loss"])
+            # configs saved before the one schedule carry loss.normal_start_epoch: TrainConfig.normal_start rules
+            d["loss"] = LossWeights(**{k: v for k, v in d["loss"].items() if k != "normal_start_epoch"})
         return cls(**d)
 
     def normal_start_epoch(self) -> int:
