@@ -178,6 +178,9 @@ def motion(
         if not m.loop:
             raise typer.BadParameter(f"{clip} is not a looping clip; omit --seconds", param_hint="--seconds")
         m = loop_motion(m, seconds)
-    path = save_amass(m, out, z_up=not y_up)
+    from closet.model.body import load_body_model
+
+    pelvis = load_body_model("anny").rest_joints[0].tolist()  # AMASS turns Z-up about the body's rest pelvis
+    path = save_amass(m, out, z_up=not y_up, pelvis=pelvis)
     typer.echo(json.dumps({"out": str(path), "frames": m.num_frames, "fps": m.fps,
                            "root_travel_m": round(float(((m.pose.transl[-1] - m.pose.transl[0]) ** 2).sum() ** 0.5), 3)}))

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -114,7 +116,8 @@ def canonical_clothe_onnx(world_model, rest_root: np.ndarray):
 
 
 def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
-    """Write the current-format version of the format-1 bundle ``src`` to ``out`` (replaced atomically).
+    """Write the current-format version of the format-1 bundle ``src`` to ``out`` (which may be ``src``): the new
+    bundle is written and verified beside ``out`` and then swapped in by renames.
 
     Raises :class:`BundleError` for a bundle that is not format 1, fails its checksums, or whose graph does
     not have the expected signature."""
@@ -138,10 +141,8 @@ def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
     rest_root = np.asarray(body["rest_joints"][0], np.float64)
     composed = canonical_clothe_onnx(onnx.load(str(src / "clothe.onnx")), rest_root)
 
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     for name in ("body.onnx", "body.npz", "template.ply"):
         shutil.copy2(src / name, tmp / name)
     onnx.save(composed, str(tmp / "clothe.onnx"))
@@ -156,8 +157,16 @@ def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
     m["versions"] = dict(m.get("versions", {}), onnxruntime=onnxruntime.__version__)
     m["files"] = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file() and p.name != "manifest.json"}
     (tmp / "manifest.json").write_text(json.dumps(m, indent=2))
-    if out.exists():
-        shutil.rmtree(out)
+    try:
+        load_bundle(tmp)  # verify before anything at ``out`` is touched
+    except Exception:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():  # swap by renames: ``out`` holds a complete bundle at every moment but one rename
+        old = out.with_name(f".{out.name}.old.{os.getpid()}")
+        out.rename(old)
     tmp.rename(out)
-    load_bundle(out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
     return out

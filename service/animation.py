@@ -162,7 +162,9 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
             m = _vertex_motion(name, v, fps_file, fps, bundle, max_abs_coordinate)
         else:
             try:
-                mo = load_amass(path, fps=fps, z_up=z_up, with_betas=bundle.body.num_betas > 0)
+                # the Z-up turn is exact about the body's rest pelvis (AMASS's convention for trans)
+                rest_root = bundle.manifest.get("canonical", {}).get("rest_root")
+                mo = load_amass(path, fps=fps, z_up=z_up, with_betas=bundle.body.num_betas > 0, pelvis=rest_root)
             except ValueError as exc:
                 raise AnimationError(str(exc)) from None
             m = MotionInput(path.stem, mo.fps, pose=mo.pose)
@@ -331,21 +333,21 @@ def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], o
         if not p.is_file():
             f = clothe_frame(bundle, motion, t, opts.num_points, opts.max_abs_coordinate, opts.max_fit_residual_m)
             if opts.mesh:
-                _write_mesh(out, t, f)
+                _write_mesh(out, t, f, opts.mesh_depth)
             _atomic_write(p, encode_npz(f))
         elif opts.mesh and not (Path(out) / "mesh" / f"{t:06d}.ply").is_file():
-            _write_mesh(out, t, _read_frame(out, t))
+            _write_mesh(out, t, _read_frame(out, t), opts.mesh_depth)
         paths.append(str(p))
         if on_frame is not None:
             on_frame(t)
     return paths
 
 
-def _write_mesh(out: Path, t: int, f: dict) -> None:
+def _write_mesh(out: Path, t: int, f: dict, depth: int) -> None:
     from . import meshing
     from .codecs import encode_mesh
 
-    v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=8)
+    v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=depth)
     _atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", v, faces, n))
 
 

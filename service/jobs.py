@@ -197,7 +197,7 @@ def inspect_upload(path: Path, container: str, max_bytes: int) -> UploadInfo:
         with open(path, "rb") as fh:
             shape, dtype = _npy_header(fh, "body")
             data_at = fh.tell()
-        need = data_at + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        need = data_at + math.prod(shape) * dtype.itemsize  # Python ints: no int64 wrap-around
         if path.stat().st_size < need:
             raise _bad(400, f"body: the .npy file is truncated ({path.stat().st_size} bytes, its header "
                             f"announces {need})", code="unreadable_motion")
@@ -221,6 +221,11 @@ def inspect_upload(path: Path, container: str, max_bytes: int) -> UploadInfo:
             try:
                 with zf.open(info) as fh:
                     shapes[key] = _npy_header(fh, f"body.{key[:60]}")
+                    shp, dt = shapes[key]
+                    need = fh.tell() + math.prod(shp) * dt.itemsize  # numpy allocates this before reading
+                    if need != info.file_size:
+                        raise _bad(400, f"body.{key[:60]}: the member's header announces {need} bytes, the member "
+                                        f"holds {info.file_size}", field=f"body.{key[:60]}", code="unreadable_motion")
                     if key in ("fps", "mocap_frame_rate", "mocap_framerate") and info.file_size <= 4096:
                         fh.seek(0)
                         small[key] = np.lib.format.read_array(fh, allow_pickle=False)
@@ -527,6 +532,9 @@ class JobRunner:
             motion = load_motion(path, bundle, fps=fps, z_up=options["z_up"], max_frames=s.jobs_max_frames)
         except AnimationError as exc:
             raise _motion_error(exc, path.name) from None
+        except MemoryError:  # a header the checks above let through that still announces more than fits
+            raise ApiError(413, "body: the motion's arrays do not fit in this server's memory", field="body",
+                           code="body_too_large") from None
         if motion.kind == "vertices":  # refuse a foreign mesh now rather than at its first frame in the child
             _A, fit = bundle.transforms_from_vertices(motion.vertices[:1])
             rms = float(fit.rms[0])
@@ -679,9 +687,14 @@ class JobRunner:
                 return
             if self.closing:
                 return  # stays "running" on disk: resumed at the next start
-            self.running.pop(job.id, None)
+            # the job stays in self.running until its final state is written, so that a DELETE arriving
+            # meanwhile is seen (it sets _cancelling) rather than answered with a job about to finish
             rc = proc.returncode
             st = await asyncio.to_thread(read_state, out) if rc == 0 else None
+            tail = await asyncio.to_thread(_tail, d / "stderr.log", ERROR_TAIL_CHARS) if rc != 0 or st is None else ""
+            if job.id in self._cancelling:
+                await self._mark_cancelled(job)
+                return
             if rc == 0 and st is not None and st.done:
                 job.state, job.finished, job.pid = "done", _now(), None
                 job.frames_done, job.outputs, job.stats = job.frames_total, dict(st.outputs), dict(st.stats)
@@ -690,10 +703,9 @@ class JobRunner:
                 self._notify()
                 log.info("job %s done (%d frames)", job.id, job.frames_total)
                 return
-            tail = await asyncio.to_thread(_tail, d / "stderr.log", ERROR_TAIL_CHARS)
             why = (f"the animate process was killed by signal {-rc}" if rc < 0 else
                    f"the animate process exited with status {rc}" if rc else "the animate process did not finish the run")
-            job.frames_done = len(await asyncio.to_thread(frames_done, out, job.frames_total))
+            job.frames_done = len(frames_done(out, job.frames_total))
             self._fail(job, f"{why}\n{tail}".strip(), rc)
         finally:
             if not self.closing:

@@ -66,6 +66,15 @@ def test_amass_files_round_trip_and_resample(tmp_path):
     back = load_amass(path)  # Z-up on disk, Y-up again after loading
     for k in ("global_orient", "body_pose", "transl"):
         np.testing.assert_allclose(getattr(back.pose, k), getattr(m.pose, k), atol=1e-5)
+    # AMASS turns Z-up about the body's rest pelvis: with the pelvis the round trip is exact, and the file's
+    # trans differs from the origin-turned one by (I - R) j0
+    j0 = np.array([0.01, 0.9, 0.02])
+    about = save_amass(m, tmp_path / "p.npz", pelvis=j0)
+    back_p = load_amass(about, pelvis=j0)
+    np.testing.assert_allclose(back_p.pose.transl, m.pose.transl, atol=1e-5)
+    with np.load(path) as a, np.load(about) as b:
+        R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # +90 degrees about x: Y-up -> Z-up
+        np.testing.assert_allclose(b["trans"] - a["trans"], np.broadcast_to(R @ j0 - j0, a["trans"].shape), atol=1e-5)
     half = load_amass(path, fps=15)
     assert half.num_frames == 5 and half.fps == 15
     np.testing.assert_allclose(half.pose.transl[2], m.pose.transl[4], atol=1e-5)  # every 2nd frame exactly
@@ -229,10 +238,18 @@ def test_temporal_statistics_against_a_direct_computation(run_dir):
     _, out, st = run_dir
     with np.load(out / "sequence.npz") as z:
         pts = z["points"].astype(np.float64)
+    m, _, _ = run_dir
     acc = np.linalg.norm(pts[2:] - 2 * pts[1:-1] + pts[:-2], axis=-1) * 30.0**2
     assert st.stats["accel_clothed_mean"] == pytest.approx(acc.mean(), rel=1e-9)
-    assert st.stats == {**sequence_stats(out, 9, 30.0), "compute_seconds_this_run": st.stats["compute_seconds_this_run"],
-                        "frames_this_run": 9}
+    assert st.stats["accel_clothed_p95"] == pytest.approx(np.percentile(acc, 95), rel=1e-9)
+    from closet.model.body import load_body_model
+
+    # the body from the pose by the torch body model, independently of the run's frames
+    body = load_body_model("anny-10pc").forward_pose(m.pose).vertices.detach().numpy().astype(np.float64)
+    acc_b = np.linalg.norm(body[2:] - 2 * body[1:-1] + body[:-2], axis=-1) * 30.0**2
+    assert st.stats["accel_body_mean"] == pytest.approx(acc_b.mean(), rel=1e-6)
+    assert st.stats["accel_ratio"] == pytest.approx(acc.mean() / acc_b.mean(), rel=1e-6)
+    assert sequence_stats(out, 9, 30.0)["accel_ratio"] == st.stats["accel_ratio"]
     assert 0 < st.stats["accel_ratio"] < 10
 
 

@@ -266,6 +266,10 @@ def test_format1_bundles_are_refused_and_upgrade_to_the_exported_function(export
     assert np.abs(pa - pb).max() < 1e-5 and np.abs(na - nb).max() < 1e-4
     with pytest.raises(BundleError, match="nothing to upgrade"):
         upgrade_bundle(new, tmp_path / "again")
+    inplace = _format1_bundle(path, eager, tmp_path / "inplace")  # upgraded over itself, by renames
+    assert upgrade_bundle(inplace, inplace) == inplace
+    assert load_bundle(inplace).manifest["format"] == "closet-bundle/2"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no leftovers
     (old / "template.ply").write_bytes(b"x")
     with pytest.raises(BundleError, match="sha256 mismatch"):
         upgrade_bundle(old, tmp_path / "bad")

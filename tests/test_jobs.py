@@ -288,6 +288,12 @@ def test_bad_uploads_are_refused_and_leave_nothing(http, srv, jobs_dir, bundle, 
     np.save(buf, np.zeros((4, 100, 3), np.float32))
     e = _error(post(buf.getvalue(), headers=NPY, fps=30), 422)
     assert e["field"] == "body" and f"(T,{V},3)" in e["message"] and "motion.npy" not in e["message"]
+    bomb, hdr = io.BytesIO(), io.BytesIO()  # a 300-byte .npz whose member announces 112 GiB
+    np.lib.format.write_array_header_1_0(hdr, {"descr": "<f4", "fortran_order": False, "shape": (10, 10**9, 3)})
+    with zipfile.ZipFile(bomb, "w") as zf:
+        zf.writestr("vertices.npy", hdr.getvalue() + b"\0" * 16)
+    e = _error(post(bomb.getvalue(), fps=30), 400)
+    assert e["field"] == "body.vertices" and e["code"] == "unreadable_motion"
     e = _error(post(_pickle_npz(motions["short"])), 422)
     assert e["field"] == "body.meta" and e["code"] == "pickle_refused"
     e = _error(post(short, fps=240), 422)  # 8 frames at 30 fps resampled to 240 fps: 57 frames

@@ -370,6 +370,15 @@ def test_joint_recovery_batched_matches_per_pose_and_the_truth(bundle_and_verts)
         np.testing.assert_allclose(Ak, A[k], atol=1e-9)
     A1 = recover_joint_transforms(verts[:2], bundle.rest_vertices, bundle.weights, bundle.parents)
     np.testing.assert_allclose(A1, A[:2], atol=1e-9)
+    # the truth: the transforms the body graph posed these vertices with (joints that own vertices; the others
+    # are not determined by the vertices)
+    rng = np.random.default_rng(3)
+    pose = SMPLXPose.zeros(6, bundle.body.body_joints)
+    pose.body_pose[:] = rng.normal(size=pose.body_pose.shape).astype(np.float32) * 0.2
+    _, A_true = bundle.pose_to_body(pose)
+    own = (np.asarray(bundle.weights) > 0.5).any(0)
+    assert own.sum() > 20
+    np.testing.assert_allclose(A[:, own], A_true[:, own], atol=2e-4)
 
 
 # ---- newcomer findings -----------------------------------------------------------------------------

@@ -204,13 +204,14 @@ def loop_motion(motion: Motion, seconds: float) -> Motion:
     return Motion(name=f"{motion.name}_{seconds:g}s", fps=motion.fps, pose=pose, loop=False)
 
 
-def save_amass(motion: Motion, path: str | Path, *, z_up: bool = True) -> Path:
+def save_amass(motion: Motion, path: str | Path, *, z_up: bool = True, pelvis: Sequence[float] | None = None) -> Path:
     """Write an AMASS-style SMPL-X ``.npz``: ``poses (T,165)``, ``trans (T,3)``, ``mocap_framerate``,
-    ``gender``; with ``z_up`` in AMASS's Z-up world (what :func:`load_amass` turns back)."""
+    ``gender``; with ``z_up`` in AMASS's Z-up world, turned about ``pelvis`` (the body's rest pelvis) or the
+    origin: :func:`load_amass` with the same ``pelvis`` turns it back exactly."""
     p = motion.pose
     if z_up:
         p = _rotate_root(SMPLXPose(**{k: v.copy() for k, v in p.as_dict().items()}),
-                         Rotation.from_euler("x", 90, degrees=True).as_matrix(), None)
+                         Rotation.from_euler("x", 90, degrees=True).as_matrix(), pelvis)
     T = p.batch_size
     poses = np.concatenate([p.global_orient, p.body_pose.reshape(T, -1), p.jaw_pose, p.leye_pose, p.reye_pose,
                             p.left_hand_pose.reshape(T, -1), p.right_hand_pose.reshape(T, -1)], 1)
