@@ -236,7 +236,8 @@ def clothe_frame(bundle: Bundle, motion: MotionInput, t: int, num_points: int, m
     return {"points": pts[0], "normals": nrm[0], "body_vertices": np.asarray(v[0], np.float32), **extra}
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file, fsync and a rename: readers see all or nothing."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
@@ -311,7 +312,7 @@ def read_state(out: str | Path) -> RunState | None:
 
 
 def _write_state(out: Path, st: RunState) -> None:
-    _atomic_write(out / STATE_FILE, json.dumps(asdict(st), indent=1, sort_keys=True).encode())
+    atomic_write(out / STATE_FILE, json.dumps(asdict(st), indent=1, sort_keys=True).encode())
 
 
 def frames_done(out: str | Path, total: int) -> list[int]:
@@ -334,7 +335,7 @@ def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], o
             f = clothe_frame(bundle, motion, t, opts.num_points, opts.max_abs_coordinate, opts.max_fit_residual_m)
             if opts.mesh:
                 _write_mesh(out, t, f, opts.mesh_depth)
-            _atomic_write(p, encode_npz(f))
+            atomic_write(p, encode_npz(f))
         elif opts.mesh and not (Path(out) / "mesh" / f"{t:06d}.ply").is_file():
             _write_mesh(out, t, _read_frame(out, t), opts.mesh_depth)
         paths.append(str(p))
@@ -348,7 +349,7 @@ def _write_mesh(out: Path, t: int, f: dict, depth: int) -> None:
     from .codecs import encode_mesh
 
     v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=depth)
-    _atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", v, faces, n))
+    atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", v, faces, n))
 
 
 # ---- workers ----------------------------------------------------------------------------------------
@@ -456,6 +457,8 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
         st = RunState(fp, T, motion.fps, motion.name, motion.kind, opts.num_points, sorted(opts.formats), opts.mesh)
         out.mkdir(parents=True, exist_ok=True)
         _write_state(out, st)
+    for stale in (out / "frames").glob(".*.tmp") if (out / "frames").is_dir() else ():  # left by a killed run
+        stale.unlink(missing_ok=True)
     have = set(frames_done(out, T))
     todo = [t for t in range(T) if t not in have]
     done = T - len(todo)
@@ -556,18 +559,18 @@ def assemble(out: Path, motion: MotionInput, opts: AnimateOptions) -> dict[str, 
     outputs: dict[str, str] = {}
     times = (np.arange(T) / motion.fps).astype(np.float32)
     if "npz" in opts.formats:
-        _atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(motion.fps),
+        atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(motion.fps),
                                                         "times": times}))
         outputs["npz"] = "sequence.npz"
     if "pc2" in opts.formats:
-        _atomic_write(out / "sequence.pc2", encode_pc2(pts, motion.fps))
+        atomic_write(out / "sequence.pc2", encode_pc2(pts, motion.fps))
         outputs["pc2"] = "sequence.pc2"
     if "glb" in opts.formats:
-        _atomic_write(out / "sequence.glb", encode_animated_glb(pts, nrm, motion.fps))
+        atomic_write(out / "sequence.glb", encode_animated_glb(pts, nrm, motion.fps))
         outputs["glb"] = "sequence.glb"
     if "ply" in opts.formats:
         for t in range(T):
-            _atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t]))
+            atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t]))
         outputs["ply"] = "ply/"
     if opts.mesh:
         outputs["mesh"] = "mesh/"

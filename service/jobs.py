@@ -93,12 +93,9 @@ def _now() -> str:
 
 
 def _atomic_write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    from .animation import atomic_write
+
+    atomic_write(path, json.dumps(obj, indent=1, sort_keys=True).encode())
 
 
 # =====================================================================================================
@@ -251,11 +248,12 @@ def inspect_upload(path: Path, container: str, max_bytes: int) -> UploadInfo:
 
 
 def expected_frames(frames: int, file_fps: float | None, fps: float | None) -> int:
-    """Frames after resampling ``frames`` at ``file_fps`` to ``fps`` (as
-    :func:`closet.model.body.sequence.resample_times` counts them)."""
+    """Frames after resampling ``frames`` at ``file_fps`` to ``fps`` (unchanged without both rates)."""
+    from ..model.body.sequence import resampled_count
+
     if fps is None or file_fps is None or not (file_fps > 0 and math.isfinite(file_fps)) or frames < 1:
         return frames
-    return int(math.floor((frames - 1) * fps / file_fps + 1e-6)) + 1
+    return resampled_count(frames, file_fps, fps)
 
 
 def _motion_error(exc: Exception, file_name: str) -> ApiError:
@@ -655,7 +653,7 @@ class JobRunner:
         out = d / "out"
         try:
             cmd = self.command(job)
-            with open(d / "stdout.log", "wb") as fo, open(d / "stderr.log", "wb") as fe:
+            with open(d / "stdout.log", "ab") as fo, open(d / "stderr.log", "ab") as fe:  # every run's log kept
                 proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fo, stderr=fe, cwd=d,
                                         start_new_session=True)
         except OSError as exc:

@@ -197,6 +197,7 @@ def test_runs_are_deterministic_resumable_and_refuse_other_runs(run_dir, bundle,
     seen = []
     st = animate(bundle, m, part, opts, progress=lambda d, n: seen.append(d))
     assert st.stats["frames_this_run"] == 3 and seen[0] == 6 and seen[-1] == 9
+    assert not list((part / "frames").glob(".*.tmp"))  # the killed run's temporary is cleared
     assert (part / "sequence.npz").read_bytes() == ref
     assert (part / "sequence.glb").read_bytes() == (out / "sequence.glb").read_bytes()
     # two workers give the same bytes

@@ -59,12 +59,18 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def resampled_count(num_frames: int, src_fps: float, dst_fps: float) -> int:
+    """How many frames ``dst_fps`` puts over the time span of ``num_frames`` frames at ``src_fps``: the first
+    at time 0, the last at or before the source's last frame."""
+    if not (src_fps > 0 and dst_fps > 0 and math.isfinite(src_fps) and math.isfinite(dst_fps)):
+        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
+    return int(math.floor((num_frames - 1) * dst_fps / src_fps + 1e-6)) + 1
+
+
 def resample_times(num_frames: int, src_fps: float, dst_fps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where ``floor((T-1) dst/src) + 1`` frames at ``dst_fps`` fall on a ``T``-frame sequence at ``src_fps``:
     ``i0, i1 (n,)`` the neighbouring source frames and ``w (n,)`` the weight of ``i1``."""
-    if not (src_fps > 0 and dst_fps > 0 and math.isfinite(src_fps) and math.isfinite(dst_fps)):
-        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
-    n = int(math.floor((num_frames - 1) * dst_fps / src_fps + 1e-6)) + 1
+    n = resampled_count(num_frames, src_fps, dst_fps)
     t = np.arange(n) * (src_fps / dst_fps)
     i0 = np.minimum(np.floor(t).astype(int), num_frames - 1)
     i1 = np.minimum(i0 + 1, num_frames - 1)
