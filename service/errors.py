@@ -135,7 +135,8 @@ def _raw_error(scope: Scope, status: int, message: str, headers: dict[str, str] 
 
 
 class GuardMiddleware:
-    """The outermost application middleware: what escapes every handler still gets a JSON answer.
+    """Middleware around the routes (inside the metrics middleware, which counts its answers): what escapes every
+    handler still gets a JSON answer.
 
     * An unexpected exception before the response started is logged and answered with the JSON 500, and
       *not* re-raised: Starlette's own ``ServerErrorMiddleware`` re-raises after answering, and uvicorn
@@ -170,6 +171,7 @@ class GuardMiddleware:
             for m in _raw_error(scope, 503, "shutting down: the request did not finish within the shutdown timeout; "
                                            "retry on another instance", {"Retry-After": "1", "Connection": "close"}):
                 await send(m)
+            raise  # the answer is sent; the task still ends cancelled, as its canceller expects
         except Exception:
             if started:
                 raise
