@@ -482,8 +482,9 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
     if len(frames_done(out, T)) < T:  # cancelled
         return st
     seconds = time.perf_counter() - t0
-    st.outputs = assemble(out, motion, opts)
-    st.stats = {**sequence_stats(out, T, motion.fps), "compute_seconds_this_run": round(seconds, 3),
+    frames = load_frames(out, T)  # every frame file read once for the outputs and the statistics
+    st.outputs = assemble(out, motion, opts, frames)
+    st.stats = {**sequence_stats(out, T, motion.fps, frames), "compute_seconds_this_run": round(seconds, 3),
                 "frames_this_run": len(todo)}
     st.done = True
     _write_state(out, st)
@@ -493,8 +494,10 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
 # =====================================================================================================
 # sequence outputs
 # =====================================================================================================
-def _stack(out: Path, T: int, key: str) -> np.ndarray:
-    return np.stack([_read_frame(out, t)[key] for t in range(T)])
+def load_frames(out: Path, T: int, keys: tuple[str, ...] = ("points", "normals", "body_vertices")) -> dict[str, np.ndarray]:
+    """The run's frame files read once: ``{key: (T, ...)}`` float32 arrays."""
+    frames = [_read_frame(out, t) for t in range(T)]
+    return {k: np.stack([f[k] for f in frames]) for k in keys}
 
 
 def encode_pc2(points: np.ndarray, fps: float, start_frame: float = 0.0) -> bytes:
@@ -552,10 +555,12 @@ def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float) -> 
                      struct.pack("<I4s", len(blob), b"BIN\x00"), bytes(blob)])
 
 
-def assemble(out: Path, motion: MotionInput, opts: AnimateOptions) -> dict[str, str]:
-    """Write the sequence outputs of a finished run from its frame files; returns ``{format: relative path}``."""
+def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict | None = None) -> dict[str, str]:
+    """Write the sequence outputs of a finished run from its frame files (or ``frames`` from
+    :func:`load_frames`); returns ``{format: relative path}``."""
     T = motion.num_frames
-    pts, nrm = _stack(out, T, "points"), _stack(out, T, "normals")
+    frames = frames if frames is not None else load_frames(out, T, ("points", "normals"))
+    pts, nrm = frames["points"], frames["normals"]
     outputs: dict[str, str] = {}
     times = (np.arange(T) / motion.fps).astype(np.float32)
     if "npz" in opts.formats:
@@ -577,13 +582,14 @@ def assemble(out: Path, motion: MotionInput, opts: AnimateOptions) -> dict[str, 
     return outputs
 
 
-def sequence_stats(out: Path, T: int, fps: float) -> dict:
+def sequence_stats(out: Path, T: int, fps: float, frames: dict | None = None) -> dict:
     """Temporal jitter: mean per-point acceleration magnitude (m/s^2, central second differences at the
     run's frame rate) of the clothed points and of the body's own vertices, and their ratio."""
     if T < 3:
         return {}
-    pts = _stack(out, T, "points").astype(np.float64)
-    body = _stack(out, T, "body_vertices").astype(np.float64)
+    frames = frames if frames is not None else load_frames(out, T, ("points", "body_vertices"))
+    pts = frames["points"].astype(np.float64)
+    body = frames["body_vertices"].astype(np.float64)
 
     def acc(x):
         return np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1) * fps**2
@@ -611,8 +617,8 @@ def render_preview(out: str | Path, path: str | Path, size: tuple[int, int] = (3
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise AnimationError(f"preview must be .mp4 or .gif, got {path.name}")
     T = st.frames
-    pts = _stack(out, T, "points")
-    nrm = _stack(out, T, "normals")
+    f = load_frames(out, T, ("points", "normals"))
+    pts, nrm = f["points"], f["normals"]
     step = max(1, pts.shape[1] // max_points)
     per = [frame_bounds(pts[t, ::step], view=view) for t in range(T)]
     half = max(h for _, h in per)
