@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--num-points", type=int, default=10_000)
     ap.add_argument("--frames", type=int, nargs="+", default=[100, 1000])
     ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--no-local", action="store_true", help="only the single-frame rate and Ray")
     a = ap.parse_args()
     cores = os.cpu_count() or 1
     walk = load_deepmimic("walk", fps=30)
@@ -64,8 +65,10 @@ def main() -> None:
         base = timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points), threads=1)
         rate = T / base
         rows = [("single frame (1 thread)", 1, base)]
-        rows.append(("local", 1, timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points))))
-        rows.append(("local", cores, timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points, workers=cores))))
+        if not a.no_local:
+            rows.append(("local", 1, timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points))))
+            rows.append(("local", cores, timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points,
+                                                                                       workers=cores))))
         if not a.no_ray:
             rows.append(("ray", cores, timed_run(a.bundle, motion, AnimateOptions(num_points=a.num_points, workers=cores,
                                                                                      executor="ray"))))
