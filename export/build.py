@@ -1,15 +1,18 @@
 """Exporting a trained outfit to a bundle (TorchScript + ONNX, garment branch baked in).
 
 What is baked: for one outfit, the query points (a fixed stratified set on the body surface in a seeded
-random order, so every prefix is an even subset), the garment features ``phi_g`` and the template
-displacements/normals ``r_g, n_g`` at those points, the PointNet++ FPS / ball-query / 3-NN indices
-(buffers of the network) and the body's skinning weights. What runs per request: the pose encoder and
-the pose decoder (:meth:`ClosetModel.pose_branch`).
+random order, so every prefix is an even subset), the garment branch's outputs ``r_g, n_g`` at those
+points and the pose decoder's input-layer terms of the garment features ``phi_g`` and rest positions
+(:class:`DecodeGraph`), the PointNet++ FPS / ball-query / 3-NN indices (buffers of the network) and the
+body's skinning weights. What runs per request: the pose encoder and the pose decoder
+(:meth:`ClosetModel.pose_branch`, split in two halves so that points can be computed in chunks).
 
 Graphs (batch and point count dynamic):
 
-* ``clothe``: ``body_vertices (B,V,3)``, ``joint_transforms (B,J,4,4)``, ``point_index (n,) int64`` ->
-  ``points (B,n,3)``, ``normals (B,n,3)``;
+* ``encode``: ``body_vertices (B,V,3)``, ``joint_transforms (B,J,4,4)`` -> ``vertex_features (B,V,F)``,
+  ``root (B,3,4)`` (:class:`EncodeGraph`; once per pose);
+* ``decode``: ``vertex_features``, ``root``, ``point_index (n,) int64`` -> ``points (B,n,3)``,
+  ``normals (B,n,3)`` (:class:`DecodeGraph`; per chunk of points);
 * ``body``: ``global_orient (B,3)``, ``body_pose (B,Jb,3)``, ``left_hand_pose``/``right_hand_pose (B,15,3)``,
   ``transl (B,3)`` [, ``betas (B,S)``] -> ``vertices (B,V,3)``, ``joint_transforms (B,J,4,4)``.
 """
@@ -30,10 +33,14 @@ from torch import nn
 from ..model.body.frozen_format import save_frozen
 from ..model.ops.canonical import canonical_body, points_to_world
 from ..model.ops.lbs import vertex_rotations
-from ..model.ops.sampling import sample_fixed
+from ..model.ops.sampling import interpolate, sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file, write_ply_points
 
 OPSET = 17
+ENCODE_INPUTS = ["body_vertices", "joint_transforms"]
+ENCODE_OUTPUTS = ["vertex_features", "root"]
+DECODE_INPUTS = ["vertex_features", "root", "point_index"]
+DECODE_OUTPUTS = ["points", "normals"]
 
 
 def canonical_manifest(rest_root, root_name: str) -> dict:
@@ -96,6 +103,105 @@ class ClotheGraph(nn.Module):
         )
 
 
+class EncodeGraph(nn.Module):
+    """The per-pose half of the network, on the template vertices: world-space body in, the canonical
+    frame's vertex features and root out. Run once per pose; :class:`DecodeGraph` then takes any number of
+    point chunks without recomputing it.
+
+    ``body_vertices (B,V,3)``, ``joint_transforms (B,J,4,4)`` -> ``vertex_features (B,V,F)`` and
+    ``root (B,3,4) = [R | o]`` (``x_world = R x_can + o``). The feature channels are
+    :func:`vertex_feature_layout`: the pose features ``phi_p``, the vertex frames ``T`` (9), the canonical
+    posed vertices (3) and, with the posed normal prior, the posed vertex normals (3); every one of them is
+    blended barycentrically at the points, so one gather serves them all."""
+
+    def __init__(self, model, weights: torch.Tensor, rest_root: torch.Tensor):
+        super().__init__()
+        self.model = model
+        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("rest_root", rest_root.float().clone())
+
+    def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor):
+        v, A, R, o = canonical_body(body_vertices, joint_transforms, self.rest_root)
+        parts = [self.model.encode_pose(v), vertex_rotations(self.weights, A).flatten(-2), v]
+        prior = self.model.posed_prior_vertices(v)
+        if prior is not None:
+            parts.append(prior)
+        return torch.cat(parts, -1), torch.cat([R, o[..., None]], -1)
+
+
+def vertex_feature_layout(model) -> dict[str, slice]:
+    """The channels of :class:`EncodeGraph`'s ``vertex_features``: ``phi_p``, ``frames``, ``vertices`` and
+    (posed normal prior only) ``normals``."""
+    sizes = {"phi_p": model.config.pose_dim, "frames": 9, "vertices": 3}
+    if model.posed_prior_vertices(model.template[None]) is not None:
+        sizes["normals"] = 3
+    out, start = {}, 0
+    for k, n in sizes.items():
+        out[k] = slice(start, start + n)
+        start += n
+    return out
+
+
+class DecodeGraph(nn.Module):
+    """The per-point half: :class:`EncodeGraph`'s outputs and ``point_index (n,) int64`` -> ``points (B,n,3)``,
+    ``normals (B,n,3)`` in the world frame.
+
+    Baked: the garment branch's ``r_g, n_g`` at the query points, and the pose decoder's input-layer terms
+    of its constant inputs (``phi_g`` and ``p^t``: :meth:`PopDecoder.input_terms`), so the first and the skip
+    layer multiply only the pose features, in one GEMM. ``fold_at_load=True`` (the ONNX export) computes
+    those terms in the graph from ``phi_g`` and the rest template, which are all constants: onnxruntime
+    folds them once when it opens the session, and the file stores ``phi_g`` instead of two ``(M, H)``
+    tables. Otherwise (eager, TorchScript) they are computed once here."""
+
+    def __init__(self, model, face_idx: torch.Tensor, bary: torch.Tensor, baked: dict, fold_at_load: bool = False):
+        super().__init__()
+        self.model = model
+        self.layout = vertex_feature_layout(model)
+        self.fold_at_load = bool(fold_at_load)
+        self.register_buffer("face_idx", face_idx.long().clone())
+        self.register_buffer("bary", bary.float().clone())
+        self.register_buffer("r_g", baked["r_g"][0].float().clone())
+        self.register_buffer("n_g", baked["n_g"][0].float().clone())
+        cols = model.pose_input_columns()
+        self._has_phi_g = "phi_g" in cols
+        self.register_buffer("phi_g", baked["phi_g"][0].float().clone() if self._has_phi_g else torch.zeros(0))
+        if not self.fold_at_load:
+            with torch.no_grad():
+                a1, a_skip = self.constant_terms()
+            self.register_buffer("a1_const", a1)
+            self.register_buffer("a_skip_const", a_skip)
+
+    def constant_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The input-layer terms of the constant inputs at every baked point, biases included: ``(M, H)`` x 2."""
+        m = self.model
+        cols = m.pose_input_columns()
+        dec = m.pose_decoder
+        a1, a_skip = dec.input_terms(m.rest_points(self.face_idx, self.bary), cols["p_t"], bias=True)
+        if self._has_phi_g:
+            g1, gs = dec.input_terms(self.phi_g, cols["phi_g"])
+            a1, a_skip = a1 + g1, a_skip + gs
+        return a1, a_skip
+
+    def forward(self, vertex_features: torch.Tensor, root: torch.Tensor, point_index: torch.Tensor):
+        m, lay = self.model, self.layout
+        f = interpolate(vertex_features, m.faces, self.face_idx.index_select(0, point_index),
+                        self.bary.index_select(0, point_index))  # (B, n, F): the one gather
+        B, n = f.shape[0], f.shape[1]
+        if self.fold_at_load:
+            c1, cs = self.constant_terms()
+        else:
+            c1, cs = self.a1_const, self.a_skip_const
+        p1, ps = m.pose_decoder.input_terms(f[..., lay["phi_p"]].reshape(B * n, -1), m.pose_input_columns()["phi_p"])
+        a1 = p1.reshape(B, n, -1) + c1.index_select(0, point_index)
+        a_skip = ps.reshape(B, n, -1) + cs.index_select(0, point_index)
+        r_p, n_p = m.pose_decoder.forward_pre(a1.reshape(B * n, -1), a_skip.reshape(B * n, -1))
+        r = self.r_g.index_select(0, point_index) + r_p.reshape(B, n, 3)
+        n_local = self.n_g.index_select(0, point_index) + n_p.reshape(B, n, 3)
+        prior = f[..., lay["normals"]] if "normals" in lay else None
+        x, nrm = m.place(f[..., lay["frames"]].unflatten(-1, (3, 3)), f[..., lay["vertices"]], r, n_local, prior)
+        return points_to_world(x, nrm, root[..., :3], root[..., 3])
+
+
 class UnbakedGraph(nn.Module):
     """The same computation with the garment branch recomputed every call (for the baked-vs-unbaked bench)."""
 
@@ -155,11 +261,11 @@ def body_example(body, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...
     return tuple(torch.randn(batch, *sizes[k], generator=g) * scale.get(k, 0.2) for k in body_inputs(body))
 
 
-def _export_onnx(module, args, path, input_names, output_names, dynamic):
+def _export_onnx(module, args, path, input_names, output_names, dynamic, constant_folding: bool = True):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(module, args, str(path), input_names=input_names, output_names=output_names,
-                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False, do_constant_folding=constant_folding)
 
 
 def _export_torchscript(module, args, path):
@@ -231,16 +337,21 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         baked = model.garment_branch(torch.tensor([outfit_idx]), fi, b)
         template_pts = model.rest_points(fi, b) + model.config.frame_scale * baked["r_g"][0]
         tn = model.garment_template_normals(baked["n_g"], fi, b)[0]
-    clothe = ClotheGraph(model, body.weights, body.rest_joints[0], fi, b, baked).eval()
+    encode = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
     body_in, (verts, transforms) = export_body_graph(body, tmp, torchscript)
-    ex_clothe = (verts, transforms, torch.arange(min(num_points, 257)))
-    dyn_clothe = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "point_index": {0: "points"},
+    dyn_encode = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "vertex_features": {0: "batch"},
+                  "root": {0: "batch"}}
+    dyn_decode = {"vertex_features": {0: "batch"}, "root": {0: "batch"}, "point_index": {0: "points"},
                   "points": {0: "batch", 1: "points"}, "normals": {0: "batch", 1: "points"}}
     with torch.no_grad():
-        _export_onnx(clothe, ex_clothe, tmp / "clothe.onnx", ["body_vertices", "joint_transforms", "point_index"],
-                     ["points", "normals"], dyn_clothe)
+        _export_onnx(encode, (verts, transforms), tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS, dyn_encode)
+        ex_decode = (*encode(verts, transforms), torch.arange(min(num_points, 257)))
+        # the constant input terms stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
+        _export_onnx(DecodeGraph(model, fi, b, baked, fold_at_load=True).eval(), ex_decode, tmp / "decode.onnx",
+                     DECODE_INPUTS, DECODE_OUTPUTS, dyn_decode, constant_folding=False)
         if torchscript:
-            _export_torchscript(clothe, ex_clothe, tmp / "clothe.pt")
+            _export_torchscript(encode, (verts, transforms), tmp / "encode.pt")
+            _export_torchscript(DecodeGraph(model, fi, b, baked).eval(), ex_decode, tmp / "decode.pt")
     _body_frozen(body, tmp / "body.npz")
     write_ply_points(tmp / "template.ply", template_pts.numpy(), tn.numpy())
 
@@ -263,9 +374,11 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         "graphs": {
             "body": {"onnx": "body.onnx", "torchscript": "body.pt" if torchscript else None, "inputs": body_in,
                      "outputs": ["vertices", "joint_transforms"], "opset": OPSET},
-            "clothe": {"onnx": "clothe.onnx", "torchscript": "clothe.pt" if torchscript else None,
-                       "inputs": ["body_vertices", "joint_transforms", "point_index"], "outputs": ["points", "normals"],
-                       "opset": OPSET},
+            "encode": {"onnx": "encode.onnx", "torchscript": "encode.pt" if torchscript else None,
+                       "inputs": ENCODE_INPUTS, "outputs": ENCODE_OUTPUTS, "opset": OPSET,
+                       "vertex_features": {k: [v.start, v.stop] for k, v in vertex_feature_layout(model).items()}},
+            "decode": {"onnx": "decode.onnx", "torchscript": "decode.pt" if torchscript else None,
+                       "inputs": DECODE_INPUTS, "outputs": DECODE_OUTPUTS, "opset": OPSET},
         },
         "training": training or {},
         "metrics": metrics or {},

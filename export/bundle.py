@@ -5,12 +5,17 @@ A bundle is one folder per outfit::
     manifest.json      format, outfit, body model id + topology hash, counts, units, metrics, versions,
                        and the sha256 of every other file
     body.onnx          SMPL-X parameters -> posed body vertices (B,V,3), joint transforms (B,J,4,4)
-    clothe.onnx        posed vertices (B,V,3), joint transforms (B,J,4,4), point_index (n,) int64
-                       -> clothed points (B,n,3), unit normals (B,n,3)   [garment branch baked in]
-    body.pt, clothe.pt the same graphs as TorchScript (weights only, no pickled Python objects)
+    encode.onnx        posed vertices (B,V,3), joint transforms (B,J,4,4) -> vertex_features (B,V,F),
+                       root (B,3,4): the per-pose half (pose encoder, canonical frame), run once per pose
+    decode.onnx        vertex_features, root, point_index (n,) int64 -> clothed points (B,n,3), unit
+                       normals (B,n,3): the per-point half [garment branch baked in], run over chunks of points
+    *.pt               the same graphs as TorchScript (weights only, no pickled Python objects; not required)
     body.npz           the body in the frozen format (rest mesh, skinning weights, joint tree), for
                        recovering joint transforms from posed vertices
     template.ply       the garment template point cloud in rest space, with normals
+
+Format ``closet-bundle/2`` has one ``clothe.onnx`` (the body in, the points out) in place of the two halves;
+it still loads and runs the same way (:meth:`Bundle.clothe`).
 
 The baked query points are stored in a seeded random order, so the first ``n`` of them are an evenly
 spread subset: ``num_points=n`` asks for ``point_index = arange(n)``.
@@ -30,7 +35,9 @@ from ..model.body.frozen_format import read_frozen, topology_sha256
 from ..model.body.pose import BODY_FIELDS, SMPLXPose, check_pose_fields
 from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
 
-BUNDLE_FORMAT = "closet-bundle/2"
+BUNDLE_FORMAT = "closet-bundle/3"
+#: the network graphs of each format this loader runs (``body`` comes with every format)
+FORMAT_GRAPHS = {"closet-bundle/2": ("clothe",), BUNDLE_FORMAT: ("encode", "decode")}
 #: what the format numbers mean; /1 graphs fed world-space bodies to the network (no canonical frame)
 FORMAT_NOTES = {"closet-bundle/1": "its clothe graph feeds world-space bodies to the network, so clothing changes "
                                    "shape when the body turns or travels; upgrade it with `closet upgrade-bundle "
@@ -38,7 +45,9 @@ FORMAT_NOTES = {"closet-bundle/1": "its clothe graph feeds world-space bodies to
 #: the frame of every input and output array
 FRAME_NOTE = ("metres; the body model's axes (SMPL-X: Y up, +Z front); inputs and outputs in the caller's world "
               "frame, the network inside in the body's canonical frame (manifest 'canonical')")
-REQUIRED_FILES = ("body.onnx", "clothe.onnx", "body.npz", "template.ply")
+REQUIRED_FILES = ("body.onnx", "body.npz", "template.ply")  #: plus the format's FORMAT_GRAPHS
+#: points per decode call: the activations of a chunk stay in the CPU's caches (``bench/bench_decode.py``)
+DECODE_CHUNK = 16384
 BODY_INPUTS = BODY_FIELDS  #: the body graph's inputs for every body (plus FACE_FIELDS and betas where it has them)
 
 
@@ -126,11 +135,13 @@ class Bundle:
         except json.JSONDecodeError as exc:
             raise BundleError(f"{mpath}: not valid JSON ({exc})") from None
         fmt = self.manifest.get("format")
-        if fmt != BUNDLE_FORMAT:
+        if fmt not in FORMAT_GRAPHS:
             why = f": {FORMAT_NOTES[fmt]}" if fmt in FORMAT_NOTES else ""
-            raise BundleError(f"{mpath}: format {fmt!r}, expected {BUNDLE_FORMAT!r}{why}")
+            raise BundleError(f"{mpath}: format {fmt!r}, expected one of {sorted(FORMAT_GRAPHS)}{why}")
+        self.format = fmt
+        self.graphs = FORMAT_GRAPHS[fmt]
         files = self.manifest.get("files", {})
-        for name in REQUIRED_FILES:
+        for name in REQUIRED_FILES + tuple(f"{g}.onnx" for g in self.graphs):
             if name not in files:
                 raise BundleError(f"{mpath}: lists no {name}")
         for name, digest in files.items():
@@ -169,8 +180,8 @@ class Bundle:
                 self.threads, self.spinning, self._sessions = threads, spinning, {}
 
     def open_sessions(self) -> None:
-        """Create both onnxruntime sessions now (the service does so at load, before any request or warm-up)."""
-        for graph in ("body", "clothe"):
+        """Create every onnxruntime session now (the service does so at load, before any request or warm-up)."""
+        for graph in ("body", *self.graphs):
             self.session(graph)
 
     def session(self, graph: str):
@@ -236,14 +247,52 @@ class Bundle:
             raise ValueError(f"num_points must be in [1, {self.max_points}], got {n}")
         return np.arange(n, dtype=np.int64)
 
-    def clothe(self, vertices: np.ndarray, joint_transforms: np.ndarray, num_points: int | None = None):
-        """Posed body ``(B,V,3)`` + ``(B,J,4,4)`` -> points ``(B,n,3)``, unit normals ``(B,n,3)`` (float32)."""
+    @property
+    def network_digest(self) -> str:
+        """The sha256 of the network graphs (one digest over the format's graph files): what identifies
+        the outfit's weights in versions and run fingerprints."""
+        files = self.manifest["files"]
+        if len(self.graphs) == 1:
+            return files[f"{self.graphs[0]}.onnx"]
+        return hashlib.sha256("".join(files[f"{g}.onnx"] for g in self.graphs).encode()).hexdigest()
+
+    def clothe(self, vertices: np.ndarray, joint_transforms: np.ndarray, num_points: int | None = None,
+               chunk: int = DECODE_CHUNK):
+        """Posed body ``(B,V,3)`` + ``(B,J,4,4)`` -> points ``(B,n,3)``, unit normals ``(B,n,3)`` (float32).
+
+        The pose half runs once; the point half runs over ``chunk`` points at a time (the result does not
+        depend on ``chunk``: every point is computed from the pose and its own features alone)."""
         v = np.ascontiguousarray(vertices, np.float32)
         if v.ndim != 3 or v.shape[1:] != (self.body.num_vertices, 3):
             raise ValueError(f"vertices must be (B,{self.body.num_vertices},3), got {v.shape}")
-        feed = {"body_vertices": v, "joint_transforms": np.ascontiguousarray(joint_transforms, np.float32),
-                "point_index": self.point_index(num_points)}
-        pts, nrm = self.session("clothe").run(["points", "normals"], feed)
+        A = np.ascontiguousarray(joint_transforms, np.float32)
+        idx = self.point_index(num_points)
+        if self.graphs == ("clothe",):
+            feed = {"body_vertices": v, "joint_transforms": A, "point_index": idx}
+            pts, nrm = self.session("clothe").run(["points", "normals"], feed)
+            return pts, nrm
+        feats, root = self.encode(v, A)
+        return self.decode(feats, root, idx, chunk)
+
+    def encode(self, vertices: np.ndarray, joint_transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The per-pose half (format 3): ``vertex_features (B,V,F)``, ``root (B,3,4)``."""
+        feeds = {"body_vertices": vertices, "joint_transforms": joint_transforms}
+        feats, root = self.session("encode").run(["vertex_features", "root"], feeds)
+        return feats, root
+
+    def decode(self, vertex_features: np.ndarray, root: np.ndarray, point_index: np.ndarray,
+               chunk: int = DECODE_CHUNK, session=None) -> tuple[np.ndarray, np.ndarray]:
+        """The per-point half (format 3) at ``point_index (n,)`` in chunks: points, normals ``(B,n,3)``.
+        ``session``: another onnxruntime session of a graph with the decode signature (e.g. a quantised
+        copy); default the bundle's own."""
+        if chunk < 1:
+            raise ValueError(f"chunk must be at least 1, got {chunk}")
+        B, n = vertex_features.shape[0], point_index.shape[0]
+        pts, nrm = np.empty((B, n, 3), np.float32), np.empty((B, n, 3), np.float32)
+        sess = session if session is not None else self.session("decode")
+        for i in range(0, n, chunk):
+            feed = {"vertex_features": vertex_features, "root": root, "point_index": point_index[i : i + chunk]}
+            pts[:, i : i + chunk], nrm[:, i : i + chunk] = sess.run(["points", "normals"], feed)
         return pts, nrm
 
     def template(self) -> tuple[np.ndarray, np.ndarray | None]:

@@ -31,7 +31,10 @@ from torch import nn
 from ..model.body.frozen_format import read_frozen
 from ..model.ops.canonical import canonical_body, points_to_world
 from .build import OPSET, canonical_manifest
-from .bundle import BUNDLE_FORMAT, FRAME_NOTE, BundleError, load_bundle, sha256_file
+from .bundle import FORMAT_GRAPHS, FRAME_NOTE, BundleError, load_bundle, sha256_file
+
+#: what an upgrade writes: the format-1 graph wrapped in the canonical frame is a single ``clothe`` graph
+UPGRADED_FORMAT = "closet-bundle/2"
 
 UPGRADABLE = ("closet-bundle/1",)
 
@@ -130,8 +133,8 @@ def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
         raise BundleError(f"{src}: no manifest.json (not a closet bundle)")
     manifest = json.loads(mpath.read_text())
     fmt = manifest.get("format")
-    if fmt == BUNDLE_FORMAT:
-        raise BundleError(f"{src}: already {BUNDLE_FORMAT}; nothing to upgrade")
+    if fmt in FORMAT_GRAPHS:
+        raise BundleError(f"{src}: already {fmt}, which this version serves; nothing to upgrade")
     if fmt not in UPGRADABLE:
         raise BundleError(f"{src}: format {fmt!r} cannot be upgraded (known: {', '.join(UPGRADABLE)})")
     for name, digest in manifest.get("files", {}).items():
@@ -147,7 +150,7 @@ def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
         shutil.copy2(src / name, tmp / name)
     onnx.save(composed, str(tmp / "clothe.onnx"))
     m = dict(manifest)
-    m["format"] = BUNDLE_FORMAT
+    m["format"] = UPGRADED_FORMAT
     m["frame"] = FRAME_NOTE
     m["canonical"] = canonical_manifest(rest_root, m["body"]["joint_names"][0])
     m["graphs"] = {k: dict(v, torchscript=None) for k, v in m["graphs"].items()}

@@ -298,7 +298,7 @@ class RunState:
 
 
 def run_fingerprint(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> str:
-    blob = json.dumps({"motion": motion_digest(motion), "clothe": bundle.manifest["files"]["clothe.onnx"],
+    blob = json.dumps({"motion": motion_digest(motion), "clothe": bundle.network_digest,
                        "body": bundle.manifest["files"]["body.onnx"], "options": opts.fingerprint_fields()},
                       sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()

@@ -169,7 +169,7 @@ class Outfit:
         bundle.recovery()
         self.name = bundle.name
         self.settings = settings
-        self.version = bundle.manifest["files"]["clothe.onnx"][:12]
+        self.version = bundle.network_digest[:12]
         self.limits = Limits(settings.max_request_batch, settings.max_abs_coordinate)
         self.metrics = metrics
         self.warm = False

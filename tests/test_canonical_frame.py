@@ -161,6 +161,12 @@ def _torch_runner(graph, n: int):
     return run
 
 
+def _scripted_halves(path):
+    """The bundle's TorchScript encode and decode graphs as one ``(v, A, point_index)`` function."""
+    enc, dec = torch.jit.load(str(path / "encode.pt")), torch.jit.load(str(path / "decode.pt"))
+    return lambda v, A, idx: dec(*enc(v, A), idx)
+
+
 def test_the_network_is_not_constant(exported):
     """The rigid tests below mean something: the network's local displacements and normals depend on the pose."""
     model, body, _, _ = exported
@@ -183,7 +189,7 @@ def test_clothing_moves_rigidly_with_the_body(exported, runtime):
     model, body, path, eager = exported
     bundle = load_bundle(path)
     n = bundle.max_points
-    run = {"eager": lambda: _torch_runner(eager, n), "torchscript": lambda: _torch_runner(torch.jit.load(str(path / "clothe.pt")), n),
+    run = {"eager": lambda: _torch_runner(eager, n), "torchscript": lambda: _torch_runner(_scripted_halves(path), n),
            "onnx": lambda: (lambda v, A: bundle.clothe(v, A))}[runtime]()
     rng = np.random.default_rng(SEED + 2)
     v, A = bundle.pose_to_body(_pose(rng, batch=2))
@@ -245,7 +251,13 @@ def _format1_bundle(path, eager: ClotheGraph, dst):
     m = json.loads((dst / "manifest.json").read_text())
     m["format"] = "closet-bundle/1"
     m.pop("canonical")
-    m["files"] = {k: sha256_file(dst / k) for k in m["files"]}
+    for graph in ("encode", "decode"):  # format 1 had one clothe graph
+        m["graphs"].pop(graph)
+        for f in dst.glob(f"{graph}.*"):
+            f.unlink()
+    m["graphs"]["clothe"] = {"onnx": "clothe.onnx", "torchscript": None, "opset": 17,
+                             "inputs": ["body_vertices", "joint_transforms", "point_index"], "outputs": ["points", "normals"]}
+    m["files"] = {f.name: sha256_file(f) for f in sorted(dst.iterdir()) if f.name != "manifest.json"}
     (dst / "manifest.json").write_text(json.dumps(m))
     return dst
 

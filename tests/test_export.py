@@ -62,9 +62,9 @@ def test_eager_torchscript_onnx_parity(exported, batch):
     assert pts.shape == (batch, 3000, 3)
     assert np.abs(pts - eager["points"].numpy()).max() <= 1e-4, f"seed {SEED}"
     assert np.abs(nrm - eager["normals"].numpy()).max() <= 1e-3, f"seed {SEED}"
-    ts = torch.jit.load(str(path / "clothe.pt"))
+    enc, dec = torch.jit.load(str(path / "encode.pt")), torch.jit.load(str(path / "decode.pt"))
     with torch.no_grad():
-        tp, tn = ts(torch.as_tensor(v), torch.as_tensor(A), torch.arange(3000))
+        tp, tn = dec(*enc(torch.as_tensor(v), torch.as_tensor(A)), torch.arange(3000))
     assert np.abs(tp.numpy() - pts).max() <= 1e-4 and np.abs(tn.numpy() - nrm).max() <= 1e-3, f"seed {SEED}"
     tsb = torch.jit.load(str(path / "body.pt"))
     with torch.no_grad():
@@ -79,6 +79,11 @@ def test_point_subset_is_a_prefix_and_even(exported):
     full, _ = bundle.clothe(v, A)
     part, _ = bundle.clothe(v, A, num_points=500)
     assert part.shape == (2, 500, 3) and np.abs(part - full[:, :500]).max() < 1e-6
+    for chunk in (1, 7, 499, 10_000):  # the per-point half in chunks: the same points whatever the chunk
+        p, n = bundle.clothe(v, A, num_points=500, chunk=chunk)
+        assert np.array_equal(p, part) if chunk >= 500 else np.abs(p - part).max() < 1e-6
+    with pytest.raises(ValueError, match="chunk must be at least 1"):
+        bundle.clothe(v, A, chunk=0)
     with pytest.raises(ValueError, match="num_points must be in"):
         bundle.clothe(v, A, num_points=3001)
     with pytest.raises(ValueError, match="vertices must be"):
@@ -92,7 +97,9 @@ def test_template_and_manifest(exported):
     assert pts.shape == (3000, 3) and np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
     m = bundle.manifest
     assert m["body"]["topology_sha256"] == body.topology_hash() and m["query"]["max_points"] == 3000
-    assert set(m["files"]) >= {"body.onnx", "clothe.onnx", "body.pt", "clothe.pt", "body.npz", "template.ply"}
+    assert set(m["files"]) >= {"body.onnx", "encode.onnx", "decode.onnx", "body.pt", "encode.pt", "decode.pt",
+                               "body.npz", "template.ply"}
+    assert m["format"] == "closet-bundle/3" and bundle.graphs == ("encode", "decode")
     assert m["versions"]["torch"] == torch.__version__
 
 
@@ -100,10 +107,10 @@ def test_corrupt_or_mismatched_bundles_are_refused(exported, tmp_path):
     _, _, path = exported
     bad = tmp_path / "bad"
     shutil.copytree(path, bad)
-    blob = bytearray((bad / "clothe.onnx").read_bytes())
+    blob = bytearray((bad / "decode.onnx").read_bytes())
     blob[len(blob) // 2] ^= 0xFF
-    (bad / "clothe.onnx").write_bytes(bytes(blob))
-    with pytest.raises(BundleError, match="clothe.onnx: sha256 mismatch"):
+    (bad / "decode.onnx").write_bytes(bytes(blob))
+    with pytest.raises(BundleError, match="decode.onnx: sha256 mismatch"):
         load_bundle(bad)
     shutil.rmtree(bad)
     shutil.copytree(path, bad)
@@ -194,3 +201,37 @@ def test_decoder_activations_export_with_parity(act, tmp_path):
     np.testing.assert_allclose(pts, (out["points"] + j0).numpy(), atol=1e-4)
     with pytest.raises(ValueError, match="unknown activation"):
         ClosetModel(ClosetConfig.small(decoder_activation="tanh"), body.rest_vertices, body.faces)
+
+
+@pytest.mark.parametrize("overrides", [
+    {"normal_prior": True, "normal_prior_space": "posed", "decoder_activation": "silu"},
+    {"normal_prior": True, "normal_prior_space": "rest"},
+    {"etd": False},
+    {"pose_decoder_garment": False},
+])
+def test_encode_decode_halves_equal_the_whole_network(overrides):
+    """The two exported halves (baked input terms, one gather, chunks) against the network's own pose branch
+    on the concatenated decoder input (``ClotheGraph``), for every decoder input layout."""
+    import copy
+
+    from closet.export.build import ClotheGraph, DecodeGraph, EncodeGraph, graph_activations_
+
+    torch.manual_seed(SEED)
+    body = load_body_model("anny-10pc")
+    model = ClosetModel(ClosetConfig.small(**overrides), body.rest_vertices, body.faces).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
+    fi, b = query_points(model.template, model.faces, 700, seed=2)
+    with torch.no_grad():
+        baked = model.garment_branch(torch.tensor([0]), fi, b)
+        out = body.forward_smplx(*_random_pose(body, 2, SEED + 7))
+        ref = ClotheGraph(model, body.weights, body.rest_joints[0], fi, b, baked)(out.vertices, out.joint_transforms,
+                                                                                   torch.arange(700))
+        feats, root = EncodeGraph(model, body.weights, body.rest_joints[0])(out.vertices, out.joint_transforms)
+        for fold in (False, True):
+            dec = DecodeGraph(model, fi, b, baked, fold_at_load=fold)
+            idx = torch.randperm(700)[:300]
+            p, n = dec(feats, root, idx)
+            assert torch.allclose(p, ref[0][:, idx], atol=2e-6) and torch.allclose(n, ref[1][:, idx], atol=2e-5)

@@ -253,3 +253,30 @@ def test_subsample_scan():
     assert len({tuple(x) for x in p[0].tolist()}) == 4
     p2, _ = subsample_scan(pts, nrm, 20)
     assert p2 is pts
+
+
+def test_outlier_fractions_split_by_the_nearest_scan_points_label():
+    """A grid scan in the z=0 plane, half skin (x < 0) and half garment; predictions on the grid except
+    known points lifted 2.9 cm (inliers) or 3.1 cm (outliers): the fractions are counted exactly."""
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 41), np.linspace(-1, 1, 41)), -1).reshape(-1, 2)
+    gt = np.c_[g, np.zeros(len(g))]
+    gtn = np.tile([0.0, 0.0, 1.0], (len(gt), 1))
+    labels = (gt[:, 0] > 0).astype(np.int16) * 2  # garment label 2, skin 0 (x = 0 is skin)
+    pred = gt.copy()
+    rng = np.random.default_rng(0)
+    skin, garment = np.flatnonzero(labels == 0), np.flatnonzero(labels > 0)
+    far_skin, far_garment = rng.choice(skin, 7, replace=False), rng.choice(garment, 30, replace=False)
+    near = rng.choice(np.setdiff1d(np.arange(len(gt)), np.r_[far_skin, far_garment]), 50, replace=False)
+    pred[np.r_[far_skin, far_garment], 2] = 0.031
+    pred[near, 2] = 0.029
+    m = chamfer_pop(pred, gtn, gt, gtn, labels)
+    assert m["outliers"] == pytest.approx(37 / len(gt))
+    assert m["outliers_garment"] == pytest.approx(30 / len(garment))
+    assert m["outliers_skin"] == pytest.approx(7 / len(skin))
+    assert "outliers_garment" not in chamfer_pop(pred, gtn, gt, gtn)
+    only_skin = chamfer_pop(pred, gtn, gt, gtn, np.zeros(len(gt)))
+    assert math.isnan(only_skin["outliers_garment"]) and only_skin["outliers_skin"] == pytest.approx(37 / len(gt))
+    s = summarize([only_skin, m])  # a frame without garment points does not count for the garment fraction
+    assert s["mean"]["outliers_garment"] == pytest.approx(30 / len(garment))
+    with pytest.raises(ValueError, match="one label per scan point"):
+        chamfer_pop(pred, gtn, gt, gtn, labels[:-1])

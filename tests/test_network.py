@@ -459,3 +459,48 @@ def test_normal_prior_posed_space_starts_at_the_posed_mesh_normal(body):
     torch.testing.assert_close(m.garment_template_normals(g["n_g"], fidx, bary)[0].detach(), rest_n, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="normal_prior_space"):
         _small_model(body, normal_prior=True, normal_prior_space="world")
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_decoder_input_terms_equal_the_concatenated_skip(training):
+    """POP's decoder written as the sum of input terms equals it written with the concatenation ``[h, x]``
+    through the modules' own layers (BatchNorm in batch and in running-statistics mode), and the input
+    terms of any column partition sum to the full ones."""
+    torch.manual_seed(5)
+    dec = PopDecoder(19, hidden=32, act="silu")
+    for m in dec.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.normal_(0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+    dec.train(training)
+    x = torch.randn(2, 50, 19)
+
+    def reference(x):
+        x = x.reshape(-1, 19)
+        h = x
+        for block in dec.trunk:
+            h = block.act(block.norm(block.linear(h)))
+        s = dec.skip
+        h = s.act(s.norm(s.linear(torch.cat([h, x], -1))))
+        return dec.out_r(dec.branch_r(h)), dec.out_n(dec.branch_n(h))
+
+    with torch.no_grad():
+        r, n = dec(x)
+        rr, nr = reference(x)
+    assert torch.allclose(r.reshape(-1, 3), rr, atol=1e-5) and torch.allclose(n.reshape(-1, 3), nr, atol=1e-5)
+    flat = x.reshape(-1, 19)
+    with torch.no_grad():
+        full = dec.input_terms(flat, slice(0, 19), bias=True)
+        parts = [dec.input_terms(flat[:, c], c, bias=(c.start == 0)) for c in (slice(0, 4), slice(4, 16), slice(16, 19))]
+    for k in range(2):
+        assert torch.allclose(sum(p[k] for p in parts), full[k], atol=1e-5)
+
+
+def test_pose_input_columns_follow_the_configuration(body):
+    for kw, expect in [({}, {"phi_g": (0, 64), "phi_p": (64, 128), "p_t": (128, 131)}),
+                       ({"pose_decoder_garment": False}, {"phi_p": (0, 64), "p_t": (64, 67)}),
+                       ({"etd": False, "pose_decoder_garment": False}, {"phi_g": (0, 64), "phi_p": (64, 128), "p_t": (128, 131)})]:
+        m = ClosetModel(ClosetConfig.small(**kw), body.rest_vertices, body.faces)
+        cols = m.pose_input_columns()
+        assert {k: (v.start, v.stop) for k, v in cols.items()} == expect
+        assert max(v.stop for v in cols.values()) == m.pose_decoder.in_channels

@@ -350,11 +350,11 @@ def test_sessions_are_created_once_under_concurrency(bundle_dir, monkeypatch):
     monkeypatch.setattr(ort, "InferenceSession", slow_session)
     b = load_bundle(bundle_dir)
     with ThreadPoolExecutor(8) as ex:
-        sessions = list(ex.map(lambda _: b.session("clothe"), range(8)))
+        sessions = list(ex.map(lambda _: b.session("decode"), range(8)))
     assert len({id(x) for x in sessions}) == 1 and len(made) == 1
     b2 = load_bundle(bundle_dir)
     Outfit(b2, base_settings(bundle_dir), Metrics())  # the service creates both at load, before warm-up
-    assert set(b2._sessions) == {"body", "clothe"}
+    assert set(b2._sessions) == {"body", "encode", "decode"}
 
 
 # ---- 7: the vectorised recovery ----------------------------------------------------------------------

@@ -180,9 +180,9 @@ def test_health_metadata_and_openapi(http, bundle):
 
 def test_sessions_use_service_options(srv, bundle):
     """The service creates the bundle's onnxruntime sessions itself: no spinning (the default)."""
-    sess = srv.state.outfits[OUTFIT].bundle.session("clothe")
-    cfg = sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning")
-    assert cfg == "0"
+    for graph in ("body", "encode", "decode"):
+        sess = srv.state.outfits[OUTFIT].bundle.session(graph)
+        assert sess.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
 
 
 def test_pose_request_matches_bundle(http, bundle):
@@ -191,16 +191,18 @@ def test_pose_request_matches_bundle(http, bundle):
     z = _npz(r)
     assert r.headers["content-type"] == "application/x-npz" and r.headers["x-point-count"] == str(bundle.max_points)
     assert "infer;dur=" in r.headers["server-timing"] and r.headers["x-model-version"]
-    # independent of the service's compute path: the body posed by the torch body model, and the clothe graph
-    # run in a session of its own
+    # independent of the service's compute path: the body posed by the torch body model, and the two graphs
+    # run in sessions of their own, on every point at once
     import onnxruntime as ort
 
     from closet.model.body import load_body_model
 
     out = load_body_model("anny-10pc").forward_pose(parse_pose(pose))
     v, t = out.vertices.detach().numpy(), out.joint_transforms.detach().numpy()
-    sess = ort.InferenceSession(str(bundle.path / "clothe.onnx"), providers=["CPUExecutionProvider"])
-    p, n = sess.run(None, {"body_vertices": v, "joint_transforms": t, "point_index": np.arange(bundle.max_points)})
+    enc, dec = (ort.InferenceSession(str(bundle.path / f"{g}.onnx"), providers=["CPUExecutionProvider"])
+                for g in ("encode", "decode"))
+    f, root = enc.run(None, {"body_vertices": v, "joint_transforms": t})
+    p, n = dec.run(None, {"vertex_features": f, "root": root, "point_index": np.arange(bundle.max_points)})
     assert z["points"].shape == (bundle.max_points, 3) and z["body_vertices"].shape == (bundle.body.num_vertices, 3)
     np.testing.assert_allclose(z["body_vertices"], v[0], atol=1e-5)
     np.testing.assert_allclose(z["points"], p[0], atol=1e-4)

@@ -7,23 +7,9 @@ import pytest
 import torch
 from PIL import Image
 
-from closet.model.ops.sampling import sample_random, surface_points
+from closet.model.data.synth import offset_frames as tiny_frames
 from closet.model.train.evaluate import evaluate, markdown_table, render_predictions, write_results
 from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model, load_frames
-
-
-def tiny_frames(body, n_frames=4, seed=0, offset=0.03):
-    """Posed bodies and 'scans' = the body surface pushed out by ``offset`` along the normals
-    (a loose, pose-following garment: a real learnable target with a known answer)."""
-    g = torch.Generator().manual_seed(seed)
-    pose = torch.zeros(n_frames, body.num_joints, 3)
-    pose[:, 1:] = torch.randn(n_frames, body.num_joints - 1, 3, generator=g) * 0.15
-    with torch.no_grad():
-        out = body(pose)
-        fi, b = sample_random(body.rest_vertices, body.faces, 3000, g)
-        p, n = surface_points(out.vertices, body.faces, fi, b)
-    return {"verts": out.vertices, "vtransf": body.vertex_frames(out.joint_transforms), "scan": p + offset * n,
-            "scan_n": n, "outfit": torch.zeros(n_frames, dtype=torch.long), "names": [f"f{i}" for i in range(n_frames)]}
 
 
 def _cfg(tmp_path, **kw):

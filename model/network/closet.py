@@ -84,7 +84,14 @@ from .pointnet2 import (
     count_parameters,
 )
 
-__all__ = ["ClosetConfig", "ClosetModel"]
+__all__ = ["ClosetConfig", "ClosetModel", "apply_frames"]
+
+
+def apply_frames(frames: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``T v`` for a frame per point: ``frames (..., 3, 3)``, ``v (..., 3)`` -> ``(..., 3)``. Written as a
+    product and a sum over the last axis, which every runtime runs as two vectorised passes (a batched
+    3x3 matmul or einsum is a slow loop in onnxruntime)."""
+    return (frames * v.unsqueeze(-2)).sum(-1)
 
 
 def _tracing() -> bool:
@@ -270,11 +277,43 @@ class ClosetModel(nn.Module):
         x = torch.cat([phi_g, p_t.expand(phi_g.shape[0], -1, -1)], -1)
         return self._run_decoder(self.garment_decoder, x)
 
+    def pose_input_columns(self) -> dict[str, slice]:
+        """Where each input of the pose decoder sits in its input vector ``phi_g ++ phi_p ++ p^t``
+        (``phi_g`` only where the pose decoder sees it): ``{"phi_g": slice, "phi_p": slice, "p_t": slice}``."""
+        c = self.config
+        sizes = {"phi_g": c.garment_dim} if (c.pose_decoder_garment or not c.etd) else {}
+        sizes.update(phi_p=c.pose_dim, p_t=3)
+        cols, start = {}, 0
+        for name, size in sizes.items():
+            cols[name] = slice(start, start + size)
+            start += size
+        return cols
+
     def decode_pose(self, phi_g: torch.Tensor, phi_p: torch.Tensor, p_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``D_p(phi_g ++ phi_p ++ p^t)`` -> ``r_p, n_p (B, M, 3)`` (the single decoder ``D`` without ETD)."""
-        parts = [phi_g, phi_p] if (self.config.pose_decoder_garment or not self.config.etd) else [phi_p]
-        x = torch.cat([*parts, p_t.expand(phi_p.shape[0], -1, -1)], -1)
+        parts = {"phi_g": phi_g, "phi_p": phi_p, "p_t": p_t.expand(phi_p.shape[0], -1, -1)}
+        x = torch.cat([parts[k] for k in self.pose_input_columns()], -1)
         return self._run_decoder(self.pose_decoder, x)
+
+    def place(self, frames: torch.Tensor, body_points: torch.Tensor, r: torch.Tensor, n_local: torch.Tensor,
+              posed_normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Local predictions -> posed points and unit normals (step 5 of the module docstring).
+
+        ``frames T (B, M, 3, 3)``, ``body_points p^u (B, M, 3)``, ``r, n_local (B, M, 3)``; ``posed_normals
+        (B, M, 3)`` is the posed normal prior at the points (``normal_prior_space="posed"``, else ``None``).
+        Returns ``x = p^u + s T r`` and ``normalize(T n_local [+ posed_normals])``."""
+        x = body_points + apply_frames(frames, r) * self.config.frame_scale
+        n = apply_frames(frames, n_local)
+        if posed_normals is not None:
+            n = n + posed_normals
+        return x, n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def posed_prior_vertices(self, posed_verts: torch.Tensor) -> torch.Tensor | None:
+        """The posed normal prior on the vertices ``(B, V, 3)`` (area-weighted, not normalised), or ``None``
+        unless ``normal_prior_space="posed"``."""
+        if not (self.config.normal_prior and self.config.normal_prior_space == "posed"):
+            return None
+        return vertex_normals(posed_verts, self.faces, self.incidence)
 
     def decode(
         self, phi_g_v: torch.Tensor, phi_p_v: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor
@@ -349,14 +388,13 @@ class ClosetModel(nn.Module):
         n_local = n_g + n_p
         T = interpolate_matrices(vtransf, self.faces, face_idx, bary)  # (B, M, 3, 3), not re-orthonormalised
         p_u = interpolate(posed_verts, self.faces, face_idx, bary)
-        offset = torch.einsum("bmij,bmj->bmi", T, r) * s
-        offset_p = torch.einsum("bmij,bmj->bmi", T, r_p) * s
-        n = torch.einsum("bmij,bmj->bmi", T, n_local)
-        if self.config.normal_prior and self.config.normal_prior_space == "posed":
-            n = n + interpolate(vertex_normals(posed_verts, self.faces, self.incidence), self.faces, face_idx, bary)
-        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        prior_v = self.posed_prior_vertices(posed_verts)
+        prior = None if prior_v is None else interpolate(prior_v, self.faces, face_idx, bary)
+        points, n = self.place(T, p_u, r, n_local, prior)
+        offset = points - p_u
+        offset_p = apply_frames(T, r_p) * s
         return {
-            "points": p_u + offset,
+            "points": points,
             "normals": n,
             "r_g": r_g,
             "r_p": r_p,

@@ -67,7 +67,10 @@ class LinearBlock(nn.Module):
         self.act = make_activation(act)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.linear(x)
+        return self.post(self.linear(x))
+
+    def post(self, y: torch.Tensor) -> torch.Tensor:
+        """Norm and activation of a pre-activation ``y (..., C_out)`` (``forward`` is ``post(linear(x))``)."""
         if not isinstance(self.norm, nn.Identity):
             shape = y.shape
             y = self.norm(y.reshape(-1, shape[-1])).reshape(shape)
@@ -127,6 +130,7 @@ class PopDecoder(nn.Module):
     ):
         super().__init__()
         self.in_channels = in_channels
+        self.hidden = hidden
         trunk = [LinearBlock(in_channels, hidden, norm, act)]
         trunk += [LinearBlock(hidden, hidden, norm, act) for _ in range(trunk_layers - 1)]
         self.trunk = nn.Sequential(*trunk)
@@ -139,11 +143,32 @@ class PopDecoder(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])  # (B*M, C): 2D GEMMs (see the module docstring)
-        h = self.trunk(x)
-        h = self.skip(torch.cat([h, x], -1))
-        r = self.out_r(self.branch_r(h))
-        n = self.out_n(self.branch_n(h))
+        a1, a_skip = self.input_terms(x, slice(0, self.in_channels), bias=True)
+        r, n = self.forward_pre(a1, a_skip)
         return r.reshape(*lead, r.shape[-1]), n.reshape(*lead, n.shape[-1])
+
+    def input_terms(self, x: torch.Tensor, cols: slice, bias: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pre-activation terms of the two layers that see the input (the first trunk layer and the
+        skip layer), from the input columns ``cols`` alone: ``x (..., cols)`` -> ``a1, a_skip (..., H)``.
+
+        Both layers are linear in the input, so the full terms are the sums of these over any partition of
+        the input columns, with the biases added once (``bias=True``). The export bakes the terms of the
+        constant inputs (garment features, rest positions) and computes the pose features' term on the
+        template vertices, where the barycentric blend commutes with it."""
+        first, skip = self.trunk[0].linear, self.skip.linear
+        w = torch.cat([first.weight[:, cols], skip.weight[:, self.hidden :][:, cols]], 0)  # (2H, |cols|): one GEMM
+        b = torch.cat([first.bias, skip.bias]) if bias else None
+        y = torch.nn.functional.linear(x, w, b)
+        return y[..., : self.hidden], y[..., self.hidden :]
+
+    def forward_pre(self, a1: torch.Tensor, a_skip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The decoder from :meth:`input_terms`' pre-activations ``a1, a_skip (N, H)`` -> ``r, n (N, 3)``:
+        the skip layer is ``W_h h + a_skip``, the concatenation ``[h, x]`` written as a sum."""
+        h = self.trunk[0].post(a1)
+        for block in self.trunk[1:]:
+            h = block(h)
+        h = self.skip.post(torch.nn.functional.linear(h, self.skip.linear.weight[:, : self.hidden]) + a_skip)
+        return self.out_r(self.branch_r(h)), self.out_n(self.branch_n(h))
 
     @torch.no_grad()
     def zero_output_(self) -> None:

@@ -79,29 +79,50 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         sl = slice(i, i + 1)
         oid = int(frames["outfit"][i])
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
+        lab = frames["scan_labels"][i].numpy() if "scan_labels" in frames else None
         p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b)
-        methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn))
+        methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         p, n = body_surface(body, frames["verts"][sl], fi, b)
-        methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn))
+        methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         if "skinned_template" in methods:
             p, n = skinned_template(garments[outfit_names[oid]], frames["verts"][sl], body.faces.numpy(),
                                     joint_transforms[sl], n_points)
-            methods["skinned_template"].append(chamfer_pop(p[0], n[0], gt, gtn))
+            methods["skinned_template"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
+    oids = [int(o) for o in frames["outfit"]]
+    by_outfit = {}
+    for k, name in enumerate(outfit_names):
+        rows = [j for j, o in enumerate(oids) if o == k]
+        if rows:
+            by_outfit[name] = {"frames": len(rows), "methods": {m: summarize([v[j] for j in rows]) for m, v in methods.items()}}
     return {
         "methods": {k: {"summary": summarize(v), "per_frame": v} for k, v in methods.items()},
+        "outfits": by_outfit,
         "n_points": n_points,
         "frames": list(frames["names"]),
     }
 
 
 def markdown_table(result: dict) -> str:
-    """The summary as a markdown table (paper units)."""
-    rows = ["| method | Chamfer mean (1e-4 m^2) | Chamfer max | normal mean (1e-1) | normal max |",
-            "|---|---|---|---|---|"]
-    for name, r in result["methods"].items():
-        s = r["summary"]
-        rows.append(f"| {name} | {s['mean']['chamfer']:.3f} | {s['max']['chamfer']:.3f} | "
-                    f"{s['mean']['normal_l1']:.3f} | {s['max']['normal_l1']:.3f} |")
+    """The summary as markdown (paper units; outliers in percent): one table over all frames, and one per
+    outfit when there are several."""
+
+    def table(summaries: dict) -> list[str]:
+        rows = ["| method | Chamfer mean (1e-4 m^2) | Chamfer max | normal mean (1e-1) | normal max | outliers > 3 cm (%) "
+                "| garment / skin (%) |", "|---|---|---|---|---|---|---|"]
+        for name, s in summaries.items():
+            m, x = s["mean"], s["max"]
+            split = (f"{100 * m['outliers_garment']:.2f} / {100 * m['outliers_skin']:.2f}"
+                     if "outliers_garment" in m else "")
+            out = f"{100 * m['outliers']:.2f}" if "outliers" in m else ""
+            rows.append(f"| {name} | {m['chamfer']:.3f} | {x['chamfer']:.3f} | {m['normal_l1']:.3f} | {x['normal_l1']:.3f} "
+                        f"| {out} | {split} |")
+        return rows
+
+    rows = table({k: r["summary"] for k, r in result["methods"].items()})
+    outfits = result.get("outfits", {})
+    if len(outfits) > 1:
+        for name, o in outfits.items():
+            rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
     return "\n".join(rows) + f"\n\n{len(result['frames'])} unseen-motion frames, {result['n_points']} predicted points.\n"
 
 

@@ -10,7 +10,11 @@ Definitions (POP's ``test_seen_clo``; paper Sec. 4 "evaluation"; docs/method.md)
   its nearest scan point, **averaged over the three components** (POP uses ``F.l1_loss``, a mean over
   ``N x 3`` elements, i.e. ``sum_k |dn_k| / 3`` per point), then over the points;
 * ``m2s_p2p`` - (extra) the point-to-point version of ``m2s``, mean squared distance from each predicted
-  point to its nearest scan point.
+  point to its nearest scan point;
+* ``outliers`` - (extra) the fraction of predicted points farther than ``OUTLIER_DISTANCE`` (3 cm) from
+  their nearest scan point: stray points that a mean hides. Given the scan's labels (0 skin, > 0 garment),
+  ``outliers_garment`` and ``outliers_skin`` are the same fraction among the predicted points whose nearest
+  scan point is garment, or skin (NaN where a frame has none).
 
 The paper reports Chamfer in units of 1e-4 m^2 and the normal metric in units of 1e-1; :func:`summarize`
 applies those scales. "Max" is the largest per-frame value over the test frames.
@@ -27,11 +31,13 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["CHAMFER_SCALE", "NORMAL_SCALE", "nearest", "chamfer_pop", "summarize", "evaluate_frames"]
+__all__ = ["CHAMFER_SCALE", "NORMAL_SCALE", "OUTLIER_DISTANCE", "nearest", "chamfer_pop", "summarize", "evaluate_frames"]
 
 #: paper display scales: Chamfer in 1e-4 m^2, normal discrepancy in 1e-1
 CHAMFER_SCALE = 1e4
 NORMAL_SCALE = 10.0
+#: metres from the nearest scan point beyond which a predicted point counts as an outlier
+OUTLIER_DISTANCE = 0.03
 
 _SCALES = {
     "chamfer": CHAMFER_SCALE,
@@ -65,6 +71,7 @@ def chamfer_pop(
     pred_n: np.ndarray | None,
     gt_pts: np.ndarray,
     gt_n: np.ndarray,
+    gt_labels: np.ndarray | None = None,
 ) -> dict[str, float]:
     """POP's per-frame metrics (see the module docstring), in SI units (m^2 and plain normal L1).
 
@@ -72,8 +79,10 @@ def chamfer_pop(
         pred_pts: ``(M, 3)`` predicted points; pred_n: ``(M, 3)`` their unit normals, or None (then
             ``normal_l1`` is NaN).
         gt_pts: ``(K, 3)`` scan points; gt_n: ``(K, 3)`` their unit normals (needed for ``m2s``).
+        gt_labels: optional ``(K,)`` scan labels (0 skin, > 0 garment) for the split outlier fractions.
     Returns:
-        ``dict(s2m, m2s, chamfer, normal_l1, m2s_p2p)`` as Python floats.
+        ``dict(s2m, m2s, chamfer, normal_l1, m2s_p2p, outliers)`` as Python floats, plus
+        ``outliers_garment`` and ``outliers_skin`` with ``gt_labels``.
     """
     P = _as_points(pred_pts, "pred_pts")
     G = _as_points(gt_pts, "gt_pts")
@@ -85,7 +94,7 @@ def chamfer_pop(
     d = G - P[i_g2p]
     s2m = float(np.einsum("ij,ij->i", d, d).mean())
     # prediction -> scan: point to plane with the nearest scan point's normal
-    _, i_p2g = nearest(P, G)
+    d_p2g, i_p2g = nearest(P, G)
     e = G[i_p2g] - P
     m2s = float((np.einsum("ij,ij->i", e, GN[i_p2g]) ** 2).mean())
     m2s_p2p = float(np.einsum("ij,ij->i", e, e).mean())
@@ -96,7 +105,17 @@ def chamfer_pop(
         if PN.shape != P.shape:
             raise ValueError("pred_n must have the shape of pred_pts")
         nl1 = float(np.abs(PN - GN[i_p2g]).mean())
-    return {"s2m": s2m, "m2s": m2s, "chamfer": s2m + m2s, "normal_l1": nl1, "m2s_p2p": m2s_p2p}
+    far = d_p2g > OUTLIER_DISTANCE
+    out = {"s2m": s2m, "m2s": m2s, "chamfer": s2m + m2s, "normal_l1": nl1, "m2s_p2p": m2s_p2p,
+           "outliers": float(far.mean())}
+    if gt_labels is not None:
+        lab = np.asarray(gt_labels).reshape(-1)
+        if lab.shape[0] != G.shape[0]:
+            raise ValueError(f"gt_labels must have one label per scan point ({G.shape[0]}), got {lab.shape[0]}")
+        garment = lab[i_p2g] > 0
+        for name, sel in (("outliers_garment", garment), ("outliers_skin", ~garment)):
+            out[name] = float(far[sel].mean()) if sel.any() else float("nan")
+    return out
 
 
 def summarize(per_frame: Iterable[dict[str, float]], scaled: bool = True) -> dict:
@@ -116,6 +135,8 @@ def summarize(per_frame: Iterable[dict[str, float]], scaled: bool = True) -> dic
     for k in keys:
         v = np.array([float(f[k]) for f in frames], dtype=np.float64)
         s = _SCALES.get(k, 1.0) if scaled else 1.0
+        if k.startswith("outliers_") and not np.isnan(v).all():  # frames without that label do not count
+            v = v[~np.isnan(v)]
         mean[k] = float(v.mean() * s)
         mx[k] = float(v.max() * s)
         if k in _SCALES:
@@ -124,6 +145,8 @@ def summarize(per_frame: Iterable[dict[str, float]], scaled: bool = True) -> dic
                 if scaled
                 else ("m^2" if _SCALES[k] == CHAMFER_SCALE else "1")
             )
+        elif k.startswith("outliers"):
+            units[k] = "fraction of predicted points"
     return {"mean": mean, "max": mx, "n_frames": len(frames), "units": units}
 
 

@@ -94,7 +94,8 @@ def _frame_rng(seed: int, name: str) -> np.random.Generator:
 
 def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, seed: int = 0):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
-    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``. ``stride`` keeps every k-th frame;
+    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and ``scan_labels (N,K)`` where every
+    frame has them. ``stride`` keeps every k-th frame;
     ``max_frames`` caps the frames kept per outfit.
 
     Scans of uneven size are cut to the smallest, ``K``, by a random subset of ``K`` points of each larger
@@ -103,7 +104,7 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     points first, then garment points), so a prefix would drop the garment points of the larger scans."""
     from ..data.packed import PackedDataset
 
-    verts, frames, pts, nrm, oid, names = [], [], [], [], [], []
+    verts, frames, pts, nrm, labels, oid, names = [], [], [], [], [], [], []
     for i, outfit in enumerate(outfits):
         ds = PackedDataset(root, outfit, split, body_model=body)
         n = len(ds) if max_frames is None else min(len(ds), max_frames * stride)
@@ -113,6 +114,7 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
             frames.append(np.asarray(item["vtransf"], np.float32))
             pts.append(np.asarray(item["scan_pc"], np.float32))
             nrm.append(np.asarray(item["scan_n"], np.float32))
+            labels.append(None if item.get("scan_labels") is None else np.asarray(item["scan_labels"], np.int16))
             oid.append(i)
             names.append(f"{outfit}/{item['scan_name']}")
     if not verts:
@@ -122,7 +124,9 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
         if len(pts[j]) > K:
             sel = np.sort(_frame_rng(seed, name).choice(len(pts[j]), size=K, replace=False))
             pts[j], nrm[j] = pts[j][sel], nrm[j][sel]
-    return {
+            if labels[j] is not None:
+                labels[j] = labels[j][sel]
+    out = {
         "verts": torch.as_tensor(np.stack(verts)),
         "vtransf": torch.as_tensor(np.stack(frames)),
         "scan": torch.as_tensor(np.stack(pts)),
@@ -130,6 +134,9 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
         "outfit": torch.as_tensor(oid, dtype=torch.long),
         "names": names,
     }
+    if all(lab is not None for lab in labels):  # the scan's labels (0 skin, k garment), for evaluation
+        out["scan_labels"] = torch.as_tensor(np.stack(labels))
+    return out
 
 
 class Trainer:

@@ -1,0 +1,393 @@
+"""The whole performance table in one command, measured side by side in one run.
+
+    python -m bench [--bundle export/default/skirt] [--before DIR] [--points 50000] [--threads 2] [--no-write]
+
+Rows: the machine (CPU model and the ISA flags that matter: AVX-512, VNNI, bf16, AMX); the GEMM floor of
+the bundle's network (its FLOPs per frame over this machine's measured fp32 matmul rate); seconds per
+frame for every runtime (onnxruntime in point chunks and in one call, TorchScript, eager; ``--before``
+adds another bundle, e.g. the previous format, in the same run); int8 (onnxruntime static quantisation of
+the decoder's hidden layers) with its time and largest point deviation on the bundle's trained weights;
+the batching gain; HTTP end to end against the bare bundle; animation frames per second; Poisson
+reconstruction per frame; a training step of the default recipe; peak memory of each group.
+
+Each group runs in a child process of its own, one after the other, so that its peak resident memory is
+its own and no group runs beside another. The torch runtimes use the bundle's network configuration with
+random weights (time does not depend on the weights; a bundle carries no checkpoint); everything else
+runs the bundle itself. The table is printed and written into ``bench/RESULTS.md`` between the
+``bench:begin``/``bench:end`` markers (``--no-write`` only prints).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import multiprocessing as mp
+import re
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # the bench_* scripts beside this file
+
+from bench_export import timeit as timed  # noqa: E402  (median seconds of repeated calls after warm-up)
+
+BEGIN, END = "<!-- bench:begin (python -m bench) -->", "<!-- bench:end -->"
+ISA = ("avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16", "avx512_fp16",
+       "amx_tile", "amx_int8", "amx_bf16")
+
+
+def cpu_info() -> tuple[str, list[str]]:
+    """CPU model name and the ISA flags of :data:`ISA` it has."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        model = next(x.split(":", 1)[1].strip() for x in lines if x.startswith("model name"))
+        flags = set(next(x.split(":", 1)[1].split() for x in lines if x.startswith("flags")))
+    except (OSError, StopIteration):
+        import platform
+
+        return platform.processor() or platform.machine(), []
+    return model, [f for f in ISA if f in flags]
+
+
+def peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _poses(bundle, n: int):
+    from closet.model.body.pose import preset_poses
+
+    presets = preset_poses()
+    names = [k for k in ("walk", "squat", "arms_down", "stride", "sit") if k in presets][:n]
+    return [bundle.pose_to_body(presets[k]) for k in names]
+
+
+# ---- groups (each runs in a child process) ---------------------------------------------------------------
+def group_onnxruntime(a: dict) -> dict:
+    """onnxruntime fp32 (chunked and in one call), batching, int8 on the trained weights."""
+    from closet.export.bundle import load_bundle
+
+    b = load_bundle(a["bundle"], threads=a["threads"])
+    n, rep = min(a["points"], b.max_points), a["repeat"]
+    bodies = _poses(b, 3)
+    v, A = bodies[0]
+    out = {"points": n, "graphs": list(b.graphs)}
+    out["ort_chunked"] = timed(lambda: b.clothe(v, A, n), rep)
+    out["ort_one_call"] = timed(lambda: b.clothe(v, A, n, chunk=n), rep) if b.graphs != ("clothe",) else None
+    if a.get("before"):
+        old = load_bundle(a["before"], threads=a["threads"])
+        out["before"] = {"format": old.format, "s": timed(lambda: old.clothe(v, A, n), rep)}
+    # batching: 8 different poses in one call against 8 calls of one
+    V = np.concatenate([bodies[i % len(bodies)][0] for i in range(8)])
+    T = np.concatenate([bodies[i % len(bodies)][1] for i in range(8)])
+    out["batch1_per_pose"] = timed(lambda: [b.clothe(V[i : i + 1], T[i : i + 1], n) for i in range(8)], 3) / 8
+    out["batch8_per_pose"] = timed(lambda: b.clothe(V, T, n), 3) / 8
+    out["peak_mb_fp32"] = peak_mb()
+    if b.graphs == ("encode", "decode"):
+        out["int8"] = _int8(b, bodies, n, rep)
+    out["peak_mb"] = peak_mb()
+    return out
+
+
+def _int8(b, bodies, n: int, rep: int) -> dict:
+    """Static int8 (QLinear operators, per-channel weights, activations calibrated on the bodies) of the decoder's hidden
+    layers; the input-term, skip and output layers stay fp32 (they see positions and produce the output)."""
+    import onnx
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    src = b.path / "decode.onnx"
+    names = [nd.name for nd in onnx.load(str(src), load_external_data=False).graph.node
+             if nd.op_type in ("Gemm", "MatMul") and re.search(r"/(trunk\.[1-9]|branch_[rn])", nd.name)]
+    feeds = []
+    for v, A in bodies:
+        f, root = b.encode(v, A)
+        feeds += [{"vertex_features": f, "root": root, "point_index": np.arange(i, min(n, i + 4096), dtype=np.int64)}
+                  for i in range(0, n, n // 3 + 1)]
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        q = Path(tmp) / "decode.int8.onnx"
+        quantize_static(str(src), str(q), Reader(), quant_format=QuantFormat.QOperator, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, per_channel=True, nodes_to_quantize=names)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = b.threads
+        sess = ort.InferenceSession(str(q), opts, providers=["CPUExecutionProvider"])
+    fp32 = b.session("decode")
+    devs, means = [], []
+
+    def run(s, f, root):
+        return b.decode(f, root, np.arange(n, dtype=np.int64), session=s)[0]
+
+    for v, A in bodies:
+        f, root = b.encode(v, A)
+        d = np.linalg.norm(run(sess, f, root) - run(fp32, f, root), axis=-1)
+        devs.append(float(d.max()))
+        means.append(float(d.mean()))
+    v, A = bodies[0]
+    f, root = b.encode(v, A)
+    t_fp32 = timed(lambda: run(fp32, f, root), rep)
+    t_int8 = timed(lambda: run(sess, f, root), rep)
+    return {"layers": len(names), "decode_fp32": t_fp32, "decode_int8": t_int8, "encode": timed(lambda: b.encode(v, A), rep),
+            "max_mm": max(devs) * 1e3, "mean_mm": float(np.mean(means)) * 1e3}
+
+
+def group_torch(a: dict) -> dict:
+    """GEMM floor (FLOPs and the measured matmul rate), eager and TorchScript per frame."""
+    import copy
+    import warnings
+
+    import torch
+    from bench_export import count_flops, matmul_rate
+
+    from closet.export.build import DecodeGraph, EncodeGraph, graph_activations_, query_points
+    from closet.export.bundle import load_bundle
+    from closet.model.body import load_body_model
+    from closet.model.network.closet import ClosetConfig, ClosetModel
+
+    torch.set_num_threads(a["threads"])
+    b = load_bundle(a["bundle"])
+    body = load_body_model(str(b.path / "body.npz"))  # the bundle's own body, frozen
+    cfg = ClosetConfig.from_dict(b.manifest["network"]["config"])
+    torch.manual_seed(0)
+    model = ClosetModel(cfg, body.rest_vertices, body.faces).eval()
+    model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
+    n = min(a["points"], b.max_points)
+    fi, bary = query_points(model.template, model.faces, n)
+    with torch.no_grad():
+        baked = model.garment_branch(torch.tensor([0]), fi, bary)
+    enc = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
+    dec = DecodeGraph(model, fi, bary, baked).eval()
+    v, A = (torch.as_tensor(x) for x in _poses(b, 1)[0])
+    idx = torch.arange(n)
+
+    def eager():
+        with torch.no_grad():
+            return dec(*enc(v, A), idx)
+
+    flops = count_flops(lambda *args: eager(), ())
+    rate = matmul_rate()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ts_enc = torch.jit.trace(enc, (v, A), check_trace=False)
+        ts_dec = torch.jit.trace(dec, (*enc(v, A), idx[:257]), check_trace=False)
+
+    def scripted():
+        with torch.no_grad():
+            return ts_dec(*ts_enc(v, A), idx)
+
+    # the TorchScript profiling executor optimises the graph over its first calls: three warm-up calls
+    return {"flops": flops, "rate": rate, "eager": timed(eager, a["repeat"]), "torchscript": timed(scripted, a["repeat"], 3),
+            "peak_mb": peak_mb()}
+
+
+def group_http(a: dict) -> dict:
+    """One pose request (JSON in, npz out) through `closet serve` against the bare bundle for the same pose."""
+    import httpx
+    from bench_service import Server, pose_dict
+
+    from closet.export.bundle import load_bundle
+    from closet.model.body.pose import parse_pose
+
+    b = load_bundle(a["bundle"], threads=a["threads"], spinning=False)
+    bodies = [json.dumps({"pose": pose_dict(i)}) for i in range(a["repeat"] + 1)]
+    poses = [parse_pose(pose_dict(i)) for i in range(a["repeat"] + 1)]
+    http, bare = [], []
+    with Server(Path(a["bundle"]), "--onnx-threads", str(a["threads"])) as s, httpx.Client(base_url=s.url, timeout=120) as c:
+        url = f"/v1/outfits/{b.name}/clothe"
+        c.post(url, content=bodies[0], headers={"content-type": "application/json"}).raise_for_status()
+        b.clothe(*b.pose_to_body(poses[0]))
+        for body, pose in zip(bodies[1:], poses[1:]):
+            t = time.perf_counter()
+            b.clothe(*b.pose_to_body(pose))
+            bare.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            c.post(url, content=body, headers={"content-type": "application/json"}).raise_for_status()
+            http.append(time.perf_counter() - t)
+    return {"http": statistics.median(http), "bare": statistics.median(bare),
+            "ratio": statistics.median(h / x for h, x in zip(http, bare))}
+
+
+def group_animation(a: dict) -> dict:
+    """`closet animate` of a looped walk, npz out, one worker."""
+    from bench_animate import timed_run
+
+    from closet.model.body.sequence import loop_motion
+    from closet.model.data.motions import load_deepmimic
+    from closet.service.animation import AnimateOptions, MotionInput
+
+    frames = a["anim_frames"]
+    m = loop_motion(load_deepmimic("walk", fps=30), (frames - 1) / 30.0)
+    s = timed_run(a["bundle"], MotionInput(m.name, m.fps, pose=m.pose), AnimateOptions(num_points=a["anim_points"]),
+                  threads=a["threads"])
+    return {"frames": frames, "points": a["anim_points"], "seconds": s, "peak_mb": peak_mb()}
+
+
+def group_poisson(a: dict) -> dict:
+    """Screened Poisson reconstruction (the service's mesh output) of one clothed frame."""
+    from closet.export.bundle import load_bundle
+    from closet.service import meshing
+
+    if not meshing.available():
+        return {"skipped": meshing.unavailable_reason()}
+    b = load_bundle(a["bundle"], threads=a["threads"])
+    v, A = _poses(b, 1)[0]
+    p, nrm = b.clothe(v, A, min(a["points"], b.max_points))
+    t = timed(lambda: meshing.reconstruct(p[0], nrm[0]), 3)
+    verts, faces = meshing.reconstruct(p[0], nrm[0])[:2]
+    return {"seconds": t, "points": p.shape[1], "faces": int(len(faces)), "peak_mb": peak_mb()}
+
+
+def group_training(a: dict) -> dict:
+    """One optimiser step of the default outfit recipe (``configs/default_skirt.json``) on the full body:
+    frames without a cloth solve (the time of a step does not depend on the garment)."""
+    import torch
+
+    from closet.model.body import load_body_model
+    from closet.model.data.synth import offset_frames
+    from closet.model.train.trainer import TrainConfig, Trainer
+
+    cfg = json.loads((HERE.parent / "configs" / "default_skirt.json").read_text())
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg.update(out_dir=tmp, threads=a["threads"])
+        cfg = TrainConfig.from_dict(cfg)
+        body = load_body_model(cfg.body)
+        frames = offset_frames(body, n_frames=8, points=40_000)
+        tr = Trainer(cfg, frames=frames, body=body, progress=False)
+        tr.model.train()
+        g = torch.Generator().manual_seed(0)
+        steps = [torch.randperm(8, generator=g)[: cfg.batch_size] for _ in range(a["train_steps"] + 2)]
+        it = iter(steps)
+        s = timed(lambda: tr.step(next(it), use_normal=True), a["train_steps"], warmup=2)
+    return {"seconds": s, "batch": cfg.batch_size, "query_points": cfg.query_points, "peak_mb": peak_mb()}
+
+
+GROUPS = {"onnxruntime": group_onnxruntime, "torch": group_torch, "http": group_http, "animation": group_animation,
+          "poisson": group_poisson, "training": group_training}
+
+
+def run_group(name: str, args: dict) -> dict:
+    """``GROUPS[name](args)`` in a fresh child process (spawned: no state shared with this one)."""
+    with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+        return ex.submit(GROUPS[name], args).result()
+
+
+# ---- the table ---------------------------------------------------------------------------------------------
+def table(res: dict, args: dict) -> str:
+    model, flags = cpu_info()
+    ort_, tor = res.get("onnxruntime", {}), res.get("torch", {})
+    rows = []
+    floor = tor["flops"] / tor["rate"] if tor else None
+
+    def frame_row(name: str, s: float | None, note: str = "") -> None:
+        if s is not None:
+            rows.append((name, f"{s * 1e3:.1f} ms", f"{s / floor:.2f}x floor" if floor else "", note))
+
+    if tor:
+        rows.append(("GEMM floor", f"{floor * 1e3:.1f} ms", "1.00x floor",
+                     f"{tor['flops'] / 1e9:.1f} GFLOP per frame at {tor['rate'] / 1e9:.0f} GFLOP/s (fp32 2048^3 matmul)"))
+    if ort_:
+        frame_row("onnxruntime fp32, point chunks", ort_["ort_chunked"], f"format {'+'.join(ort_['graphs'])}; target <= 1.5x floor")
+        frame_row("onnxruntime fp32, one call", ort_.get("ort_one_call"), "all points in one decode call")
+        if ort_.get("before"):
+            frame_row(f"onnxruntime fp32, --before ({ort_['before']['format']})", ort_["before"]["s"], args["before"])
+    if tor:
+        frame_row("TorchScript", tor["torchscript"], "random weights, same network")
+        frame_row("eager PyTorch", tor["eager"], "random weights, same network")
+    q = ort_.get("int8")
+    if q:
+        rows.append(("decode fp32 / int8", f"{q['decode_fp32'] * 1e3:.1f} / {q['decode_int8'] * 1e3:.1f} ms",
+                     f"{q['decode_int8'] / q['decode_fp32']:.2f}x fp32",
+                     f"{q['layers']} hidden layers int8 (static, calibrated); encode {q['encode'] * 1e3:.1f} ms stays fp32"))
+        tot32, tot8 = q["decode_fp32"] + q["encode"], q["decode_int8"] + q["encode"]
+        rows.append(("frame with int8 decoder", f"{tot8 * 1e3:.1f} ms", f"{tot8 / tot32:.2f}x fp32",
+                     f"max deviation {q['max_mm']:.2f} mm, mean {q['mean_mm']:.3f} mm (bound 0.5 mm; target 0.7x)"))
+    if ort_:
+        rows.append(("batching, 8 poses in one call", f"{ort_['batch8_per_pose'] * 1e3:.1f} ms / pose",
+                     f"{ort_['batch1_per_pose'] / ort_['batch8_per_pose']:.2f}x gain",
+                     f"against {ort_['batch1_per_pose'] * 1e3:.1f} ms / pose one at a time"))
+    h = res.get("http")
+    if h:
+        rows.append(("HTTP end to end (pose JSON -> npz)", f"{h['http'] * 1e3:.1f} ms", f"{h['ratio']:.2f}x bare",
+                     f"bare bundle {h['bare'] * 1e3:.1f} ms, same options"))
+    an = res.get("animation")
+    if an:
+        rows.append(("animation (closet animate, 1 worker)", f"{an['frames'] / an['seconds']:.2f} frames/s", "",
+                     f"{an['frames']} frames of a looped walk, {an['points']} points, npz out"))
+    po = res.get("poisson")
+    if po and "skipped" not in po:
+        rows.append(("Poisson mesh per frame", f"{po['seconds'] * 1e3:.0f} ms", "", f"{po['points']} points -> {po['faces']} faces"))
+    elif po:
+        rows.append(("Poisson mesh per frame", "n/a", "", po["skipped"]))
+    tr = res.get("training")
+    if tr:
+        rows.append(("training step (default recipe)", f"{tr['seconds'] * 1e3:.0f} ms", "",
+                     f"batch {tr['batch']}, {tr['query_points']} query points, full body, forward + backward + Adam"))
+    mem = [f"{k} {v['peak_mb']:.0f}" for k, v in res.items() if isinstance(v, dict) and "peak_mb" in v]
+    if ort_.get("peak_mb_fp32"):
+        mem.insert(0, f"onnxruntime fp32 serving {ort_['peak_mb_fp32']:.0f}")
+    rows.append(("peak resident memory (MB)", "", "", "; ".join(mem)))
+    head = (f"{time.strftime('%Y-%m-%d')}, {model}; ISA: {', '.join(flags) or 'none of ' + ', '.join(ISA)}; "
+            f"{args['threads']} threads; bundle `{args['bundle']}` ({ort_.get('points', args['points'])} points, batch 1 "
+            "unless said).\n\n```bash\n" + args["command"] + "\n```\n\n")
+    body = "| measurement | value | ratio | note |\n|---|---|---|---|\n" + "".join(f"| {' | '.join(r)} |\n" for r in rows)
+    return head + body
+
+
+def write_results(text: str, path: Path) -> None:
+    """Replace the marked block of ``path`` (or insert it after the first paragraph)."""
+    old = path.read_text() if path.exists() else "# Benchmark results\n\n"
+    block = f"{BEGIN}\n## The whole table (`python -m bench`)\n\n{text}{END}"
+    if BEGIN in old and END in old:
+        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END) :]
+    else:
+        cut = old.find("\n\n", old.find("\n\n") + 2)
+        cut = len(old) if cut < 0 else cut + 2
+        new = old[:cut] + block + "\n\n" + old[cut:]
+    path.write_text(new)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("--bundle", default="export/default/skirt")
+    ap.add_argument("--before", default=None, help="another bundle timed in the same run (e.g. the previous format)")
+    ap.add_argument("--points", type=int, default=50_000)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--anim-frames", type=int, default=60)
+    ap.add_argument("--anim-points", type=int, default=10_000)
+    ap.add_argument("--train-steps", type=int, default=5)
+    ap.add_argument("--only", nargs="*", choices=list(GROUPS), default=None, help="run only these groups")
+    ap.add_argument("--no-write", action="store_true", help="print the table, leave bench/RESULTS.md alone")
+    a = ap.parse_args(argv)
+    args = {k: v for k, v in vars(a).items() if k not in ("only", "no_write")}
+    args["command"] = "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv)
+    from tqdm.auto import tqdm
+
+    res = {}
+    bar = tqdm(a.only or list(GROUPS), desc="bench", leave=False)
+    for name in bar:
+        bar.set_postfix_str(name)
+        res[name] = run_group(name, args)
+    text = table(res, args)
+    print(text)
+    if not a.no_write:
+        write_results(text, HERE / "RESULTS.md")
+        print(f"written to {HERE / 'RESULTS.md'}")
+
+
+if __name__ == "__main__":
+    main()
