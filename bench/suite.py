@@ -11,7 +11,8 @@ the batching gain; HTTP end to end against the bare bundle; animation frames per
 reconstruction per frame; a training step of the default recipe; peak memory of each group.
 
 Each group runs in a child process of its own, one after the other, so that its peak resident memory is
-its own and no group runs beside another. The torch runtimes use the bundle's network configuration with
+its own and no group runs beside another. onnxruntime runs with the service's options (no spinning worker
+threads: with several sessions in one process, idle spinning pools take the cores from the busy one). The torch runtimes use the bundle's network configuration with
 random weights (time does not depend on the weights; a bundle carries no checkpoint); everything else
 runs the bundle itself. The table is printed and written into ``bench/RESULTS.md`` between the
 ``bench:begin``/``bench:end`` markers (``--no-write`` only prints).
@@ -73,22 +74,22 @@ def group_onnxruntime(a: dict) -> dict:
     """onnxruntime fp32 (chunked and in one call), batching, int8 on the trained weights."""
     from closet.export.bundle import load_bundle
 
-    b = load_bundle(a["bundle"], threads=a["threads"])
+    b = load_bundle(a["bundle"], threads=a["threads"], spinning=False)  # the service's options
     n, rep = min(a["points"], b.max_points), a["repeat"]
     bodies = _poses(b, 3)
     v, A = bodies[0]
     out = {"points": n, "graphs": list(b.graphs)}
     out["ort_chunked"] = timed(lambda: b.clothe(v, A, n), rep)
     out["ort_one_call"] = timed(lambda: b.clothe(v, A, n, chunk=n), rep) if b.graphs != ("clothe",) else None
-    if a.get("before"):
-        old = load_bundle(a["before"], threads=a["threads"])
-        out["before"] = {"format": old.format, "s": timed(lambda: old.clothe(v, A, n), rep)}
     # batching: 8 different poses in one call against 8 calls of one
     V = np.concatenate([bodies[i % len(bodies)][0] for i in range(8)])
     T = np.concatenate([bodies[i % len(bodies)][1] for i in range(8)])
     out["batch1_per_pose"] = timed(lambda: [b.clothe(V[i : i + 1], T[i : i + 1], n) for i in range(8)], 3) / 8
     out["batch8_per_pose"] = timed(lambda: b.clothe(V, T, n), 3) / 8
-    out["peak_mb_fp32"] = peak_mb()
+    out["peak_mb_fp32"] = peak_mb()  # serving memory: before the other bundle and the int8 copy
+    if a.get("before"):
+        old = load_bundle(a["before"], threads=a["threads"], spinning=False)
+        out["before"] = {"format": old.format, "s": timed(lambda: old.clothe(v, A, n), rep)}
     if b.graphs == ("encode", "decode"):
         out["int8"] = _int8(b, bodies, n, rep)
     out["peak_mb"] = peak_mb()
@@ -123,7 +124,8 @@ def _int8(b, bodies, n: int, rep: int) -> dict:
         quantize_static(str(src), str(q), Reader(), quant_format=QuantFormat.QOperator, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, per_channel=True, nodes_to_quantize=names)
         opts = ort.SessionOptions()
-        opts.intra_op_num_threads = b.threads
+        opts.intra_op_num_threads = 1  # as the bundle's own decode session: the chunks run side by side
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         sess = ort.InferenceSession(str(q), opts, providers=["CPUExecutionProvider"])
     fp32 = b.session("decode")
     devs, means = [], []
@@ -242,7 +244,7 @@ def group_poisson(a: dict) -> dict:
 
     if not meshing.available():
         return {"skipped": meshing.unavailable_reason()}
-    b = load_bundle(a["bundle"], threads=a["threads"])
+    b = load_bundle(a["bundle"], threads=a["threads"], spinning=False)
     v, A = _poses(b, 1)[0]
     p, nrm = b.clothe(v, A, min(a["points"], b.max_points))
     t = timed(lambda: meshing.reconstruct(p[0], nrm[0]), 3)

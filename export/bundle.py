@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,6 +170,7 @@ class Bundle:
         self.threads = threads
         self.spinning = spinning
         self._sessions: dict = {}
+        self._pool = None  # decode workers (threads calling the single-threaded decode session)
         self._lock = threading.Lock()  # session creation and replacement (warm-up and requests run in threads)
         self._template = None
         self._recovery: JointRecovery | None = None
@@ -178,6 +181,9 @@ class Bundle:
         with self._lock:
             if (threads, spinning) != (self.threads, self.spinning):
                 self.threads, self.spinning, self._sessions = threads, spinning, {}
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
+                    self._pool = None
 
     def open_sessions(self) -> None:
         """Create every onnxruntime session now (the service does so at load, before any request or warm-up)."""
@@ -195,7 +201,9 @@ class Bundle:
                 import onnxruntime as ort
 
                 opts = ort.SessionOptions()
-                if self.threads:
+                if graph == "decode":  # one thread per run: the chunks run side by side (decode)
+                    opts.intra_op_num_threads = 1
+                elif self.threads:
                     opts.intra_op_num_threads = self.threads
                 if self.spinning is not None:  # busy-waiting worker threads: faster alone, slower on shared cores
                     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
@@ -280,9 +288,22 @@ class Bundle:
         feats, root = self.session("encode").run(["vertex_features", "root"], feeds)
         return feats, root
 
+    @property
+    def decode_workers(self) -> int:
+        """Point chunks decoded side by side: the bundle's thread count (when 0, the cores this process may
+        run on)."""
+        if self.threads:
+            return self.threads
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
     def decode(self, vertex_features: np.ndarray, root: np.ndarray, point_index: np.ndarray,
                chunk: int = DECODE_CHUNK, session=None) -> tuple[np.ndarray, np.ndarray]:
-        """The per-point half (format 3) at ``point_index (n,)`` in chunks: points, normals ``(B,n,3)``.
+        """The per-point half (format 3) at ``point_index (n,)``: points, normals ``(B,n,3)``.
+
+        The points are cut into chunks of at most ``chunk`` rows (``chunk // B`` points of each of the
+        ``B`` poses) and at least :attr:`decode_workers` chunks, which run side by side on a
+        single-threaded session: a chunk's activations stay in its core's caches, and every op of the
+        graph runs in parallel, where one multi-threaded run parallelises only inside its large ops.
         ``session``: another onnxruntime session of a graph with the decode signature (e.g. a quantised
         copy); default the bundle's own."""
         if chunk < 1:
@@ -290,9 +311,25 @@ class Bundle:
         B, n = vertex_features.shape[0], point_index.shape[0]
         pts, nrm = np.empty((B, n, 3), np.float32), np.empty((B, n, 3), np.float32)
         sess = session if session is not None else self.session("decode")
-        for i in range(0, n, chunk):
-            feed = {"vertex_features": vertex_features, "root": root, "point_index": point_index[i : i + chunk]}
-            pts[:, i : i + chunk], nrm[:, i : i + chunk] = sess.run(["points", "normals"], feed)
+        workers = self.decode_workers
+        rounds = -(-n * B // (workers * chunk))  # chunks per worker, so that every chunk has <= chunk rows
+        step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
+
+        def run(i: int) -> None:
+            feed = {"vertex_features": vertex_features, "root": root, "point_index": point_index[i : i + step]}
+            pts[:, i : i + step], nrm[:, i : i + step] = sess.run(["points", "normals"], feed)
+
+        starts = range(0, n, step)
+        if workers == 1 or len(starts) == 1:
+            for i in starts:
+                run(i)
+        else:
+            if self._pool is None:
+                with self._lock:
+                    if self._pool is None:
+                        self._pool = ThreadPoolExecutor(workers, thread_name_prefix=f"decode-{self.name}")
+            for f in [self._pool.submit(run, i) for i in starts]:
+                f.result()
         return pts, nrm
 
     def template(self) -> tuple[np.ndarray, np.ndarray | None]:

@@ -82,6 +82,10 @@ def test_point_subset_is_a_prefix_and_even(exported):
     for chunk in (1, 7, 499, 10_000):  # the per-point half in chunks: the same points whatever the chunk
         p, n = bundle.clothe(v, A, num_points=500, chunk=chunk)
         assert np.array_equal(p, part) if chunk >= 500 else np.abs(p - part).max() < 1e-6
+    one, three = load_bundle(path, threads=1), load_bundle(path, threads=3)  # chunks in turn / side by side
+    assert three.decode_workers == 3
+    for b_ in (one, three):
+        assert np.array_equal(b_.clothe(v, A, num_points=500, chunk=64)[0], bundle.clothe(v, A, num_points=500, chunk=64)[0])
     with pytest.raises(ValueError, match="chunk must be at least 1"):
         bundle.clothe(v, A, chunk=0)
     with pytest.raises(ValueError, match="num_points must be in"):
