@@ -39,7 +39,7 @@ import numpy as np
 
 
 def build_bundle(out: Path, body: str, points: int) -> Path:
-    code = ("import sys; from closet.export.build import build_test_bundle; "
+    code = ("import sys; from closet.export.fixtures import build_test_bundle; "
             f"build_test_bundle({str(out)!r}, body={body!r}, num_points={points}, outfit='bench')")
     subprocess.run([sys.executable, "-c", code], check=True)
     return out

@@ -34,7 +34,8 @@ from ..model.body.frozen_format import save_frozen
 from ..model.ops.canonical import canonical_body, points_to_world
 from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import interpolate, sample_fixed
-from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file, write_ply_points
+from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
+from .ply import write_ply_points
 
 OPSET = 17
 ENCODE_INPUTS = ["body_vertices", "joint_transforms"]
@@ -392,23 +393,3 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     tmp.rename(out_dir)
     load_bundle(out_dir)  # verify what was written
     return out_dir
-
-
-def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: int = 2000, seed: int = 0,
-                      outfit: str = "test") -> Path:
-    """A small real bundle from an untrained (seeded random) reduced network, for tests: seconds to build."""
-    from ..model.body import load_body_model
-    from ..model.network.closet import ClosetConfig, ClosetModel
-
-    torch.manual_seed(seed)
-    bm = load_body_model(body)
-    # the default outfit's normal prior (the posed mesh's normals, computed in the graph), with small random
-    # normal heads on top (not its zero start), so that the exported graphs carry every normal term
-    model = ClosetModel(ClosetConfig.small(normal_prior=True, normal_prior_space="posed"), bm.rest_vertices, bm.faces)
-    with torch.no_grad():
-        for d in (model.garment_decoder, model.pose_decoder):
-            d.out_n.weight.normal_(0.0, 0.02)
-            d.out_n.bias.normal_(0.0, 0.05)
-    model.eval()
-    return export_bundle(model, bm, out_dir, outfit=outfit, num_points=num_points, seed=seed,
-                         training={"note": "untrained test bundle (random weights)"}, torchscript=True)

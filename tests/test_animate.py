@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from test_service_http import service_bundle_dir
 
-from closet.export.bundle import load_bundle, read_ply_points
+from closet.export.bundle import load_bundle
+from closet.export.ply import read_ply_points
 from closet.model.body.pose import SMPLXPose
 from closet.model.body.sequence import Motion, load_amass, loop_motion, save_amass
 from closet.service.animation import (

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from closet.export.build import export_bundle, query_points
-from closet.export.bundle import BundleError, load_bundle, read_ply_points
+from closet.export.bundle import BundleError, load_bundle
+from closet.export.ply import read_ply_points
 from closet.model.body import load_body_model
 from closet.model.body.pose import SMPLXPose, parse_pose
 from closet.model.network.closet import ClosetConfig, ClosetModel

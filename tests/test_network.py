@@ -159,18 +159,15 @@ def test_barycentric_feature_interpolation(body):
     for corner in range(3):
         bary = torch.zeros(len(fidx), 3)
         bary[:, corner] = 1.0
-        out = m.decode(phi_g_v, phi_p_v, fidx, bary)
-        torch.testing.assert_close(out["phi_g"][0], phi_g_v[0, F[fidx, corner]], atol=0, rtol=0)
+        torch.testing.assert_close(interpolate(phi_g_v, m.faces, fidx, bary)[0], phi_g_v[0, F[fidx, corner]], atol=0, rtol=0)
     # inside faces, the linear field is reproduced exactly: phi_p(p) = A^T p^t + c
     fidx, bary = sample_random(body.rest_vertices, F, 500, seed=3)
-    out = m.decode(phi_g_v, phi_p_v, fidx, bary)
     p_t = m.rest_points(fidx, bary).double()
-    torch.testing.assert_close(out["phi_p"][0].double(), p_t @ A + c, atol=1e-4, rtol=1e-5)
+    phi_p = interpolate(phi_p_v, m.faces, fidx, bary)
+    torch.testing.assert_close(phi_p[0].double(), p_t @ A + c, atol=1e-4, rtol=1e-5)
     # and phi_g is the explicit 3-corner blend (Eq. 2)
     direct = sum(bary[:, j : j + 1] * phi_g_v[0, F[fidx, j]] for j in range(3))
-    torch.testing.assert_close(out["phi_g"][0], direct, atol=1e-6, rtol=1e-6)
-    assert out["r_g"].shape == out["r_p"].shape == out["n_local"].shape == (1, 500, 3)
-    torch.testing.assert_close(out["n_local"], out["n_g"] + out["n_p"])
+    torch.testing.assert_close(interpolate(phi_g_v, m.faces, fidx, bary)[0], direct, atol=1e-6, rtol=1e-6)
 
 
 def test_forward_shapes_b2(body):

@@ -34,7 +34,7 @@ KiB = 1024
 
 def service_bundle_dir(tmp_path_factory):
     """One test bundle per session (shared by the service test modules)."""
-    from closet.export.build import build_test_bundle
+    from closet.export.fixtures import build_test_bundle
 
     path = tmp_path_factory.getbasetemp() / "service-bundle" / OUTFIT
     if not (path / "manifest.json").is_file():

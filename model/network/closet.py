@@ -315,23 +315,6 @@ class ClosetModel(nn.Module):
             return None
         return vertex_normals(posed_verts, self.faces, self.incidence)
 
-    def decode(
-        self, phi_g_v: torch.Tensor, phi_p_v: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor
-    ) -> dict[str, torch.Tensor]:
-        """Vertex features ``(B, V, C)`` -> local predictions at the query points (Eq. 2 + Eq. 3).
-
-        Returns ``r_g, r_p, n_g, n_p, n_local = n_g + n_p`` (all ``(B, M, 3)``) and the point features
-        ``phi_g, phi_p``."""
-        p_t = self.rest_points(face_idx, bary)
-        phi_g = interpolate(phi_g_v, self.faces, face_idx, bary)
-        phi_p = interpolate(phi_p_v, self.faces, face_idx, bary)
-        r_g, n_g = self.decode_garment(phi_g, p_t)
-        prior = self.normal_prior(face_idx, bary)
-        if prior is not None:
-            n_g = n_g + prior
-        r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
-        return {"r_g": r_g, "r_p": r_p, "n_g": n_g, "n_p": n_p, "n_local": n_g + n_p, "phi_g": phi_g, "phi_p": phi_p}
-
     # ---- the two branches ----------------------------------------------------------------------------
     def garment_branch(
         self, outfit_idx: torch.Tensor | None, face_idx: torch.Tensor, bary: torch.Tensor, code: torch.Tensor | None = None
