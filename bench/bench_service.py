@@ -148,7 +148,7 @@ def main() -> None:
 
     from closet.export.bundle import load_bundle
     from closet.model.body.pose import parse_pose, parse_pose_batch
-    from closet.service.state import BlasLimit
+    from closet.service.runtime import BlasLimit
 
     # the bare bundle with the bundle's own defaults (onnxruntime spinning, multi-threaded BLAS) ...
     holder = {"default": load_bundle(bundle_dir)}
@@ -306,7 +306,7 @@ def sweep(bundle, bundle_dir: Path, name: str, counts: list[int], args) -> list[
     """Batching by request size: bare bundle 8 poses per call vs 8 calls, and HTTP throughput of 8 clients
     without batching, with batching (default work cap) and with batching without the cap."""
     from closet.model.body.pose import parse_pose_batch
-    from closet.service.state import BlasLimit
+    from closet.service.runtime import BlasLimit
 
     p1 = parse_pose_batch([pose_dict(0)])
     p8 = parse_pose_batch([pose_dict(i) for i in range(8)])

@@ -14,9 +14,11 @@ from . import codecs, meshing
 from .auth import require
 from .deps import get_state, read_body
 from .errors import ApiError
+from .outfit import Outfit
 from .schemas import OutfitDetail, OutfitList, errors
-from .state import ClotheJob, ClotheResult, Outfit, ServiceState
+from .state import ServiceState
 from .validation import check_num_points, parse_clothe_body
+from .work import ClotheJob, ClotheResult
 
 POINT_FORMATS = ["npz", "ply", "glb", "json"]
 MESH_FORMATS = ["ply", "glb", "obj", "npz"]

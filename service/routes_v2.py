@@ -26,6 +26,7 @@ from .auth import require
 from .codecs import decode_json, fit_header
 from .deps import get_state, read_body
 from .errors import ApiError
+from .outfit import Outfit
 from .routes_ops import add_head_probes
 from .schemas import (
     V2Live,
@@ -35,8 +36,9 @@ from .schemas import (
     V2ServerMetadata,
     errors,
 )
-from .state import ClotheJob, Outfit, ServiceState
+from .state import ServiceState
 from .validation import ClotheInput, check_num_points, check_transforms, check_vertices, parse_pose_json, to_float32
+from .work import ClotheJob
 
 MODEL_VERSION = "1"
 DTYPES = {"FP16": "<f2", "FP32": "<f4", "FP64": "<f8"}

@@ -19,7 +19,7 @@ from closet.export.bundle import load_bundle
 from closet.model.body.pose import SMPLXPose
 from closet.model.ops.frames import JointRecovery, recover_joint_transforms
 from closet.service.metrics import Metrics
-from closet.service.state import Outfit
+from closet.service.outfit import Outfit
 
 CLOTHE = f"/v1/outfits/{OUTFIT}/clothe"
 INFER = f"/v2/models/{OUTFIT}/infer"

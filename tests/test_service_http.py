@@ -23,9 +23,10 @@ from closet.service import meshing
 from closet.service.app import create_app
 from closet.service.errors import ApiError
 from closet.service.metrics import Metrics
+from closet.service.outfit import Outfit
 from closet.service.settings import ApiKey, Settings
-from closet.service.state import ClotheJob, ClotheResult, Outfit
 from closet.service.validation import ClotheInput
+from closet.service.work import ClotheJob, ClotheResult
 
 OUTFIT = "test"
 CLOTHE = f"/v1/outfits/{OUTFIT}/clothe"

@@ -179,7 +179,7 @@ def test_parse_clothe_body_kinds():
 
 def test_pose_suspects_name_the_implausible_fields():
     from closet.model.body.pose import parse_pose_batch
-    from closet.service.state import pose_suspects
+    from closet.service.outfit import pose_suspects
 
     pose = parse_pose_batch([{"transl": [12.0, 0, 0], "body_pose": [0.1] * 63},
                              {"global_orient": [20.0, 0, 0], "betas": [30.0], "transl": [1.0, 0, 0]},
@@ -360,7 +360,7 @@ def test_metrics_render():
 
 def test_blas_limit_applies_and_restores():
     threadpoolctl = pytest.importorskip("threadpoolctl")
-    from closet.service.state import BlasLimit
+    from closet.service.runtime import BlasLimit
 
     def blas_threads():
         return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
