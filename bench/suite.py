@@ -90,10 +90,38 @@ def group_onnxruntime(a: dict) -> dict:
     if a.get("before"):
         old = load_bundle(a["before"], threads=a["threads"], spinning=False)
         out["before"] = {"format": old.format, "s": timed(lambda: old.clothe(v, A, n), rep)}
+    out["gemm_rate"] = _ort_gemm_rate(b, n, a["threads"], rep)
     if b.graphs == ("encode", "decode"):
         out["int8"] = _int8(b, bodies, n, rep)
     out["peak_mb"] = peak_mb()
     return out
+
+
+def _ort_gemm_rate(b, n: int, threads: int, rep: int) -> float:
+    """onnxruntime's fp32 rate (FLOP/s) on the decoder's own layer shape: 8 chained ``H x H`` Gemms (no
+    activation) over ``n`` rows, run as the bundle runs its decoder (chunks side by side, one thread each)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    H = int(b.manifest["network"]["config"].get("decoder_hidden", 256))
+    rng = np.random.default_rng(0)
+    nodes, inits, x = [], [], "x"
+    for k in range(8):
+        inits += [numpy_helper.from_array((rng.standard_normal((H, H)) / np.sqrt(H)).astype(np.float32), f"w{k}"),
+                  numpy_helper.from_array(np.zeros(H, np.float32), f"b{k}")]
+        nodes.append(helper.make_node("Gemm", [x, f"w{k}", f"b{k}"], [f"y{k}"]))
+        x = f"y{k}"
+    g = helper.make_graph(nodes, "gemms", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", H])],
+                          [helper.make_tensor_value_info(x, TensorProto.FLOAT, ["n", H])], inits)
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    xs = np.array_split(rng.standard_normal((n, H)).astype(np.float32), max(1, threads))
+    with cf.ThreadPoolExecutor(len(xs)) as ex:
+        t = timed(lambda: list(ex.map(lambda c: sess.run(None, {"x": c}), xs)), rep)
+    return 2 * 8 * n * H * H / t
 
 
 def _int8(b, bodies, n: int, rep: int) -> dict:
@@ -300,6 +328,11 @@ def table(res: dict, args: dict) -> str:
     if tor:
         rows.append(("GEMM floor", f"{floor * 1e3:.1f} ms", "1.00x floor",
                      f"{tor['flops'] / 1e9:.1f} GFLOP per frame at {tor['rate'] / 1e9:.0f} GFLOP/s (fp32 2048^3 matmul)"))
+    if ort_ and tor and ort_.get("gemm_rate"):
+        rows.append(("onnxruntime GEMM rate at the decoder's shape", f"{ort_['gemm_rate'] / 1e9:.0f} GFLOP/s",
+                     f"{tor['rate'] / ort_['gemm_rate']:.2f}x floor",
+                     "8 chained H x H Gemms, no activation, as the decoder runs: the best a frame of these layers "
+                     "can do in onnxruntime fp32"))
     if ort_:
         frame_row("onnxruntime fp32, point chunks", ort_["ort_chunked"], f"format {'+'.join(ort_['graphs'])}; target <= 1.5x floor")
         frame_row("onnxruntime fp32, one call", ort_.get("ort_one_call"), "all points in one decode call")
