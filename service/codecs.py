@@ -225,13 +225,20 @@ def encode_ply_points(points: np.ndarray, normals: np.ndarray | None) -> bytes:
     return write_ply_points(None, points, normals)
 
 
-def _round_list(a: np.ndarray, decimals: int = 6):
-    return np.round(np.asarray(a, np.float64), decimals).tolist()
+#: decimals of coordinates in JSON outputs: micrometres
+JSON_DECIMALS = 6
+
+
+def json_list(a: np.ndarray, decimals: int | None = JSON_DECIMALS):
+    """An array as nested lists of Python floats for JSON, rounded to ``decimals`` (micrometres for
+    coordinates; ``None``: not rounded, for values far below a micrometre such as fit residuals)."""
+    a = np.asarray(a, np.float64)
+    return (a if decimals is None else np.round(a, decimals)).tolist()
 
 
 def encode_json(obj: dict) -> bytes:
     """JSON with numpy arrays as (rounded, micrometre) nested lists."""
-    out = {k: (_round_list(v) if isinstance(v, np.ndarray) else v) for k, v in obj.items()}
+    out = {k: (json_list(v) if isinstance(v, np.ndarray) else v) for k, v in obj.items()}
     return json.dumps(out, separators=(",", ":"), allow_nan=False).encode()
 
 

@@ -1,44 +1,11 @@
-"""Shared dependencies: the service state and size-limited body reading."""
+"""FastAPI dependencies: the service state."""
 
 from __future__ import annotations
 
 from fastapi import Request
 
-from .errors import ApiError
 from .state import ServiceState
 
 
 def get_state(request: Request) -> ServiceState:
     return request.app.state.closet
-
-
-def check_declared_length(request: Request, limit: int) -> None:
-    """A JSON 400 for a ``Content-Length`` that is not an integer, a 413 for one above ``limit``: before a
-    byte of the body is read."""
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            n = int(declared)
-        except ValueError:
-            raise ApiError(400, "Content-Length is not an integer", field="content-length") from None
-        if n > limit:
-            raise ApiError(413, f"request body of {n} bytes exceeds this route's limit of {limit} bytes",
-                           field="body")
-
-
-async def read_body(request: Request, limit: int) -> bytes:
-    """The request body, refused with a JSON 413 when ``Content-Length`` exceeds ``limit`` (before reading
-    anything) or when the streamed bytes do (missing or lying ``Content-Length``, chunked uploads).
-
-    Starlette >= 1.6 has a per-route ``max_body_size``, but its 413 is ``text/plain`` and replaces the
-    application's own response whenever the declared length is too large; counting here keeps every error
-    in the one JSON shape."""
-    check_declared_length(request, limit)
-    chunks: list[bytes] = []
-    total = 0
-    async for chunk in request.stream():
-        total += len(chunk)
-        if total > limit:
-            raise ApiError(413, f"request body exceeds this route's limit of {limit} bytes", field="body")
-        chunks.append(chunk)
-    return b"".join(chunks)

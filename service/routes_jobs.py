@@ -14,7 +14,8 @@ from pydantic import BaseModel, Field
 from . import codecs, meshing
 from .animation import FORMATS
 from .auth import require
-from .deps import check_declared_length, get_state
+from .body import check_declared_length
+from .deps import get_state
 from .errors import ApiError
 from .jobs import FINAL_STATES, NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner
 from .schemas import ErrorBody

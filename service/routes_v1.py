@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
 from typing import Literal
 
@@ -12,7 +11,7 @@ from fastapi.responses import Response
 
 from . import codecs, meshing
 from .auth import require
-from .deps import get_state, read_body
+from .deps import get_state
 from .errors import ApiError
 from .outfit import Outfit
 from .schemas import OutfitDetail, OutfitList, errors
@@ -23,7 +22,6 @@ from .work import ClotheJob, ClotheResult
 POINT_FORMATS = ["npz", "ply", "glb", "json"]
 MESH_FORMATS = ["ply", "glb", "obj", "npz"]
 MIN_MESH_POINTS = 100
-OFFLOAD_BYTES = 256 * 1024
 
 
 
@@ -204,38 +202,38 @@ def make_router(settings) -> APIRouter:
                                      description="octet-stream only: 'B,V,3' or 'V,3'"),
         state: ServiceState = Depends(get_state),
     ) -> Response:
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + settings.request_timeout_s
         outfit = state.outfit(name)
-        with outfit.batcher.arrival() as arrival:
-            raw = await read_body(request, clothe_limit)
-            parse = (codecs.media_type(request.headers.get("content-type")), raw, outfit.body, outfit.limits, batch,
-                     x_shape)
-            # large bodies are decoded off the event loop, so probes and other requests keep being answered
-            inp = await asyncio.to_thread(parse_clothe_body, *parse) if len(raw) > OFFLOAD_BYTES else \
-                parse_clothe_body(*parse)
+        media = codecs.media_type(request.headers.get("content-type"))
+        d = settings.poisson_depth if depth is None else depth
+
+        def parse(raw: bytes):
+            return parse_clothe_body(media, raw, outfit.body, outfit.limits, batch, x_shape)
+
+        fmt = ""
+
+        def make_job(inp) -> ClotheJob:
+            """Every check on the request's options, before it is queued (after the body's own checks)."""
+            nonlocal fmt
             n = check_num_points(num_points, outfit.max_points)
-            accept = request.headers.get("accept")
+            fmt = codecs.negotiate(request.headers.get("accept"), format, MESH_FORMATS if output == "mesh" else
+                                   POINT_FORMATS, "ply" if output == "mesh" else "npz")
             if output == "mesh":
-                fmt = codecs.negotiate(accept, format, MESH_FORMATS, "ply")
                 if inp.batch != 1:
                     raise ApiError(422, f"output=mesh takes one pose per request, got {inp.batch}", field="output")
                 if n < min(MIN_MESH_POINTS, outfit.max_points):
                     raise ApiError(422, f"output=mesh needs at least {MIN_MESH_POINTS} points", field="num_points")
-                d = settings.poisson_depth if depth is None else depth
                 if d > settings.poisson_max_depth:
                     raise ApiError(422, f"depth must be at most {settings.poisson_max_depth} on this server", field="depth")
                 meshing.require()
             else:
-                fmt = codecs.negotiate(accept, format, POINT_FORMATS, "npz")
                 _point_output_check(fmt, inp.batch, inp.batched, n, outfit.body.num_vertices, include_body,
                                     settings.json_max_points, settings.json_max_body_vertices)
-            media = parse[0] or ""  # vertex inputs are "vertices" in JSON and "body" in binary, as in validation
+            m = media or ""  # vertex inputs are "vertices" in JSON and "body" in binary, as in validation
             field = None if inp.kind == "pose" else \
-                ("vertices" if media in codecs.JSON_TYPES or media.endswith("+json") else "body")
-            cjob = ClotheJob(inp, n, field=field)
-            state.check_work(outfit, cjob)
-            res, job = await state.clothe(outfit, cjob, deadline, arrival)
+                ("vertices" if m in codecs.JSON_TYPES or m.endswith("+json") else "body")
+            return ClotheJob(inp, n, field=field)
+
+        inp, _, res, job, deadline = await state.clothe_request(outfit, request, clothe_limit, parse, make_job)
         headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(job.batch_size), **codecs.fit_header(res.fit)}
         if output == "mesh":
             extra = {"body_vertices": res.body_vertices[0], **fit_arrays(res, False)}

@@ -12,7 +12,6 @@ carries that as the response parameter ``fit_residual_m`` (the largest over its 
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 
@@ -23,8 +22,8 @@ from fastapi.responses import JSONResponse, Response
 from ..export.bundle import package_version
 from ..model.body.pose import POSE_FIELDS
 from .auth import require
-from .codecs import decode_json, fit_header
-from .deps import get_state, read_body
+from .codecs import JSON_DECIMALS, decode_json, fit_header, json_list
+from .deps import get_state
 from .errors import ApiError
 from .outfit import Outfit
 from .routes_ops import add_head_probes
@@ -290,19 +289,19 @@ def make_router(settings) -> APIRouter:
                     responses={200: INFER_200, **errors(400, 401, 403, 404, 413, 422, 429, 503, 504, v2=True)})
 
     async def _infer(request: Request, name: str, state: ServiceState, version: str | None = None) -> Response:
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + settings.request_timeout_s
         await _metadata(name, state, version)
         o = state.outfit(name)
-        with o.batcher.arrival() as arrival:
-            raw = await read_body(request, limit)
-            if len(raw) > 256 * 1024:  # large bodies are decoded off the event loop
-                req, tensors, _ = await asyncio.to_thread(parse_infer, raw, request.headers.get(HEADER_LEN))
-            else:
-                req, tensors, _ = parse_infer(raw, request.headers.get(HEADER_LEN))
+        outs: list = []
+
+        def parse(raw: bytes):
+            return parse_infer(raw, request.headers.get(HEADER_LEN))
+
+        def make_job(parsed) -> ClotheJob:
+            """Every check on the request's tensors and outputs, before it is queued."""
+            req, tensors, _ = parsed
             inp = to_clothe_input(tensors, o)
             n = _num_points(req, o)
-            outs = _requested_outputs(req)
+            outs[:] = _requested_outputs(req)
             if inp.kind != "vertices" and any(name == "fit_residual_m" for name, _ in outs):
                 raise ApiError(400, "fit_residual_m is reported for body_vertices inputs only (pose inputs have no "
                                     "fit)", field="outputs")
@@ -311,10 +310,11 @@ def make_router(settings) -> APIRouter:
                 raise ApiError(400, f"JSON outputs are limited to {settings.json_max_points} points per request; "
                                     "request binary outputs (parameters.binary_data: true) or fewer points "
                                     "(num_points)", field="outputs")
-            job_in = ClotheJob(inp, n, field="inputs.body_vertices" if inp.kind == "vertices" else "inputs",
-                               transforms_field="inputs.joint_transforms")
-            state.check_work(o, job_in)
-            res, job = await state.clothe(o, job_in, deadline, arrival)
+            return ClotheJob(inp, n, field="inputs.body_vertices" if inp.kind == "vertices" else "inputs",
+                             transforms_field="inputs.joint_transforms")
+
+        (req, _, _), job_in, res, job, _ = await state.clothe_request(o, request, limit, parse, make_job)
+        inp = job_in.input
         arrays = {"points": res.points, "normals": res.normals, "body_vertices": res.body_vertices}
         if not inp.batched:
             arrays = {k: v[0] for k, v in arrays.items()}
@@ -327,10 +327,8 @@ def make_router(settings) -> APIRouter:
             if binary:
                 entry["parameters"] = {"binary_data_size": int(a.nbytes)}
                 blobs.append(a.tobytes())
-            elif oname in POINT_OUTPUTS:  # micrometres
-                entry["data"] = np.round(a.astype(np.float64).reshape(-1), 6).tolist()
-            else:  # residuals far below a micrometre: not rounded away
-                entry["data"] = a.astype(np.float64).reshape(-1).tolist()
+            else:  # coordinates in micrometres; residuals far below a micrometre are not rounded away
+                entry["data"] = json_list(a.reshape(-1), JSON_DECIMALS if oname in POINT_OUTPUTS else None)
             out_json.append(entry)
         body = {"model_name": o.name, "model_version": MODEL_VERSION, "outputs": out_json}
         if res.fit is not None:  # a parameter is a scalar in the protocol: the worst pose

@@ -14,6 +14,7 @@ from ..export.bundle import Bundle, load_bundle
 from . import meshing
 from .auth import KeyStore
 from .batcher import DeadlineExceeded, Draining, Overloaded
+from .body import read_body
 from .errors import ApiError
 from .metrics import Metrics
 from .outfit import Outfit
@@ -22,6 +23,8 @@ from .settings import Settings, resolve_bundle_dirs
 from .work import ClotheJob, ClotheResult, RunInfo
 
 log = logging.getLogger("closet.service")
+#: request bodies larger than this are decoded in a worker thread, not on the event loop
+OFFLOAD_BYTES = 256 * 1024
 
 
 class ServiceState:
@@ -145,6 +148,23 @@ class ServiceState:
             raise ApiError(422, f"this request asks for {i.batch} pose(s) x ({job.num_points} points{extra}) = {work} "
                                 f"points of work; at most {cap} per request on this server: send fewer poses per "
                                 "request or fewer points (?num_points=)", field=field, code="request_too_large")
+
+    async def clothe_request(self, outfit: Outfit, request, limit: int, parse, make_job):
+        """The request pipeline of every clothe route, written once: the deadline starts at arrival; the body
+        is read within ``limit`` bytes and decoded by ``parse(raw)`` (off the event loop when large, so
+        probes and other requests keep being answered); ``make_job(parsed)`` validates it into a
+        :class:`ClotheJob`, which is admitted (:meth:`check_work`) and run (:meth:`clothe`).
+
+        Returns ``(parsed, job, ClotheResult, RunInfo, deadline)``."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.settings.request_timeout_s
+        with outfit.batcher.arrival() as arrival:
+            raw = await read_body(request, limit)
+            parsed = await asyncio.to_thread(parse, raw) if len(raw) > OFFLOAD_BYTES else parse(raw)
+            job = make_job(parsed)
+            self.check_work(outfit, job)
+            res, info = await self.clothe(outfit, job, deadline, arrival)
+        return parsed, job, res, info, deadline
 
     def recovery_points(self, job: ClotheJob) -> int:
         i = job.input
