@@ -196,10 +196,8 @@ def group_torch(a: dict) -> dict:
     model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
     n = min(a["points"], b.max_points)
     fi, bary = query_points(model.template, model.faces, n)
-    with torch.no_grad():
-        baked = model.garment_branch(torch.tensor([0]), fi, bary)
     enc = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
-    dec = DecodeGraph(model, fi, bary, baked).eval()
+    dec = DecodeGraph(model, fi, bary, 0).eval()
     v, A = (torch.as_tensor(x) for x in _poses(b, 1)[0])
     idx = torch.arange(n)
 

@@ -145,43 +145,42 @@ def vertex_feature_layout(model) -> dict[str, slice]:
 
 class DecodeGraph(nn.Module):
     """The per-point half: :class:`EncodeGraph`'s outputs and ``point_index (n,) int64`` -> ``points (B,n,3)``,
-    ``normals (B,n,3)`` in the world frame.
+    ``normals (B,n,3)`` in the world frame, for the outfit ``outfit_idx``.
 
-    Baked: the garment branch's ``r_g, n_g`` at the query points, and the pose decoder's input-layer terms
-    of its constant inputs (``phi_g`` and ``p^t``: :meth:`PopDecoder.input_terms`), so the first and the skip
-    layer multiply only the pose features, in one GEMM. ``fold_at_load=True`` (the ONNX export) computes
-    those terms in the graph from ``phi_g`` and the rest template, which are all constants: onnxruntime
-    folds them once when it opens the session, and the file stores ``phi_g`` instead of two ``(M, H)``
+    Constant per outfit and point (:meth:`garment_constants`): the garment branch's ``r_g, n_g`` at the
+    query points, and the pose decoder's input-layer terms of its constant inputs (``phi_g`` and ``p^t``:
+    :meth:`PopDecoder.input_terms`), so the first and the skip layer multiply only the pose features, in
+    one GEMM. ``fold_at_load=True`` (the ONNX export) computes them in the graph from the outfit's garment
+    code, the garment encoder and decoder and the rest template, which are all constants: onnxruntime folds
+    them once when it opens the session, and the file stores a ``(V, code_dim)`` code instead of ``(M, .)``
     tables. Otherwise (eager, TorchScript) they are computed once here."""
 
-    def __init__(self, model, face_idx: torch.Tensor, bary: torch.Tensor, baked: dict, fold_at_load: bool = False):
+    def __init__(self, model, face_idx: torch.Tensor, bary: torch.Tensor, outfit_idx: int = 0, fold_at_load: bool = False):
         super().__init__()
         self.model = model
         self.layout = vertex_feature_layout(model)
         self.fold_at_load = bool(fold_at_load)
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
-        self.register_buffer("r_g", baked["r_g"][0].float().clone())
-        self.register_buffer("n_g", baked["n_g"][0].float().clone())
-        cols = model.pose_input_columns()
-        self._has_phi_g = "phi_g" in cols
-        self.register_buffer("phi_g", baked["phi_g"][0].float().clone() if self._has_phi_g else torch.zeros(0))
+        self.register_buffer("code", model.garment_codes[int(outfit_idx)].detach().float().clone())
         if not self.fold_at_load:
             with torch.no_grad():
-                a1, a_skip = self.constant_terms()
-            self.register_buffer("a1_const", a1)
-            self.register_buffer("a_skip_const", a_skip)
+                consts = self.garment_constants()
+            for name, t in zip(("r_g", "n_g", "a1_const", "a_skip_const"), consts):
+                self.register_buffer(name, t)
 
-    def constant_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The input-layer terms of the constant inputs at every baked point, biases included: ``(M, H)`` x 2."""
+    def garment_constants(self) -> tuple[torch.Tensor, ...]:
+        """At every baked point: ``r_g, n_g (M, 3)`` and the input-layer terms of the constant inputs,
+        biases included, ``a1, a_skip (M, H)``."""
         m = self.model
+        g = m.garment_branch(None, self.face_idx, self.bary, code=self.code[None])
         cols = m.pose_input_columns()
         dec = m.pose_decoder
         a1, a_skip = dec.input_terms(m.rest_points(self.face_idx, self.bary), cols["p_t"], bias=True)
-        if self._has_phi_g:
-            g1, gs = dec.input_terms(self.phi_g, cols["phi_g"])
+        if "phi_g" in cols:
+            g1, gs = dec.input_terms(g["phi_g"][0], cols["phi_g"])
             a1, a_skip = a1 + g1, a_skip + gs
-        return a1, a_skip
+        return g["r_g"][0], g["n_g"][0], a1, a_skip
 
     def forward(self, vertex_features: torch.Tensor, root: torch.Tensor, point_index: torch.Tensor):
         m, lay = self.model, self.layout
@@ -189,15 +188,15 @@ class DecodeGraph(nn.Module):
                         self.bary.index_select(0, point_index))  # (B, n, F): the one gather
         B, n = f.shape[0], f.shape[1]
         if self.fold_at_load:
-            c1, cs = self.constant_terms()
+            r_g, n_g, c1, cs = self.garment_constants()
         else:
-            c1, cs = self.a1_const, self.a_skip_const
+            r_g, n_g, c1, cs = self.r_g, self.n_g, self.a1_const, self.a_skip_const
         p1, ps = m.pose_decoder.input_terms(f[..., lay["phi_p"]].reshape(B * n, -1), m.pose_input_columns()["phi_p"])
         a1 = p1.reshape(B, n, -1) + c1.index_select(0, point_index)
         a_skip = ps.reshape(B, n, -1) + cs.index_select(0, point_index)
         r_p, n_p = m.pose_decoder.forward_pre(a1.reshape(B * n, -1), a_skip.reshape(B * n, -1))
-        r = self.r_g.index_select(0, point_index) + r_p.reshape(B, n, 3)
-        n_local = self.n_g.index_select(0, point_index) + n_p.reshape(B, n, 3)
+        r = r_g.index_select(0, point_index) + r_p.reshape(B, n, 3)
+        n_local = n_g.index_select(0, point_index) + n_p.reshape(B, n, 3)
         prior = f[..., lay["normals"]] if "normals" in lay else None
         x, nrm = m.place(f[..., lay["frames"]].unflatten(-1, (3, 3)), f[..., lay["vertices"]], r, n_local, prior)
         return points_to_world(x, nrm, root[..., :3], root[..., 3])
@@ -347,12 +346,12 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     with torch.no_grad():
         _export_onnx(encode, (verts, transforms), tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS, dyn_encode)
         ex_decode = (*encode(verts, transforms), torch.arange(min(num_points, 257)))
-        # the constant input terms stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
-        _export_onnx(DecodeGraph(model, fi, b, baked, fold_at_load=True).eval(), ex_decode, tmp / "decode.onnx",
+        # the garment constants stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
+        _export_onnx(DecodeGraph(model, fi, b, outfit_idx, fold_at_load=True).eval(), ex_decode, tmp / "decode.onnx",
                      DECODE_INPUTS, DECODE_OUTPUTS, dyn_decode, constant_folding=False)
         if torchscript:
             _export_torchscript(encode, (verts, transforms), tmp / "encode.pt")
-            _export_torchscript(DecodeGraph(model, fi, b, baked).eval(), ex_decode, tmp / "decode.pt")
+            _export_torchscript(DecodeGraph(model, fi, b, outfit_idx).eval(), ex_decode, tmp / "decode.pt")
     _body_frozen(body, tmp / "body.npz")
     write_ply_points(tmp / "template.ply", template_pts.numpy(), tn.numpy())
 

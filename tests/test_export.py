@@ -236,7 +236,7 @@ def test_encode_decode_halves_equal_the_whole_network(overrides):
                                                                                    torch.arange(700))
         feats, root = EncodeGraph(model, body.weights, body.rest_joints[0])(out.vertices, out.joint_transforms)
         for fold in (False, True):
-            dec = DecodeGraph(model, fi, b, baked, fold_at_load=fold)
+            dec = DecodeGraph(model, fi, b, 0, fold_at_load=fold)
             idx = torch.randperm(700)[:300]
             p, n = dec(feats, root, idx)
             assert torch.allclose(p, ref[0][:, idx], atol=2e-6) and torch.allclose(n, ref[1][:, idx], atol=2e-5)
