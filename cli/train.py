@@ -1,4 +1,4 @@
-"""``closet train``, ``closet eval`` and ``closet export``."""
+"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle`` and ``closet fit-outfit``."""
 
 from __future__ import annotations
 
@@ -113,9 +113,10 @@ def export(
     if name not in outfits:
         raise typer.BadParameter(f"outfit {name!r} not in this model: {outfits}", param_hint="--outfit")
     m = {}
-    if metrics:
+    if metrics:  # this outfit's own summaries where the evaluation has them (multi-outfit models)
         res = json.loads(metrics.read_text())
-        m = {k: v["summary"] for k, v in res["methods"].items()}
+        own = res.get("outfits", {}).get(name)
+        m = dict(own["methods"]) if own else {k: v["summary"] for k, v in res["methods"].items()}
     tc = ck["train_config"]
     training = {k: tc[k] for k in ("data_root", "epochs", "batch_size", "lr", "query_points", "scan_points", "max_frames",
                                     "seed", "network") if k in tc}
@@ -140,3 +141,42 @@ def upgrade_bundle(
     except BundleError as exc:
         raise typer.BadParameter(str(exc), param_hint="BUNDLE") from None
     typer.echo(str(path))
+
+
+def fit_outfit(
+    checkpoint: Path = typer.Option(..., help="A trained checkpoint (last.pt): its network is frozen."),
+    scan: list[Path] = typer.Option(..., help="Scan file(s): packed frame .npz, or PLY / .npz (points, normals) "
+                                               "in the world frame of the body posed by --pose."),
+    out: Path = typer.Option(..., help="Bundle folder to write (replaced); the fit report goes beside it."),
+    name: str = typer.Option("fitted", help="Outfit name of the new bundle."),
+    pose: Path = typer.Option(None, help="JSON of SMPL-X parameters of the body in world-space scans."),
+    steps: int = typer.Option(400, help="Optimisation steps (each: one scan, fresh query points)."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate of the garment code."),
+    points: int = typer.Option(50_000, help="Baked maximum point count of the bundle."),
+    seed: int = typer.Option(0, help="Seed of the code initialisation and the sampling."),
+) -> None:
+    """Fit an unseen outfit: freeze the trained network, optimise a new garment code to the scan(s) with the
+    training loss, and export it as a bundle (POP's procedure for unseen garments)."""
+    from closet.export.build import export_bundle
+    from closet.model.train.fit import FitConfig, fit_garment_code, load_scans, with_garment_code, write_report
+    from closet.model.train.trainer import load_checkpoint_model
+
+    model, ck, body = load_checkpoint_model(checkpoint)
+    pose_dict = None
+    if pose is not None:
+        try:
+            pose_dict = json.loads(pose.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise typer.BadParameter(f"{pose}: {exc}", param_hint="--pose") from None
+        pose_dict = pose_dict.get("pose", pose_dict)
+    try:
+        frames = load_scans(scan, body, pose_dict)
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--scan") from None
+    cfg = FitConfig(steps=steps, lr=lr, seed=seed)
+    code, history = fit_garment_code(model, frames, cfg, progress=True)
+    report = write_report(history, cfg, out.with_name(out.name + ".fit"))
+    path = export_bundle(with_garment_code(model, code), body, out, outfit=name, num_points=points,
+                         training={"fitted_from": str(checkpoint), "scans": [str(s) for s in scan], "steps": steps,
+                                   "final_chamfer": history[-1]["chamfer"]}, torchscript=False)
+    typer.echo(f"{path} (report: {report})")

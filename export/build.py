@@ -31,11 +31,11 @@ import torch
 from torch import nn
 
 from ..model.body.frozen_format import save_frozen
+from ..model.data.ply import write_ply_points
 from ..model.ops.canonical import canonical_body, points_to_world
 from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import interpolate, sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
-from .ply import write_ply_points
 
 OPSET = 17
 ENCODE_INPUTS = ["body_vertices", "joint_transforms"]

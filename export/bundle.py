@@ -35,8 +35,8 @@ import numpy as np
 
 from ..model.body.frozen_format import read_frozen, topology_sha256
 from ..model.body.pose import BODY_FIELDS, SMPLXPose, check_pose_fields
+from ..model.data.ply import PlyError, read_ply_points
 from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
-from .ply import PlyError, read_ply_points
 
 BUNDLE_FORMAT = "closet-bundle/3"
 #: the network graphs of each format this loader runs (``body`` comes with every format)
@@ -49,7 +49,7 @@ FORMAT_NOTES = {"closet-bundle/1": "its clothe graph feeds world-space bodies to
 FRAME_NOTE = ("metres; the body model's axes (SMPL-X: Y up, +Z front); inputs and outputs in the caller's world "
               "frame, the network inside in the body's canonical frame (manifest 'canonical')")
 REQUIRED_FILES = ("body.onnx", "body.npz", "template.ply")  #: plus the format's FORMAT_GRAPHS
-#: points per decode call: the activations of a chunk stay in the CPU's caches (``bench/bench_decode.py``)
+#: rows (poses x points) per decode call: a chunk's activations stay in its core's caches (``python -m bench``)
 DECODE_CHUNK = 16384
 BODY_INPUTS = BODY_FIELDS  #: the body graph's inputs for every body (plus FACE_FIELDS and betas where it has them)
 

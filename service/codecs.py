@@ -15,7 +15,7 @@ import struct
 
 import numpy as np
 
-from ..export.ply import write_ply_points
+from ..model.data.ply import write_ply_points
 from .errors import ApiError
 
 # ---- media types ---------------------------------------------------------------------------------

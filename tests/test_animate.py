@@ -18,9 +18,9 @@ import pytest
 from test_service_http import service_bundle_dir
 
 from closet.export.bundle import load_bundle
-from closet.export.ply import read_ply_points
 from closet.model.body.pose import SMPLXPose
 from closet.model.body.sequence import Motion, load_amass, loop_motion, save_amass
+from closet.model.data.ply import read_ply_points
 from closet.service.animation import (
     AnimateOptions,
     AnimationError,

@@ -12,9 +12,9 @@ import torch
 
 from closet.export.build import export_bundle, query_points
 from closet.export.bundle import BundleError, load_bundle
-from closet.export.ply import read_ply_points
 from closet.model.body import load_body_model
 from closet.model.body.pose import SMPLXPose, parse_pose
+from closet.model.data.ply import read_ply_points
 from closet.model.network.closet import ClosetConfig, ClosetModel
 
 # fixed, so that runs are reproducible; set CLOSET_TEST_SEED to try others (printed in every failure message)

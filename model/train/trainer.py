@@ -255,14 +255,14 @@ class Trainer:
         plot_curves(self.history, self.out / "curves.png")
 
 
-def plot_curves(history: list[dict], path: Path) -> None:
-    """Loss curves (log scale) as a PNG."""
+def plot_curves(history: list[dict], path: Path, x: str = "epoch") -> None:
+    """Loss curves (log scale) as a PNG, over the history's ``x`` key (``epoch``, or ``step`` for a fit)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ep = [h["epoch"] for h in history]
+    ep = [h[x] for h in history]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
     for ax, key, label in zip(axes, ("chamfer", "normal", "rgl"), ("Chamfer L_p (m^2)", "normal L_n", "regulariser L_rgl")):
         vals = [h.get(key, np.nan) for h in history]
@@ -270,7 +270,7 @@ def plot_curves(history: list[dict], path: Path) -> None:
         if all(v > 0 for v in vals if v == v):
             ax.set_yscale("log")
         ax.set_title(label)
-        ax.set_xlabel("epoch")
+        ax.set_xlabel(x)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

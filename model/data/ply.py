@@ -1,5 +1,6 @@
-"""Binary little-endian PLY point clouds (x y z [nx ny nz] float32): the bundle's ``template.ply`` and the
-service's PLY output. Plain functions over numpy arrays; no mesh library needed."""
+"""Binary little-endian PLY point clouds (x y z [nx ny nz] float32): scans given to ``closet fit-outfit``,
+the bundle's ``template.ply`` and the service's PLY output. Plain functions over numpy arrays; no mesh
+library needed."""
 
 from __future__ import annotations
 
