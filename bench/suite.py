@@ -125,15 +125,23 @@ def _ort_gemm_rate(b, n: int, threads: int, rep: int) -> float:
 
 
 def _int8(b, bodies, n: int, rep: int) -> dict:
-    """Static int8 (QLinear operators, per-channel weights, activations calibrated on the bodies) of the decoder's hidden
-    layers; the input-term, skip and output layers stay fp32 (they see positions and produce the output)."""
+    """Static int8 of the decoder's hidden layers (QLinear operators, per-channel weights, activations
+    calibrated on the bodies), quantised from the constant-folded graph. The input-term, skip and output
+    layers stay fp32 (they see positions and produce the output). onnxruntime's dynamic quantisation takes
+    MatMul only, not the decoder's Gemm layers, so it is not a variant here. Time of the decoder and
+    largest point deviation from fp32 over the bodies."""
     import onnx
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
-    src = b.path / "decode.onnx"
+    tmpdir = tempfile.TemporaryDirectory()
+    src = Path(tmpdir.name) / "folded.onnx"  # the constants folded first, so that the weights are initializers
+    fold = ort.SessionOptions()
+    fold.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    fold.optimized_model_filepath = str(src)
+    ort.InferenceSession(str(b.path / "decode.onnx"), fold, providers=["CPUExecutionProvider"])
     names = [nd.name for nd in onnx.load(str(src), load_external_data=False).graph.node
-             if nd.op_type in ("Gemm", "MatMul") and re.search(r"/(trunk\.[1-9]|branch_[rn])", nd.name)]
+             if nd.op_type in ("Gemm", "MatMul") and re.match(r"/(trunk\.[1-9]|branch_[rn])/", nd.name)]  # pose decoder
     feeds = []
     for v, A in bodies:
         f, root = b.encode(v, A)
@@ -147,31 +155,31 @@ def _int8(b, bodies, n: int, rep: int) -> dict:
         def get_next(self):
             return next(self.it, None)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        q = Path(tmp) / "decode.int8.onnx"
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1  # as the bundle's own decode session: the chunks run side by side
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sessions = {}
+    with tmpdir as tmp:
+        q = Path(tmp) / "static.onnx"
         quantize_static(str(src), str(q), Reader(), quant_format=QuantFormat.QOperator, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, per_channel=True, nodes_to_quantize=names)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1  # as the bundle's own decode session: the chunks run side by side
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        sess = ort.InferenceSession(str(q), opts, providers=["CPUExecutionProvider"])
+        sessions["static"] = ort.InferenceSession(str(q), opts, providers=["CPUExecutionProvider"])
     fp32 = b.session("decode")
-    devs, means = [], []
 
     def run(s, f, root):
         return b.decode(f, root, np.arange(n, dtype=np.int64), session=s)[0]
 
-    for v, A in bodies:
-        f, root = b.encode(v, A)
-        d = np.linalg.norm(run(sess, f, root) - run(fp32, f, root), axis=-1)
-        devs.append(float(d.max()))
-        means.append(float(d.mean()))
-    v, A = bodies[0]
-    f, root = b.encode(v, A)
-    t_fp32 = timed(lambda: run(fp32, f, root), rep)
-    t_int8 = timed(lambda: run(sess, f, root), rep)
-    return {"layers": len(names), "decode_fp32": t_fp32, "decode_int8": t_int8, "encode": timed(lambda: b.encode(v, A), rep),
-            "max_mm": max(devs) * 1e3, "mean_mm": float(np.mean(means)) * 1e3}
+    encoded = [b.encode(v, A) for v, A in bodies]
+    refs = [run(fp32, f, root) for f, root in encoded]
+    f, root = encoded[0]
+    out = {"layers": len(names), "decode_fp32": timed(lambda: run(fp32, f, root), rep),
+           "encode": timed(lambda: b.encode(*bodies[0]), rep), "variants": {}}
+    for name, sess in sessions.items():
+        d = [np.linalg.norm(run(sess, f_, r_) - ref, axis=-1) for (f_, r_), ref in zip(encoded, refs)]
+        out["variants"][name] = {"decode": timed(lambda sess=sess: run(sess, f, root), rep),
+                                 "max_mm": max(float(x.max()) for x in d) * 1e3,
+                                 "mean_mm": float(np.mean([x.mean() for x in d])) * 1e3}
+    return out
 
 
 def group_torch(a: dict) -> dict:
@@ -341,12 +349,12 @@ def table(res: dict, args: dict) -> str:
         frame_row("eager PyTorch", tor["eager"], "random weights, same network")
     q = ort_.get("int8")
     if q:
-        rows.append(("decode fp32 / int8", f"{q['decode_fp32'] * 1e3:.1f} / {q['decode_int8'] * 1e3:.1f} ms",
-                     f"{q['decode_int8'] / q['decode_fp32']:.2f}x fp32",
-                     f"{q['layers']} hidden layers int8 (static, calibrated); encode {q['encode'] * 1e3:.1f} ms stays fp32"))
-        tot32, tot8 = q["decode_fp32"] + q["encode"], q["decode_int8"] + q["encode"]
-        rows.append(("frame with int8 decoder", f"{tot8 * 1e3:.1f} ms", f"{tot8 / tot32:.2f}x fp32",
-                     f"max deviation {q['max_mm']:.2f} mm, mean {q['mean_mm']:.3f} mm (bound 0.5 mm; target 0.7x)"))
+        tot32 = q["decode_fp32"] + q["encode"]
+        for name, r in q["variants"].items():
+            tot8 = r["decode"] + q["encode"]
+            rows.append((f"frame with int8 decoder ({name})", f"{tot8 * 1e3:.1f} ms", f"{tot8 / tot32:.2f}x fp32",
+                         f"{q['layers']} hidden layers int8, decoder {r['decode'] * 1e3:.1f} vs {q['decode_fp32'] * 1e3:.1f} ms "
+                         f"fp32; max deviation {r['max_mm']:.2f} mm, mean {r['mean_mm']:.3f} mm (bound 0.5 mm; target 0.7x)"))
     if ort_:
         rows.append(("batching, 8 poses in one call", f"{ort_['batch8_per_pose'] * 1e3:.1f} ms / pose",
                      f"{ort_['batch1_per_pose'] / ort_['batch8_per_pose']:.2f}x gain",
