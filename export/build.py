@@ -150,10 +150,12 @@ class DecodeGraph(nn.Module):
     Constant per outfit and point (:meth:`garment_constants`): the garment branch's ``r_g, n_g`` at the
     query points, and the pose decoder's input-layer terms of its constant inputs (``phi_g`` and ``p^t``:
     :meth:`PopDecoder.input_terms`), so the first and the skip layer multiply only the pose features, in
-    one GEMM. ``fold_at_load=True`` (the ONNX export) computes them in the graph from the outfit's garment
-    code, the garment encoder and decoder and the rest template, which are all constants: onnxruntime folds
-    them once when it opens the session, and the file stores a ``(V, code_dim)`` code instead of ``(M, .)``
-    tables. Otherwise (eager, TorchScript) they are computed once here."""
+    one GEMM. ``r_g, n_g`` are stored. ``fold_at_load=True`` (the ONNX export) computes the input terms
+    in the graph from the outfit's garment code, the garment encoder and the rest template, which are all
+    constants: onnxruntime folds them once when it opens the session, and the file stores a
+    ``(V, code_dim)`` code instead of ``(M, C_g)`` features and two ``(M, H)`` tables. (Folding the garment
+    decoder too would save ``r_g, n_g`` but materialise its activations over all M points at load.)
+    Otherwise (eager, TorchScript) the terms are computed once here."""
 
     def __init__(self, model, face_idx: torch.Tensor, bary: torch.Tensor, outfit_idx: int = 0, fold_at_load: bool = False):
         super().__init__()
@@ -163,24 +165,28 @@ class DecodeGraph(nn.Module):
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
         self.register_buffer("code", model.garment_codes[int(outfit_idx)].detach().float().clone())
+        with torch.no_grad():  # the garment decoder's outputs are stored: folding it over M points is costly
+            g = model.garment_branch(None, self.face_idx, self.bary, code=self.code[None])
+        self.register_buffer("r_g", g["r_g"][0].float().clone())
+        self.register_buffer("n_g", g["n_g"][0].float().clone())
         if not self.fold_at_load:
             with torch.no_grad():
                 consts = self.garment_constants()
-            for name, t in zip(("r_g", "n_g", "a1_const", "a_skip_const"), consts):
+            for name, t in zip(("a1_const", "a_skip_const"), consts[2:]):
                 self.register_buffer(name, t)
 
     def garment_constants(self) -> tuple[torch.Tensor, ...]:
-        """At every baked point: ``r_g, n_g (M, 3)`` and the input-layer terms of the constant inputs,
-        biases included, ``a1, a_skip (M, H)``."""
+        """At every baked point: ``r_g, n_g (M, 3)`` (stored) and the input-layer terms of the constant
+        inputs, biases included, ``a1, a_skip (M, H)``, from the garment features ``phi_g`` of the code."""
         m = self.model
-        g = m.garment_branch(None, self.face_idx, self.bary, code=self.code[None])
         cols = m.pose_input_columns()
         dec = m.pose_decoder
         a1, a_skip = dec.input_terms(m.rest_points(self.face_idx, self.bary), cols["p_t"], bias=True)
         if "phi_g" in cols:
-            g1, gs = dec.input_terms(g["phi_g"][0], cols["phi_g"])
+            phi_g = interpolate(m.encode_garment(code=self.code[None]), m.faces, self.face_idx, self.bary)
+            g1, gs = dec.input_terms(phi_g[0], cols["phi_g"])
             a1, a_skip = a1 + g1, a_skip + gs
-        return g["r_g"][0], g["n_g"][0], a1, a_skip
+        return self.r_g, self.n_g, a1, a_skip
 
     def forward(self, vertex_features: torch.Tensor, root: torch.Tensor, point_index: torch.Tensor):
         m, lay = self.model, self.layout
