@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bench_animate import cpu
 from bench_export import count_flops, matmul_rate, timeit
+from machine import cpu
 
 
 def activation_table(points: int, threads: int, repeat: int) -> list[tuple]:

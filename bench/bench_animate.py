@@ -12,27 +12,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
+from machine import cpu
+
 from closet.export.bundle import load_bundle
 from closet.model.body.sequence import loop_motion
 from closet.model.data.motions import load_deepmimic
 from closet.service.animation import AnimateOptions, MotionInput, animate
-
-
-def cpu() -> str:
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        model = next(x.split(":", 1)[1].strip() for x in lines if x.startswith("model name"))
-        flags = next(x.split(":", 1)[1].split() for x in lines if x.startswith("flags"))
-        isa = [f for f in flags if f.startswith(("avx512", "amx")) or f in ("avx2", "fma")]
-        return f"{model}; {', '.join(sorted(isa))}"
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
 
 
 def timed_run(bundle_path: str, motion: MotionInput, opts: AnimateOptions, threads: int | None = None) -> float:

@@ -38,23 +38,9 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # the bench_* scripts beside this file
 
 from bench_export import timeit as timed  # noqa: E402  (median seconds of repeated calls after warm-up)
+from machine import ISA, cpu_info  # noqa: E402
 
 BEGIN, END = "<!-- bench:begin (python -m bench) -->", "<!-- bench:end -->"
-ISA = ("avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16", "avx512_fp16",
-       "amx_tile", "amx_int8", "amx_bf16")
-
-
-def cpu_info() -> tuple[str, list[str]]:
-    """CPU model name and the ISA flags of :data:`ISA` it has."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        model = next(x.split(":", 1)[1].strip() for x in lines if x.startswith("model name"))
-        flags = set(next(x.split(":", 1)[1].split() for x in lines if x.startswith("flags")))
-    except (OSError, StopIteration):
-        import platform
-
-        return platform.processor() or platform.machine(), []
-    return model, [f for f in ISA if f in flags]
 
 
 def peak_mb() -> float:

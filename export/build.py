@@ -134,7 +134,7 @@ def vertex_feature_layout(model) -> dict[str, slice]:
     """The channels of :class:`EncodeGraph`'s ``vertex_features``: ``phi_p``, ``frames``, ``vertices`` and
     (posed normal prior only) ``normals``."""
     sizes = {"phi_p": model.config.pose_dim, "frames": 9, "vertices": 3}
-    if model.posed_prior_vertices(model.template[None]) is not None:
+    if model.posed_prior:
         sizes["normals"] = 3
     out, start = {}, 0
     for k, n in sizes.items():
@@ -339,10 +339,10 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
     body = body.float().eval()
     fi, b = query_points(model.template, model.faces, num_points, seed)
+    decode = DecodeGraph(model, fi, b, outfit_idx, fold_at_load=True).eval()  # computes the garment branch once
     with torch.no_grad():
-        baked = model.garment_branch(torch.tensor([outfit_idx]), fi, b)
-        template_pts = model.rest_points(fi, b) + model.config.frame_scale * baked["r_g"][0]
-        tn = model.garment_template_normals(baked["n_g"], fi, b)[0]
+        template_pts = model.rest_points(fi, b) + model.config.frame_scale * decode.r_g
+        tn = model.garment_template_normals(decode.n_g[None], fi, b)[0]
     encode = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
     body_in, (verts, transforms) = export_body_graph(body, tmp, torchscript)
     dyn_encode = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "vertex_features": {0: "batch"},
@@ -353,7 +353,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         _export_onnx(encode, (verts, transforms), tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS, dyn_encode)
         ex_decode = (*encode(verts, transforms), torch.arange(min(num_points, 257)))
         # the garment constants stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
-        _export_onnx(DecodeGraph(model, fi, b, outfit_idx, fold_at_load=True).eval(), ex_decode, tmp / "decode.onnx",
+        _export_onnx(decode, ex_decode, tmp / "decode.onnx",
                      DECODE_INPUTS, DECODE_OUTPUTS, dyn_decode, constant_folding=False)
         if torchscript:
             _export_torchscript(encode, (verts, transforms), tmp / "encode.pt")

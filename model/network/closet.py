@@ -308,10 +308,15 @@ class ClosetModel(nn.Module):
             n = n + posed_normals
         return x, n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
+    @property
+    def posed_prior(self) -> bool:
+        """Whether normals are a residual on the posed mesh's own normal (``normal_prior_space="posed"``)."""
+        return bool(self.config.normal_prior and self.config.normal_prior_space == "posed")
+
     def posed_prior_vertices(self, posed_verts: torch.Tensor) -> torch.Tensor | None:
         """The posed normal prior on the vertices ``(B, V, 3)`` (area-weighted, not normalised), or ``None``
-        unless ``normal_prior_space="posed"``."""
-        if not (self.config.normal_prior and self.config.normal_prior_space == "posed"):
+        unless :attr:`posed_prior`."""
+        if not self.posed_prior:
             return None
         return vertex_normals(posed_verts, self.faces, self.incidence)
 
@@ -408,7 +413,7 @@ class ClosetModel(nn.Module):
         :meth:`garment_branch`'s ``n_g``. In the rest pose the frames are the identity and the posed body is
         the rest body, so a posed-space prior is the rest normal there (a rest-space one is in ``n_g``)."""
         n = n_g
-        if self.config.normal_prior and self.config.normal_prior_space == "posed":
+        if self.posed_prior:
             n = n + interpolate(self.template_normals, self.faces, face_idx, bary)
         return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 

@@ -21,6 +21,7 @@ import torch
 from ..ops.canonical import canonical_body, to_canonical
 from ..ops.sampling import sample_random
 from .losses import LossWeights, closet_loss, subsample_scan
+from .trainer import common_scan_subset, plot_curves
 
 __all__ = ["FitConfig", "fit_garment_code", "load_scans", "with_garment_code"]
 
@@ -147,12 +148,8 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
             nrm.append(nn / nn.norm(dim=-1, keepdim=True).clamp_min(1e-12))
     if not pts:
         raise ValueError("no scans given")
-    K = min(len(q) for q in pts)
-    g = torch.Generator().manual_seed(0)
-    for j in range(len(pts)):
-        if len(pts[j]) > K:
-            sel = torch.randperm(len(pts[j]), generator=g)[:K]
-            pts[j], nrm[j] = pts[j][sel], nrm[j][sel]
+    names = [str(p) for p in paths]
+    common_scan_subset(pts, nrm, [None] * len(pts), names, seed=0)
     return {"verts": torch.stack(verts), "vtransf": torch.stack(frames), "scan": torch.stack(pts),
             "scan_n": torch.stack(nrm), "outfit": torch.zeros(len(pts), dtype=torch.long),
             "names": [Path(p).stem for p in paths]}
@@ -160,8 +157,6 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
 
 def write_report(history: list[dict], cfg: FitConfig, out_dir: str | Path) -> Path:
     """``fit.json`` (settings and per-step losses) and ``fit.png`` (the loss curves) in ``out_dir``."""
-    from .trainer import plot_curves
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "fit.json").write_text(json.dumps({"config": cfg.to_dict(), "history": history}, indent=1))

@@ -92,15 +92,28 @@ def _frame_rng(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng([int(seed) % 2**64, zlib.crc32(name.encode())])
 
 
+def common_scan_subset(points: list, normals: list, labels: list, names: list[str], seed: int) -> int:
+    """Cut scans of uneven size to the smallest, ``K``, in place: every larger scan keeps a random subset of
+    ``K`` points (without replacement, in stored order) drawn from a generator seeded by ``seed`` and the
+    scan's name, so the same arguments keep the same points. ``labels`` entries may be None. Returns ``K``."""
+    K = min(len(p) for p in points)
+    for j, name in enumerate(names):
+        if len(points[j]) > K:
+            sel = np.sort(_frame_rng(seed, name).choice(len(points[j]), size=K, replace=False))
+            points[j], normals[j] = points[j][sel], normals[j][sel]
+            if labels[j] is not None:
+                labels[j] = labels[j][sel]
+    return K
+
+
 def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, seed: int = 0):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
     ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and ``scan_labels (N,K)`` where every
     frame has them. ``stride`` keeps every k-th frame;
     ``max_frames`` caps the frames kept per outfit.
 
-    Scans of uneven size are cut to the smallest, ``K``, by a random subset of ``K`` points of each larger
-    scan (without replacement, in stored order), drawn from a generator seeded by ``seed`` and the frame's
-    id: the same arguments load the same subsets. Not a prefix: scans are stored ordered by label (skin
+    Scans of uneven size are cut to the smallest (:func:`common_scan_subset`, seeded by ``seed`` and the
+    frame's id: the same arguments load the same subsets). Not a prefix: scans are stored ordered by label (skin
     points first, then garment points), so a prefix would drop the garment points of the larger scans."""
     from ..data.packed import PackedDataset
 
@@ -119,13 +132,7 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
             names.append(f"{outfit}/{item['scan_name']}")
     if not verts:
         raise ValueError(f"no {split} frames for outfits {outfits} under {root}")
-    K = min(len(p) for p in pts)
-    for j, name in enumerate(names):
-        if len(pts[j]) > K:
-            sel = np.sort(_frame_rng(seed, name).choice(len(pts[j]), size=K, replace=False))
-            pts[j], nrm[j] = pts[j][sel], nrm[j][sel]
-            if labels[j] is not None:
-                labels[j] = labels[j][sel]
+    common_scan_subset(pts, nrm, labels, names, seed)
     out = {
         "verts": torch.as_tensor(np.stack(verts)),
         "vtransf": torch.as_tensor(np.stack(frames)),
