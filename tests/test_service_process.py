@@ -132,16 +132,16 @@ def test_sigterm_not_ready_then_drains_and_exits(bundle_dir):
 
     import numpy as np
 
-    proc, url = _start(bundle_dir, "--drain-delay-s", "0.8", env={"CLOSET_MAX_REQUEST_BATCH": "32"})
+    proc, url = _start(bundle_dir, "--drain-delay-s", "0.8", env={"CLOSET_MAX_REQUEST_BATCH": "64"})
     try:
-        r = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"num_points": 10}, json={"poses": [{}] * 32},
+        r = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"num_points": 10}, json={"poses": [{}] * 64},
                        timeout=30)
-        verts = np.load(io.BytesIO(r.content))["body_vertices"].astype("<f4")  # (32,V,3)
+        verts = np.load(io.BytesIO(r.content))["body_vertices"].astype("<f4")  # (64,V,3)
         result = {}
 
-        def slow():  # 32 vertex inputs: 32 joint-transform recoveries, about 2 s: longer than the drain delay
+        def slow():  # 64 vertex inputs: 64 joint-transform recoveries, well over the drain delay
             t = time.time()
-            rr = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"batch": 32}, content=verts.tobytes(),
+            rr = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"batch": 64}, content=verts.tobytes(),
                             headers={"content-type": "application/octet-stream"}, timeout=30)
             result["slow"] = (rr.status_code, time.time() - t)
 
