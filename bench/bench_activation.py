@@ -40,7 +40,7 @@ def activation_table(points: int, threads: int, repeat: int) -> list[tuple]:
             torch.manual_seed(0)
             model = ClosetModel(ClosetConfig.small(normal_prior=True, normal_prior_space="posed", decoder_activation=act),
                                 body.rest_vertices, body.faces).eval()
-            path = export_bundle(model, body, Path(tmp) / act, outfit=act, num_points=points, torchscript=False)
+            path = export_bundle(model, body, Path(tmp) / act, outfit=act, num_points=points, program=False)
             bundle = load_bundle(path, threads=threads)
             v, A = bundle.pose_to_body(SMPLXPose.zeros(1))
             bundle.clothe(v, A)  # warm-up

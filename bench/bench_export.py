@@ -1,4 +1,4 @@
-"""Per-frame inference time at 50K points: eager vs TorchScript vs onnxruntime, baked vs unbaked, and the
+"""Per-frame inference time at 50K points: eager vs the torch.export twins vs onnxruntime, baked vs unbaked, and the
 floor given by the model's FLOPs over this machine's measured fp32 matmul rate. Prints one table of
 ratios measured side by side in one run.
 
@@ -82,7 +82,7 @@ def main() -> None:
             baked = fused.garment_branch(torch.tensor([0]), fi, b)
         eager = ClotheGraph(fused, body.weights, body.rest_joints[0], fi, b, baked).eval()
         unbaked = UnbakedGraph(fused, body.weights, body.rest_joints[0], fi, b, 0).eval()
-        ts = torch.jit.load(str(path / "clothe.pt"))
+        enc, dec = (torch.export.load(str(path / f"{g}.pt2")).module() for g in ("encode", "decode"))
         flops = count_flops(eager, (vt, At, idx))
         flops_unbaked = count_flops(unbaked, (vt, At, idx))
         rate = matmul_rate()
@@ -90,7 +90,7 @@ def main() -> None:
             rows = {
                 "eager (baked)": timeit(lambda: eager(vt, At, idx), args.repeat),
                 "eager (unbaked: garment branch every frame)": timeit(lambda: unbaked(vt, At, idx), args.repeat),
-                "TorchScript (baked)": timeit(lambda: ts(vt, At, idx), args.repeat),
+                "torch.export twins (baked)": timeit(lambda: dec(*enc(vt, At), idx), args.repeat),
                 "onnxruntime (baked)": timeit(lambda: bundle.clothe(v, A), args.repeat),
             }
     floor = flops / rate

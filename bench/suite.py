@@ -171,12 +171,11 @@ def _int8(b, bodies, n: int, rep: int) -> dict:
 def group_torch(a: dict) -> dict:
     """GEMM floor (FLOPs and the measured matmul rate), eager and TorchScript per frame."""
     import copy
-    import warnings
 
     import torch
     from bench_export import count_flops, matmul_rate
 
-    from closet.export.build import DecodeGraph, EncodeGraph, graph_activations_, query_points
+    from closet.export.build import DecodeGraph, EncodeGraph, graph_activations_, query_points, trace_torchscript
     from closet.export.bundle import load_bundle
     from closet.model.body import load_body_model
     from closet.model.network.closet import ClosetConfig, ClosetModel
@@ -201,10 +200,9 @@ def group_torch(a: dict) -> dict:
 
     flops = count_flops(lambda *args: eager(), ())
     rate = matmul_rate()
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ts_enc = torch.jit.trace(enc, (v, A), check_trace=False)
-        ts_dec = torch.jit.trace(dec, (*enc(v, A), idx[:257]), check_trace=False)
+    with torch.no_grad():
+        ts_enc = trace_torchscript(enc, (v, A))
+        ts_dec = trace_torchscript(dec, (*enc(v, A), idx[:257]))
 
     def scripted():
         with torch.no_grad():
@@ -296,8 +294,41 @@ def group_training(a: dict) -> dict:
     return {"seconds": s, "batch": cfg.batch_size, "query_points": cfg.query_points, "peak_mb": peak_mb()}
 
 
+def group_backbones(a: dict) -> dict:
+    """POP (UV UNet) against CloSET (PointNet++ surface features) at the paper's sizes, eager torch, the same
+    point count and the same decoders, on the full body: per frame, the per-pose part with each one's
+    garment branch computed once beforehand (both are constant for a fixed outfit). POP reads its features
+    at its valid UV pixels (up to the point count), CloSET at stratified surface points."""
+    import torch
+
+    from closet.model.body import load_body_model
+    from closet.model.network.closet import ClosetConfig, ClosetModel
+
+    torch.set_num_threads(a["threads"])
+    body = load_body_model("anny")
+    v, A = body.rest_vertices.float()[None], torch.eye(4).expand(1, body.num_joints, 4, 4)
+    vt = body.vertex_frames(A)
+    out = {}
+    for name, cfg in (("pop", ClosetConfig(encoder="uv", etd=True)), ("closet", ClosetConfig())):
+        torch.manual_seed(0)
+        m = ClosetModel(cfg, body.rest_vertices, body.faces, body.uv, body.uv_faces).eval()
+        m.fuse_batchnorm_()
+        fi, b = m.fixed_queries(a["points"])
+        with torch.no_grad():
+            g = m.garment_branch(torch.tensor([0]), fi, b)
+
+        def frame(m=m, g=g, fi=fi, b=b):
+            with torch.no_grad():
+                return m.pose_branch(v, vt, g["phi_g"], g["r_g"], g["n_g"], fi, b)
+
+        out[name] = {"seconds": timed(frame, max(2, a["repeat"] // 2)), "points": int(fi.shape[0]),
+                     "parameters": m.parameter_summary()["network"]}
+    out["peak_mb"] = peak_mb()
+    return out
+
+
 GROUPS = {"onnxruntime": group_onnxruntime, "torch": group_torch, "http": group_http, "animation": group_animation,
-          "poisson": group_poisson, "training": group_training}
+          "poisson": group_poisson, "training": group_training, "backbones": group_backbones}
 
 
 def run_group(name: str, args: dict) -> dict:
@@ -362,6 +393,14 @@ def table(res: dict, args: dict) -> str:
     if tr:
         rows.append(("training step (default recipe)", f"{tr['seconds'] * 1e3:.0f} ms", "",
                      f"batch {tr['batch']}, {tr['query_points']} query points, full body, forward + backward + Adam"))
+    bb = res.get("backbones")
+    if bb:
+        pop, clo = bb["pop"], bb["closet"]
+        rows.append(("POP (UV UNet) per frame, eager", f"{pop['seconds'] * 1e3:.0f} ms", f"{pop['seconds'] / clo['seconds']:.2f}x CloSET",
+                     f"{pop['parameters'] / 1e6:.2f}M network parameters, {pop['points']} valid UV pixels as queries"))
+        rows.append(("CloSET (PointNet++ surface features) per frame, eager", f"{clo['seconds'] * 1e3:.0f} ms", "1.00x CloSET",
+                     f"{clo['parameters'] / 1e6:.2f}M network parameters, {clo['points']} points; both: paper sizes, "
+                     "garment branch computed once (paper, GPU: POP 44 ms, CloSET 47 ms)"))
     mem = [f"{k} {v['peak_mb']:.0f}" for k, v in res.items() if isinstance(v, dict) and "peak_mb" in v]
     if ort_.get("peak_mb_fp32"):
         mem.insert(0, f"onnxruntime fp32 serving {ort_['peak_mb_fp32']:.0f}")

@@ -1,4 +1,4 @@
-"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle`` and ``closet fit-outfit``."""
+"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit`` and ``closet ablate``."""
 
 from __future__ import annotations
 
@@ -101,9 +101,13 @@ def export(
     outfit: str = typer.Option(None, help="Which outfit of a multi-outfit model (default: the first)."),
     points: int = typer.Option(50_000, help="Baked maximum point count."),
     metrics: Path = typer.Option(None, help="eval.json to record in the manifest."),
-    no_torchscript: bool = typer.Option(False, "--no-torchscript", help="Write only the ONNX graphs."),
+    onnx_only: bool = typer.Option(False, "--onnx-only", help="Write only the ONNX graphs (no torch twins)."),
+    torchscript: bool = typer.Option(False, "--torchscript",
+                                     help="Also write TorchScript twins (*.pt) for libtorch; torch.jit is deprecated "
+                                          "upstream, the *.pt2 (torch.export) twins are the supported torch format."),
 ) -> None:
-    """Export one outfit to a bundle: ONNX + TorchScript graphs, manifest with hashes, template PLY."""
+    """Export one outfit to a bundle: ONNX graphs with torch.export twins (*.pt2), manifest with hashes,
+    template PLY."""
     from closet.export.build import export_bundle
     from closet.model.train.trainer import load_checkpoint_model
 
@@ -122,7 +126,7 @@ def export(
                                     "seed", "network") if k in tc}
     training["epochs_done"] = int(ck["epoch"])
     path = export_bundle(model, body, out, outfit=name, outfit_idx=outfits.index(name), num_points=points, metrics=m,
-                         training=training, torchscript=not no_torchscript)
+                         training=training, program=not onnx_only, torchscript=torchscript)
     typer.echo(str(path))
 
 
@@ -132,7 +136,7 @@ def upgrade_bundle(
 ) -> None:
     """Upgrade an old bundle to the current format without its checkpoint: the canonical frame (root
     rotation and position removed before the network, put back after) is wrapped around its clothe
-    graph, network weights unchanged; TorchScript twins are dropped (re-export to get them)."""
+    graph, network weights unchanged; torch twins are dropped (re-export to get them)."""
     from closet.export.bundle import BundleError
     from closet.export.upgrade import upgrade_bundle as upgrade
 
@@ -178,5 +182,38 @@ def fit_outfit(
     report = write_report(history, cfg, out.with_name(out.name + ".fit"))
     path = export_bundle(with_garment_code(model, code), body, out, outfit=name, num_points=points,
                          training={"fitted_from": str(checkpoint), "scans": [str(s) for s in scan], "steps": steps,
-                                   "final_chamfer": history[-1]["chamfer"]}, torchscript=False)
+                                   "final_chamfer": history[-1]["chamfer"]}, program=False)
     typer.echo(f"{path} (report: {report})")
+
+
+def ablate(
+    config: Path = typer.Option(Path("configs/ablation.json"), help="JSON of AblationConfig fields (train: TrainConfig)."),
+    data: Path = typer.Option(None, help="Packed dataset root (overrides train.data_root)."),
+    out: Path = typer.Option(None, help="Ablation folder: one run folder per variant, ablation.md/json, renders.png."),
+    variants: str = typer.Option(None, help="Comma-separated subset of: pop, pop_etd, pointnet, csf, csf_etd."),
+    epochs: int = typer.Option(None, help="Epochs per variant (overrides train.epochs)."),
+    eval_stride: int = typer.Option(None, help="Evaluate every k-th test frame."),
+) -> None:
+    """The paper's ablation: POP (UV) and CloSET (continuous surface features), each with and without ETD, and
+    the PointNet backbone, trained and evaluated with the same data, budget and seeds (resumable: run it again
+    to continue). Writes a markdown table and renders."""
+    from closet.model.train.ablate import AblationConfig, run_ablation
+
+    try:
+        cfg = AblationConfig.from_dict(json.loads(config.read_text()))
+        if data is not None:
+            cfg.train.data_root = str(data)
+        if out is not None:
+            cfg.out_dir = str(out)
+        if variants:
+            cfg.variants = [v.strip() for v in variants.split(",") if v.strip()]
+            cfg.__post_init__()
+        if epochs is not None:
+            cfg.train.epochs = epochs
+        if eval_stride is not None:
+            cfg.eval_stride = eval_stride
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    run_ablation(cfg)
+    typer.echo((Path(cfg.out_dir) / "ablation.md").read_text())
+    typer.echo(f"written to {cfg.out_dir}")

@@ -1,1 +1,1 @@
-"""Export to TorchScript and ONNX bundles."""
+"""Export to bundles: ONNX graphs with torch.export (and optionally TorchScript) twins."""

@@ -1,4 +1,4 @@
-"""Exporting a trained outfit to a bundle (TorchScript + ONNX, garment branch baked in).
+"""Exporting a trained outfit to a bundle (ONNX, with torch twins; garment branch baked in).
 
 What is baked: for one outfit, the query points (a fixed stratified set on the body surface in a seeded
 random order, so every prefix is an even subset), the garment branch's outputs ``r_g, n_g`` at those
@@ -15,13 +15,23 @@ Graphs (batch and point count dynamic):
   ``normals (B,n,3)`` (:class:`DecodeGraph`; per chunk of points);
 * ``body``: ``global_orient (B,3)``, ``body_pose (B,Jb,3)``, ``left_hand_pose``/``right_hand_pose (B,15,3)``,
   ``transl (B,3)`` [, ``betas (B,S)``] -> ``vertices (B,V,3)``, ``joint_transforms (B,J,4,4)``.
+
+Each graph is traced once by ``torch.export`` (:func:`export_program`); the ONNX file is written from that
+program by the dynamo exporter (:func:`write_onnx`), and the torch twin is the program itself
+(``*.pt2``, ``torch.export.load``). TorchScript twins (``*.pt``, ``torch.jit.load``) are written only on
+request (``torchscript=True``) for libtorch users: ``torch.jit`` is deprecated upstream.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import hashlib
 import json
+import logging
 import platform
 import shutil
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -37,7 +47,10 @@ from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import interpolate, sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
 
-OPSET = 17
+#: the dynamo exporter's lowest opset (onnxruntime has run it since 1.14)
+OPSET = 18
+BATCH = torch.export.Dim("batch")
+POINTS = torch.export.Dim("points")
 ENCODE_INPUTS = ["body_vertices", "joint_transforms"]
 ENCODE_OUTPUTS = ["vertex_features", "root"]
 DECODE_INPUTS = ["vertex_features", "root", "point_index"]
@@ -164,9 +177,9 @@ class DecodeGraph(nn.Module):
         self.fold_at_load = bool(fold_at_load)
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
-        self.register_buffer("code", model.garment_codes[int(outfit_idx)].detach().float().clone())
+        self.register_buffer("garment_code", model.garment_codes[int(outfit_idx)].detach().float().clone())
         with torch.no_grad():  # the garment decoder's outputs are stored: folding it over M points is costly
-            g = model.garment_branch(None, self.face_idx, self.bary, code=self.code[None])
+            g = model.garment_branch(None, self.face_idx, self.bary, code=self.garment_code[None])
         self.register_buffer("r_g", g["r_g"][0].float().clone())
         self.register_buffer("n_g", g["n_g"][0].float().clone())
         if not self.fold_at_load:
@@ -183,7 +196,7 @@ class DecodeGraph(nn.Module):
         dec = m.pose_decoder
         a1, a_skip = dec.input_terms(m.rest_points(self.face_idx, self.bary), cols["p_t"], bias=True)
         if "phi_g" in cols:
-            phi_g = interpolate(m.encode_garment(code=self.code[None]), m.faces, self.face_idx, self.bary)
+            phi_g = interpolate(m.encode_garment(code=self.garment_code[None]), m.faces, self.face_idx, self.bary)
             g1, gs = dec.input_terms(phi_g[0], cols["phi_g"])
             a1, a_skip = a1 + g1, a_skip + gs
         return self.r_g, self.n_g, a1, a_skip
@@ -267,34 +280,110 @@ def body_example(body, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...
     return tuple(torch.randn(batch, *sizes[k], generator=g) * scale.get(k, 0.2) for k in body_inputs(body))
 
 
-def _export_onnx(module, args, path, input_names, output_names, dynamic, constant_folding: bool = True):
+@contextlib.contextmanager
+def _quiet_exporter():
+    """The exporter's per-run notices (absent optional torchvision ops, tracer hints) off, errors kept."""
+    log = logging.getLogger("torch.onnx")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.(onnx|export|_export)")
+            warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.(onnx|export|_export)")
+            yield
+    finally:
+        log.setLevel(level)
+
+
+def export_program(module: nn.Module, args: tuple, dynamic_shapes) -> torch.export.ExportedProgram:
+    """``torch.export`` of one graph, with ``dynamic_shapes`` (``{dim: BATCH | POINTS}`` per input): the one
+    trace that its ONNX file and its ``.pt2`` twin are written from. The example ``args`` must be distinct
+    tensors: one tensor passed for two inputs is traced as one input, and the graph would use it for both."""
+    if len({id(a) for a in args}) != len(args):
+        raise ValueError("export_program: the same example tensor is passed for two inputs; pass distinct tensors")
+    with _quiet_exporter(), torch.no_grad():
+        return torch.export.export(module, args, dynamic_shapes=dynamic_shapes)
+
+
+def onnx_model(program: torch.export.ExportedProgram, input_names: list[str], output_names: list[str],
+               fold_constants: bool = True):
+    """The program as an ONNX ``ModelProto`` (opset :data:`OPSET`) by the dynamo exporter, without the
+    exporter's per-node build-machine metadata (Python stacks, module paths), so that the file holds the graph
+    alone and does not change with where it was built.
+
+    ``fold_constants=False`` keeps subgraphs of constants as they are, for onnxruntime to fold when it opens
+    the session (see :class:`DecodeGraph`); otherwise the exporter's optimiser folds them into the file."""
+    with _quiet_exporter():
+        onnx_program = torch.onnx.export(program, input_names=input_names, output_names=output_names,
+                                         opset_version=OPSET, dynamo=True, optimize=fold_constants, verbose=False)
+    proto = onnx_program.model_proto
+    for value in [*proto.graph.node, *proto.graph.value_info, *proto.graph.initializer, *proto.graph.input,
+                  *proto.graph.output]:
+        del value.metadata_props[:]
+    del proto.metadata_props[:]
+    return proto
+
+
+def write_onnx(program: torch.export.ExportedProgram, path, input_names: list[str], output_names: list[str],
+               fold_constants: bool = True) -> None:
+    """:func:`onnx_model` written to ``path`` (weights inside the file)."""
+    import onnx
+
+    onnx.save(onnx_model(program, input_names, output_names, fold_constants), str(path))
+
+
+def trace_torchscript(module: nn.Module, args: tuple):
+    """A TorchScript trace for libtorch users (``torch.jit`` is deprecated upstream; the ``.pt2`` twins are
+    the supported torch format). The graphs have no data-dependent control flow, so a trace is exact; the
+    tracer's own check reruns it on ``args``."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(path), input_names=input_names, output_names=output_names,
-                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False, do_constant_folding=constant_folding)
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        return torch.jit.trace(module, args)
 
 
-def _export_torchscript(module, args, path):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(module, args, check_trace=False)
-    traced.save(str(path))
+def write_torchscript(module: nn.Module, args: tuple, path) -> None:
+    """:func:`trace_torchscript` saved to ``path`` (``*.pt``)."""
+    trace_torchscript(module, args).save(str(path))
 
 
-def export_body_graph(body, out_dir: Path, torchscript: bool = True):
-    """Write ``body.onnx`` (and ``body.pt``) for ``body`` into ``out_dir``.
+#: body graphs exported in this process, by body digest: every outfit of a body shares one graph,
+#: and its export (the LBS chain is the largest graph) is done once
+_BODY_GRAPHS: dict[str, Path] = {}
+
+
+def _body_digest(body) -> str:
+    h = hashlib.sha256(type(body).__name__.encode())
+    for name, t in sorted(body.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def export_body_graph(body, out_dir: Path, program: bool = True, torchscript: bool = False):
+    """Write ``body.onnx`` (and ``body.pt2``; ``body.pt`` with ``torchscript``) for ``body`` into ``out_dir``.
 
     Returns the graph's input names (:func:`body_inputs`) and its outputs on the example inputs,
     ``vertices (2,V,3)`` and ``joint_transforms (2,J,4,4)``."""
     graph = BodyGraph(body.float().eval()).eval()
     ex = body_example(body)
     names = graph.input_names
-    dyn = {k: {0: "batch"} for k in names + ["vertices", "joint_transforms"]}
     with torch.no_grad():
         outputs = graph(*ex)
-        _export_onnx(graph, ex, Path(out_dir) / "body.onnx", names, ["vertices", "joint_transforms"], dyn)
-        if torchscript:
-            _export_torchscript(graph, ex, Path(out_dir) / "body.pt")
+    files = ["body.onnx"] + ["body.pt2"] * program + ["body.pt"] * torchscript
+    cached = _BODY_GRAPHS.get(_body_digest(graph))
+    if cached is None or not (cached / "body.onnx").is_file():
+        cached = Path(tempfile.mkdtemp(prefix="closet-body-"))
+        atexit.register(shutil.rmtree, cached, True)
+        ep = export_program(graph, ex, (({0: BATCH},) * len(ex),))
+        write_onnx(ep, cached / "body.onnx", names, ["vertices", "joint_transforms"])
+        torch.export.save(ep, str(cached / "body.pt2"))
+        _BODY_GRAPHS[_body_digest(graph)] = cached
+    if torchscript and not (cached / "body.pt").is_file():
+        with torch.no_grad():
+            write_torchscript(graph, ex, cached / "body.pt")
+    for f in files:
+        shutil.copyfile(cached / f, Path(out_dir) / f)
     return names, outputs
 
 
@@ -315,7 +404,7 @@ def _body_frozen(body, path):
 
 def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int = 0, num_points: int = 50_000,
                   seed: int = 0, metrics: dict | None = None, training: dict | None = None,
-                  torchscript: bool = True) -> Path:
+                  program: bool = True, torchscript: bool = False) -> Path:
     """Write a bundle folder for one outfit of a trained :class:`ClosetModel` on ``body``.
 
     Args:
@@ -324,9 +413,14 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         out_dir: the bundle folder (replaced atomically).
         outfit: outfit name; ``outfit_idx`` its garment-code index.
         num_points: the baked maximum query count M.
+        program: also write the ``torch.export`` twins ``*.pt2``.
+        torchscript: also write TorchScript twins ``*.pt`` (for libtorch).
     """
     if model.num_vertices != body.num_vertices:
         raise ValueError(f"model template has {model.num_vertices} vertices, body {body.name} has {body.num_vertices}")
+    if getattr(model, "uv_features", False):
+        raise ValueError("the POP baseline (encoder='uv') is for the ablation and is not exported: bundles carry "
+                         "per-vertex features (vertex_features), and a UV model has feature maps")
     out_dir = Path(out_dir)
     tmp = out_dir.with_name(out_dir.name + ".tmp")
     if tmp.exists():
@@ -344,24 +438,32 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         template_pts = model.rest_points(fi, b) + model.config.frame_scale * decode.r_g
         tn = model.garment_template_normals(decode.n_g[None], fi, b)[0]
     encode = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
-    body_in, (verts, transforms) = export_body_graph(body, tmp, torchscript)
-    dyn_encode = {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "vertex_features": {0: "batch"},
-                  "root": {0: "batch"}}
-    dyn_decode = {"vertex_features": {0: "batch"}, "root": {0: "batch"}, "point_index": {0: "points"},
-                  "points": {0: "batch", 1: "points"}, "normals": {0: "batch", 1: "points"}}
+    body_in, (verts, transforms) = export_body_graph(body, tmp, program, torchscript)
     with torch.no_grad():
-        _export_onnx(encode, (verts, transforms), tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS, dyn_encode)
         ex_decode = (*encode(verts, transforms), torch.arange(min(num_points, 257)))
-        # the garment constants stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
-        _export_onnx(decode, ex_decode, tmp / "decode.onnx",
-                     DECODE_INPUTS, DECODE_OUTPUTS, dyn_decode, constant_folding=False)
+    ep = export_program(encode, (verts, transforms), ({0: BATCH}, {0: BATCH}))
+    write_onnx(ep, tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS)
+    if program:
+        torch.export.save(ep, str(tmp / "encode.pt2"))
+    decode_dims = ({0: BATCH}, {0: BATCH}, {0: POINTS})
+    # the garment constants stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
+    write_onnx(export_program(decode, ex_decode, decode_dims), tmp / "decode.onnx", DECODE_INPUTS, DECODE_OUTPUTS,
+               fold_constants=False)
+    if program or torchscript:
+        stored = DecodeGraph(model, fi, b, outfit_idx).eval()  # torch twins keep the terms as computed buffers
+        if program:
+            torch.export.save(export_program(stored, ex_decode, decode_dims), str(tmp / "decode.pt2"))
         if torchscript:
-            _export_torchscript(encode, (verts, transforms), tmp / "encode.pt")
-            _export_torchscript(DecodeGraph(model, fi, b, outfit_idx).eval(), ex_decode, tmp / "decode.pt")
+            with torch.no_grad():
+                write_torchscript(encode, (verts, transforms), tmp / "encode.pt")
+                write_torchscript(stored, ex_decode, tmp / "decode.pt")
     _body_frozen(body, tmp / "body.npz")
     write_ply_points(tmp / "template.ply", template_pts.numpy(), tn.numpy())
 
     import onnxruntime
+
+    def twins(name: str) -> dict:
+        return {"program": f"{name}.pt2" if program else None, "torchscript": f"{name}.pt" if torchscript else None}
 
     manifest = {
         "format": BUNDLE_FORMAT,
@@ -378,12 +480,12 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         "network": {"config": model.config.to_dict() if hasattr(model.config, "to_dict") else {},
                     "parameters": model.parameter_summary() if hasattr(model, "parameter_summary") else {}},
         "graphs": {
-            "body": {"onnx": "body.onnx", "torchscript": "body.pt" if torchscript else None, "inputs": body_in,
+            "body": {"onnx": "body.onnx", **twins("body"), "inputs": body_in,
                      "outputs": ["vertices", "joint_transforms"], "opset": OPSET},
-            "encode": {"onnx": "encode.onnx", "torchscript": "encode.pt" if torchscript else None,
+            "encode": {"onnx": "encode.onnx", **twins("encode"),
                        "inputs": ENCODE_INPUTS, "outputs": ENCODE_OUTPUTS, "opset": OPSET,
                        "vertex_features": {k: [v.start, v.stop] for k, v in vertex_feature_layout(model).items()}},
-            "decode": {"onnx": "decode.onnx", "torchscript": "decode.pt" if torchscript else None,
+            "decode": {"onnx": "decode.onnx", **twins("decode"),
                        "inputs": DECODE_INPUTS, "outputs": DECODE_OUTPUTS, "opset": OPSET},
         },
         "training": training or {},

@@ -9,7 +9,8 @@ A bundle is one folder per outfit::
                        root (B,3,4): the per-pose half (pose encoder, canonical frame), run once per pose
     decode.onnx        vertex_features, root, point_index (n,) int64 -> clothed points (B,n,3), unit
                        normals (B,n,3): the per-point half [garment branch baked in], run over chunks of points
-    *.pt               the same graphs as TorchScript (weights only, no pickled Python objects; not required)
+    *.pt2              the same graphs as torch.export programs (torch.export.load; not required)
+    *.pt               the same graphs as TorchScript, where exported with --torchscript (not required)
     body.npz           the body in the frozen format (rest mesh, skinning weights, joint tree), for
                        recovering joint transforms from posed vertices
     template.ply       the garment template point cloud in rest space, with normals

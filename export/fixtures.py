@@ -13,7 +13,7 @@ from .build import export_bundle
 
 
 def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: int = 2000, seed: int = 0,
-                      outfit: str = "test") -> Path:
+                      outfit: str = "test", program: bool = False, torchscript: bool = False) -> Path:
     """A small real bundle from an untrained (seeded random) reduced network, for tests: seconds to build."""
     torch.manual_seed(seed)
     bm = load_body_model(body)
@@ -26,4 +26,5 @@ def build_test_bundle(out_dir: str | Path, body: str = "anny-10pc", num_points: 
             d.out_n.bias.normal_(0.0, 0.05)
     model.eval()
     return export_bundle(model, bm, out_dir, outfit=outfit, num_points=num_points, seed=seed,
-                         training={"note": "untrained test bundle (random weights)"}, torchscript=True)
+                         training={"note": "untrained test bundle (random weights)"}, program=program,
+                         torchscript=torchscript)

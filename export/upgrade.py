@@ -9,19 +9,17 @@ upgrade wraps the bundle's own ``clothe.onnx`` between two small graphs exported
 * after: the network's canonical points and normals -> world points and normals.
 
 The network's weights are carried over byte for byte (ONNX graph composition, no retraining). The
-TorchScript twins of a format-1 bundle are dropped (they compute the old function); re-export from the
-checkpoint to get TorchScript again.
+torch twins of a format-1 bundle are dropped (they compute the old function); re-export from the
+checkpoint to get them again.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import shutil
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +28,7 @@ from torch import nn
 
 from ..model.body.frozen_format import read_frozen
 from ..model.ops.canonical import canonical_body, points_to_world
-from .build import OPSET, canonical_manifest
+from .build import BATCH, OPSET, POINTS, canonical_manifest, export_program, onnx_model
 from .bundle import FORMAT_GRAPHS, FRAME_NOTE, BundleError, load_bundle, sha256_file
 
 #: what an upgrade writes: the format-1 graph wrapped in the canonical frame is a single ``clothe`` graph
@@ -53,15 +51,8 @@ class _ToWorld(nn.Module):
         return points_to_world(points, normals, rotation, origin)
 
 
-def _onnx_model(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], dynamic: dict):
-    import onnx
-
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, buf, input_names=inputs, output_names=outputs, dynamic_axes=dynamic,
-                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
-    return onnx.load_from_string(buf.getvalue())
+def _onnx_model(module: nn.Module, args: tuple, inputs: list[str], outputs: list[str], dynamic: tuple):
+    return onnx_model(export_program(module, args, dynamic), inputs, outputs)
 
 
 def _rename(graph, old: str, new: str) -> None:
@@ -81,6 +72,7 @@ def canonical_clothe_onnx(world_model, rest_root: np.ndarray):
     returns ``points, normals (B,n,3)`` in the frame it is fed; the result has the same signature with the
     canonical frame inside."""
     import onnx
+    import onnx.version_converter
     from onnx import compose
 
     ins = {i.name: i for i in world_model.graph.input}
@@ -93,17 +85,14 @@ def canonical_clothe_onnx(world_model, rest_root: np.ndarray):
     V = dims[1]
     ex_v, ex_a = torch.zeros(2, V, 3), torch.eye(4).repeat(2, J, 1, 1)
     pre = _onnx_model(_ToCanonical(torch.as_tensor(rest_root)), (ex_v, ex_a), ["body_vertices", "joint_transforms"],
-                      ["can_vertices", "can_transforms", "rotation", "origin"],
-                      {"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"}, "can_vertices": {0: "batch"},
-                       "can_transforms": {0: "batch"}, "rotation": {0: "batch"}, "origin": {0: "batch"}})
-    ex_p = torch.zeros(2, 5, 3)
-    post = _onnx_model(_ToWorld(), (ex_p, ex_p, torch.eye(3).repeat(2, 1, 1), torch.zeros(2, 3)),
+                      ["can_vertices", "can_transforms", "rotation", "origin"], ({0: BATCH}, {0: BATCH}))
+    # distinct example tensors: torch.export traces one tensor passed twice as one input
+    post = _onnx_model(_ToWorld(), (torch.zeros(2, 5, 3), torch.ones(2, 5, 3), torch.eye(3).repeat(2, 1, 1), torch.zeros(2, 3)),
                        ["can_points", "can_normals", "rotation", "origin"], ["points", "normals"],
-                       {"can_points": {0: "batch", 1: "points"}, "can_normals": {0: "batch", 1: "points"},
-                        "rotation": {0: "batch"}, "origin": {0: "batch"}, "points": {0: "batch", 1: "points"},
-                        "normals": {0: "batch", 1: "points"}})
-    for m in (pre, post):  # the same IR version for composition
-        m.ir_version = world_model.ir_version
+                       ({0: BATCH, 1: POINTS}, {0: BATCH, 1: POINTS}, {0: BATCH}, {0: BATCH}))
+    # one opset and IR version for composition: the format-1 graph (opset 17) is converted up to the wrappers'
+    world_model = onnx.version_converter.convert_version(world_model, OPSET)
+    world_model.ir_version = pre.ir_version = post.ir_version = max(pre.ir_version, post.ir_version)
     net = compose.add_prefix(world_model, "net/")
     pre = compose.add_prefix(pre, "pre/")
     post = compose.add_prefix(post, "post/")
@@ -153,7 +142,7 @@ def upgrade_bundle(src: str | Path, out: str | Path) -> Path:
     m["format"] = UPGRADED_FORMAT
     m["frame"] = FRAME_NOTE
     m["canonical"] = canonical_manifest(rest_root, m["body"]["joint_names"][0])
-    m["graphs"] = {k: dict(v, torchscript=None) for k, v in m["graphs"].items()}
+    m["graphs"] = {k: dict(v, program=None, torchscript=None) for k, v in m["graphs"].items()}
     m["upgraded"] = {"from": fmt, "clothe_sha256": manifest["files"]["clothe.onnx"],
                      "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                      "how": "clothe.onnx wrapped between the canonical-frame graphs; network weights unchanged"}

@@ -241,7 +241,7 @@ def make_router(settings) -> APIRouter:
             def encode(v, f, nv):
                 return codecs.encode_mesh(fmt, v, f, nv, extra=extra)
 
-            blob, mesh_s, enc_s, nv, nf = await state.mesh(res.points[0], res.normals[0], d, trim, deadline, encode)
+            blob, mesh_s, enc_s, nv, nf = await state.mesh_stage.run(res.points[0], res.normals[0], d, trim, deadline, encode)
             state.metrics.mesh.observe(mesh_s)
             headers.update({"X-Vertex-Count": str(nv), "X-Face-Count": str(nf)})
             timing = _server_timing(queue=job.queue_s, infer=job.compute_s, mesh=mesh_s, encode=enc_s)

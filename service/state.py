@@ -1,21 +1,18 @@
 """The model registry held as app state: one :class:`~closet.service.outfit.Outfit` per bundle, readiness
-(warm-up, draining), request admission and chunking, and the meshing stage."""
+(warm-up, draining), request admission and chunking; it owns the meshing stage (:mod:`.mesh_stage`)."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import time
-from concurrent.futures import ThreadPoolExecutor
-
-import numpy as np
 
 from ..export.bundle import Bundle, load_bundle
-from . import meshing
 from .auth import KeyStore
 from .batcher import DeadlineExceeded, Draining, Overloaded
 from .body import read_body
 from .errors import ApiError
+from .mesh_stage import MeshStage
+from .mesh_stage import preload as preload_mesh_libraries
 from .metrics import Metrics
 from .outfit import Outfit
 from .runtime import BlasLimit
@@ -49,8 +46,7 @@ class ServiceState:
         self.draining = False
         self.warm_error: str | None = None
         self._warm_task: asyncio.Task | None = None
-        self._mesh_executor: ThreadPoolExecutor | None = None
-        self._mesh_slots = 0
+        self.mesh_stage = MeshStage(settings.mesh_queue_size, settings.request_timeout_s)
         self.metrics.ready.set_function(lambda: 1.0 if self.ready else 0.0)
         self.jobs = None  # the animation jobs' store and runner (closet.service.jobs)
         if settings.jobs_enabled:
@@ -89,7 +85,7 @@ class ServiceState:
             await o.batcher.start()
         if self.jobs is not None:
             await self.jobs.start()
-        self._mesh_executor = ThreadPoolExecutor(1, thread_name_prefix="closet-mesh")
+        self.mesh_stage.start()
         self.started = True
         if self.settings.warmup:
             self._warm_task = asyncio.create_task(self._warm_up())
@@ -99,7 +95,7 @@ class ServiceState:
 
     async def _warm_up(self) -> None:
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, _preload_encoders)
+        await loop.run_in_executor(None, preload_mesh_libraries)
         for o in self.outfits.values():
             try:
                 await loop.run_in_executor(None, o.warm_up)
@@ -123,8 +119,7 @@ class ServiceState:
         await asyncio.gather(*(o.batcher.close(timeout) for o in self.outfits.values()))
         if self._warm_task is not None and not self._warm_task.done():
             self._warm_task.cancel()
-        if self._mesh_executor is not None:
-            self._mesh_executor.shutdown(wait=True, cancel_futures=True)
+        self.mesh_stage.shutdown()
         self.blas.restore()
         self.started = False
 
@@ -212,41 +207,3 @@ class ServiceState:
         except DeadlineExceeded:
             self.metrics.rejected.labels(outfit.name, "deadline").inc()
             raise ApiError(504, f"no result within the {self.settings.request_timeout_s:g} s deadline") from None
-
-    async def mesh(self, points: np.ndarray, normals: np.ndarray, depth: int, trim: float, deadline: float, encode):
-        """Poisson reconstruction + encoding on the single mesh thread; bounded (429), with the deadline."""
-        meshing.require()
-        if self._mesh_slots >= self.settings.mesh_queue_size:
-            raise ApiError(429, "mesh reconstruction busy; retry later", headers={"Retry-After": "2"})
-        if self._mesh_executor is None:
-            raise ApiError(503, "shutting down", headers={"Retry-After": "1"})
-        loop = asyncio.get_running_loop()
-
-        def work():
-            t0 = time.perf_counter()
-            v, f, n = meshing.reconstruct(points, normals, depth, trim)
-            if len(f) == 0:
-                raise ApiError(422, "Poisson reconstruction produced no surface (too few points or too much "
-                                    "trimming)", field="output")
-            t1 = time.perf_counter()
-            blob = encode(v, f, n)
-            return blob, t1 - t0, time.perf_counter() - t1, len(v), len(f)
-
-        self._mesh_slots += 1
-        fut = loop.run_in_executor(self._mesh_executor, work)
-        fut.add_done_callback(lambda _f: setattr(self, "_mesh_slots", self._mesh_slots - 1))
-        try:
-            return await asyncio.wait_for(asyncio.shield(fut), max(0.0, deadline - loop.time()))
-        except TimeoutError:
-            raise ApiError(504, f"mesh not ready within the {self.settings.request_timeout_s:g} s deadline") from None
-
-
-def _preload_encoders() -> None:
-    """Import the mesh-path libraries now rather than in the first mesh request (about 1 s)."""
-    try:
-        import trimesh  # noqa: F401
-
-        if not meshing.available():
-            log.warning("output=mesh answers 501 on this server: %s", meshing.unavailable_reason())
-    except Exception:  # pragma: no cover - the mesh path reports its own errors
-        log.exception("preloading the mesh libraries failed")

@@ -1,5 +1,5 @@
-"""The canonical frame: the clothing moves rigidly with the body, in eager torch, TorchScript, ONNX and over
-HTTP, on a non-constant network and on the committed (trained) default bundle; and the frame itself against
+"""The canonical frame: the clothing moves rigidly with the body, in eager torch, the torch.export twins, ONNX
+and over HTTP, on a non-constant network and on the committed (trained) default bundle; and the frame itself against
 an independent computation."""
 
 from __future__ import annotations
@@ -8,6 +8,7 @@ import io
 import json
 import os
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -161,9 +162,9 @@ def _torch_runner(graph, n: int):
     return run
 
 
-def _scripted_halves(path):
-    """The bundle's TorchScript encode and decode graphs as one ``(v, A, point_index)`` function."""
-    enc, dec = torch.jit.load(str(path / "encode.pt")), torch.jit.load(str(path / "decode.pt"))
+def _program_halves(path):
+    """The bundle's torch.export encode and decode programs (``*.pt2``) as one ``(v, A, point_index)`` function."""
+    enc, dec = (torch.export.load(str(path / f"{g}.pt2")).module() for g in ("encode", "decode"))
     return lambda v, A, idx: dec(*enc(v, A), idx)
 
 
@@ -184,12 +185,12 @@ def test_the_network_is_not_constant(exported):
     assert (outs[0]["n_local"] - outs[1]["n_local"]).abs().mean() > 0.1
 
 
-@pytest.mark.parametrize("runtime", ["eager", "torchscript", "onnx"])
+@pytest.mark.parametrize("runtime", ["eager", "program", "onnx"])
 def test_clothing_moves_rigidly_with_the_body(exported, runtime):
     model, body, path, eager = exported
     bundle = load_bundle(path)
     n = bundle.max_points
-    run = {"eager": lambda: _torch_runner(eager, n), "torchscript": lambda: _torch_runner(_scripted_halves(path), n),
+    run = {"eager": lambda: _torch_runner(eager, n), "program": lambda: _torch_runner(_program_halves(path), n),
            "onnx": lambda: (lambda v, A: bundle.clothe(v, A))}[runtime]()
     rng = np.random.default_rng(SEED + 2)
     v, A = bundle.pose_to_body(_pose(rng, batch=2))
@@ -242,7 +243,8 @@ def _format1_bundle(path, eager: ClotheGraph, dst):
     shutil.copytree(path, dst)
     v = torch.zeros(1, eager.weights.shape[0], 3)
     A = torch.eye(4).repeat(1, eager.weights.shape[1], 1, 1)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():  # format 1 came from the legacy exporter, deprecated now
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(_WorldFrameGraph(eager).eval(), (v, A, torch.arange(7)), str(dst / "clothe.onnx"),
                           input_names=["body_vertices", "joint_transforms", "point_index"], output_names=["points", "normals"],
                           dynamic_axes={"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"},
@@ -251,6 +253,8 @@ def _format1_bundle(path, eager: ClotheGraph, dst):
     m = json.loads((dst / "manifest.json").read_text())
     m["format"] = "closet-bundle/1"
     m.pop("canonical")
+    m["graphs"]["body"].pop("program", None)  # format 1 had no torch.export twins
+    (dst / "body.pt2").unlink(missing_ok=True)
     for graph in ("encode", "decode"):  # format 1 had one clothe graph
         m["graphs"].pop(graph)
         for f in dst.glob(f"{graph}.*"):

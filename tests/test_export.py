@@ -1,16 +1,17 @@
-"""Export: eager vs TorchScript vs ONNX parity, dynamic batch and point count, bundle verification."""
+"""Export: eager vs ONNX vs the torch twins (torch.export programs, TorchScript) parity, dynamic batch and point count, bundle verification."""
 
 from __future__ import annotations
 
 import json
 import os
 import shutil
+import warnings
 
 import numpy as np
 import pytest
 import torch
 
-from closet.export.build import export_bundle, query_points
+from closet.export.build import OPSET, export_bundle, query_points
 from closet.export.bundle import BundleError, load_bundle
 from closet.model.body import load_body_model
 from closet.model.body.pose import SMPLXPose, parse_pose
@@ -29,7 +30,8 @@ def exported(tmp_path_factory):
     with torch.no_grad():  # non-trivial decoder outputs, so the parity check means something
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    path = export_bundle(model, body, tmp_path_factory.mktemp("b") / "skirt", outfit="skirt", num_points=3000, seed=1)
+    path = export_bundle(model, body, tmp_path_factory.mktemp("b") / "skirt", outfit="skirt", num_points=3000, seed=1,
+                         torchscript=True)
     return model, body, path
 
 
@@ -41,7 +43,7 @@ def _random_pose(body, batch, seed):
 
 
 @pytest.mark.parametrize("batch", [1, 3])
-def test_eager_torchscript_onnx_parity(exported, batch):
+def test_eager_onnx_twins_parity(exported, batch):
     model, body, path = exported
     bundle = load_bundle(path)
     args = _random_pose(body, batch, SEED + batch)
@@ -63,14 +65,16 @@ def test_eager_torchscript_onnx_parity(exported, batch):
     assert pts.shape == (batch, 3000, 3)
     assert np.abs(pts - eager["points"].numpy()).max() <= 1e-4, f"seed {SEED}"
     assert np.abs(nrm - eager["normals"].numpy()).max() <= 1e-3, f"seed {SEED}"
-    enc, dec = torch.jit.load(str(path / "encode.pt")), torch.jit.load(str(path / "decode.pt"))
-    with torch.no_grad():
-        tp, tn = dec(*enc(torch.as_tensor(v), torch.as_tensor(A)), torch.arange(3000))
-    assert np.abs(tp.numpy() - pts).max() <= 1e-4 and np.abs(tn.numpy() - nrm).max() <= 1e-3, f"seed {SEED}"
-    tsb = torch.jit.load(str(path / "body.pt"))
-    with torch.no_grad():
-        tv, _ = tsb(*args)
-    assert np.abs(tv.numpy() - v).max() < 1e-5
+    programs = [torch.export.load(str(path / f"{g}.pt2")).module() for g in ("body", "encode", "decode")]
+    with warnings.catch_warnings():  # torch.jit.load is deprecated upstream; the twins are kept for libtorch
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = [torch.jit.load(str(path / f"{g}.pt")) for g in ("body", "encode", "decode")]
+    for twin_body, enc, dec in (programs, scripted):
+        with torch.no_grad():
+            tp, tn = dec(*enc(torch.as_tensor(v), torch.as_tensor(A)), torch.arange(3000))
+            tv, _ = twin_body(*args)
+        assert np.abs(tp.numpy() - pts).max() <= 1e-4 and np.abs(tn.numpy() - nrm).max() <= 1e-3, f"seed {SEED}"
+        assert np.abs(tv.numpy() - v).max() < 1e-5
 
 
 def test_point_subset_is_a_prefix_and_even(exported):
@@ -102,8 +106,15 @@ def test_template_and_manifest(exported):
     assert pts.shape == (3000, 3) and np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
     m = bundle.manifest
     assert m["body"]["topology_sha256"] == body.topology_hash() and m["query"]["max_points"] == 3000
-    assert set(m["files"]) >= {"body.onnx", "encode.onnx", "decode.onnx", "body.pt", "encode.pt", "decode.pt",
-                               "body.npz", "template.ply"}
+    assert set(m["files"]) >= {"body.onnx", "encode.onnx", "decode.onnx", "body.pt2", "encode.pt2", "decode.pt2",
+                               "body.pt", "encode.pt", "decode.pt", "body.npz", "template.ply"}
+    assert m["graphs"]["decode"]["program"] == "decode.pt2" and m["graphs"]["decode"]["opset"] == OPSET
+    import onnx
+
+    for g in ("body", "encode", "decode"):  # no build-machine metadata (stack traces, paths) in the files
+        proto = onnx.load(str(path / f"{g}.onnx"))
+        assert not any(n.metadata_props for n in proto.graph.node)
+        assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) == OPSET
     assert m["format"] == "closet-bundle/3" and bundle.graphs == ("encode", "decode")
     assert m["versions"]["torch"] == torch.__version__
 
@@ -148,7 +159,7 @@ def test_smplx_body_graph_drives_jaw_and_eyes(smplx_file, tmp_path):
 
     body = load_body_model(f"smplx:{smplx_file}")
     assert body.face_joints and {"jaw_pose", "leye_pose", "reye_pose"} <= set(body_inputs(body))
-    names, _ = export_body_graph(body, tmp_path, torchscript=False)
+    names, _ = export_body_graph(body, tmp_path, program=False)
     sess = ort.InferenceSession(str(tmp_path / "body.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == names
     ex = dict(zip(names, body_example(body, batch=2, seed=SEED)))
@@ -195,7 +206,7 @@ def test_decoder_activations_export_with_parity(act, tmp_path):
     model = ClosetModel(ClosetConfig.small(decoder_activation=act), body.rest_vertices, body.faces).eval()
     acts = {type(m) for m in model.pose_decoder.modules()}
     assert type(make_activation(act)) in acts and torch.nn.Softplus not in acts
-    path = export_bundle(model, body, tmp_path / act, outfit=act, num_points=400, seed=1, torchscript=False)
+    path = export_bundle(model, body, tmp_path / act, outfit=act, num_points=400, seed=1, program=False)
     bundle = load_bundle(path)
     v, A = bundle.pose_to_body(SMPLXPose.zeros(1))
     pts, _ = bundle.clothe(v, A)

@@ -59,7 +59,7 @@ def test_fit_recovers_an_outfit_with_the_network_frozen(trained, small_body, tmp
     from closet.export.build import export_bundle
 
     path = export_bundle(with_garment_code(trained, code), small_body, tmp_path / "fitted", outfit="fitted",
-                         num_points=500, torchscript=False)
+                         num_points=500, program=False)
     b = load_bundle(path)
     assert b.name == "fitted" and b.manifest["network"]["config"]["num_outfits"] == 1
 

@@ -32,12 +32,22 @@ class BodyOutput:
 
 class BodyModel(torch.nn.Module):
     """Base class. Subclasses register buffers ``rest_vertices (V,3)``, ``faces (F,3) long``,
-    ``weights (V,J)``, ``rest_joints (J,3)`` and set ``parents``, ``joint_names``, ``name``, ``info``."""
+    ``weights (V,J)``, ``rest_joints (J,3)`` and set ``parents``, ``joint_names``, ``name``, ``info``.
+    A body with a UV layout also registers ``uv (T,2)`` and ``uv_faces (F,3) long`` (see
+    :mod:`closet.model.ops.uv`); by default both are None (registered here as empty non-persistent buffers,
+    so a subclass can ``register_buffer`` them, e.g. an SMPL-X user's own UVs)."""
 
     name: str = "body"
     parents: list[int]
     joint_names: list[str]
     info: dict
+    uv: torch.Tensor | None
+    uv_faces: torch.Tensor | None
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("uv", None, persistent=False)
+        self.register_buffer("uv_faces", None, persistent=False)
 
     # ---- sizes ---------------------------------------------------------------------------------
     @property

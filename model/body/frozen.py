@@ -69,6 +69,9 @@ class FrozenBody(BodyModel):
         self.register_buffer("weights", torch.as_tensor(w, dtype=dtype))
         self.register_buffer("rest_joints", torch.as_tensor(d["rest_joints"], dtype=dtype))
         self.register_buffer("rest_joint_frames", torch.as_tensor(d["rest_joint_frames"], dtype=dtype))
+        if "uv" in d:  # optional UV layout (see frozen_format); non-persistent: not in state dicts
+            self.register_buffer("uv", torch.as_tensor(d["uv"], dtype=dtype), persistent=False)
+            self.register_buffer("uv_faces", torch.as_tensor(d["uv_faces"].astype(np.int64)), persistent=False)
         self.parents = [int(p) for p in d["parents"]]
         self.joint_names = [str(n) for n in d["joint_names"]]
         self._setup_smplx_map()

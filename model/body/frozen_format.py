@@ -4,6 +4,16 @@ One ``.npz`` (no pickles): ``format``, ``rest_vertices (V,3) f32``, ``faces (F,3
 ``skin_weights (V,K) f32``, ``parents (J,) i32`` (``parents[0] == -1``), ``joint_names (J,) str``,
 ``rest_joints (J,3) f32``, ``rest_joint_frames (J,3,3) f32`` and ``meta`` (a JSON string: name, source,
 licence, phenotype, frame).
+
+Optional (same format version; files without them load with the keys absent):
+
+* ``uv (T,2) f32``: texture coordinates, u and v in [0, 1] (OBJ convention: v up; see
+  :mod:`closet.model.ops.uv` for the pixel convention);
+* ``uv_faces (F,3) i32``: per triangle, in the order of ``faces``, the ``uv`` index of each corner (a
+  vertex on a UV seam has several).
+
+They always come together and are not part of :func:`topology_sha256` (a UV layout does not change which
+networks a body can share).
 """
 
 from __future__ import annotations
@@ -42,14 +52,25 @@ def read_frozen(path: str | Path) -> dict:
     w /= w.sum(1, keepdims=True)
     d["weights"] = w
     d["meta"] = json.loads(str(d["meta"]))
+    if ("uv" in d) != ("uv_faces" in d):
+        raise ValueError(f"{path}: 'uv' and 'uv_faces' must come together")
+    if "uv_faces" in d and d["uv_faces"].shape != d["faces"].shape:
+        raise ValueError(f"{path}: uv_faces {d['uv_faces'].shape} does not match faces {d['faces'].shape}")
     return d
 
 
 def save_frozen(path: str | Path, *, rest_vertices, faces, skin_indices, skin_weights, parents, joint_names,
-                rest_joints, rest_joint_frames, meta: dict) -> Path:
-    """Write the frozen format (all arrays; ``meta`` as a JSON string)."""
+                rest_joints, rest_joint_frames, meta: dict, uv=None, uv_faces=None) -> Path:
+    """Write the frozen format (all arrays; ``meta`` as a JSON string; ``uv``/``uv_faces`` when given)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    extra = {}
+    if (uv is None) != (uv_faces is None):
+        raise ValueError("uv and uv_faces must be given together")
+    if uv is not None:
+        extra = {"uv": np.asarray(uv, np.float32), "uv_faces": np.asarray(uv_faces, np.int32)}
+        if extra["uv_faces"].shape != np.shape(faces):
+            raise ValueError(f"uv_faces {extra['uv_faces'].shape} does not match faces {np.shape(faces)}")
     np.savez_compressed(
         path,
         format=np.array(FORMAT),
@@ -62,5 +83,6 @@ def save_frozen(path: str | Path, *, rest_vertices, faces, skin_indices, skin_we
         rest_joints=np.asarray(rest_joints, np.float32),
         rest_joint_frames=np.asarray(rest_joint_frames, np.float32),
         meta=np.array(json.dumps(meta, sort_keys=True)),
+        **extra,
     )
     return path

@@ -67,8 +67,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from ..config import check_fields
 from ..ops.mesh import vertex_face_incidence, vertex_normals
-from ..ops.sampling import interpolate, interpolate_matrices
+from ..ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random
+from ..ops.uv import points_uv, position_map, rasterize_uv, sample_uv_map
 from .decoder import PopDecoder, fuse_batchnorm_
 from .pointnet2 import (
     DEFAULT_RADII,
@@ -83,6 +85,7 @@ from .pointnet2 import (
     Widths,
     count_parameters,
 )
+from .unet import PAPER_UNET, SMALL_UNET, CodeSmoother, UNet
 
 __all__ = ["ClosetConfig", "ClosetModel", "apply_frames"]
 
@@ -119,7 +122,7 @@ class ClosetConfig:
     normal_prior: bool = False  #: normals as a residual on the body normal (see module docstring)
     normal_prior_space: str = "rest"  #: "rest": skinned rest normal (baked); "posed": the posed mesh's normal
     pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
-    encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation)
+    encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation) | "uv" (the POP baseline)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
     frame_scale: float = 0.02  #: POP's local-displacement scale (metres per unit)
     level_points: tuple[int, ...] = PAPER_LEVEL_POINTS
@@ -136,21 +139,24 @@ class ClosetConfig:
     decoder_norm: str = "bn"
     decoder_activation: str = "softplus"  #: POP's Softplus; "relu" | "leaky_relu" | "silu" (decoder.ACTIVATIONS)
     pointnet_widths: dict = field(default_factory=lambda: {"local": (64, 64), "global": (64, 128, 1024), "head": (512, 256, 128)})
+    # the POP baseline (encoder="uv"): feature maps of uv_size^2, queries at the valid pixels of query_uv_size^2
+    uv_size: int = 128  #: POP's pose map and garment code resolution
+    query_uv_size: int = 256  #: POP's query map: one point per valid pixel (about 50K)
+    unet_widths: tuple[int, ...] = PAPER_UNET
+    code_smooth_layers: int = 3  #: POP smooths the UV garment code by three 5x5 convolutions
+    code_smooth_kernel: int = 5
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> ClosetConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown ClosetConfig fields: {sorted(unknown)}")
+        check_fields(cls, d, "ClosetConfig fields")
         kw = {}
         for k, v in d.items():
             if k in ("pose_sa", "pose_fp", "garment_sa", "garment_fp"):
                 v = tuple(tuple(int(x) for x in row) for row in v)
-            elif k in ("level_points",):
+            elif k in ("level_points", "unet_widths"):
                 v = tuple(int(x) for x in v)
             elif k == "radii":
                 v = tuple(float(x) for x in v)
@@ -172,6 +178,11 @@ class ClosetConfig:
             garment_fp=((64,), (64,), (64,), (32,), (32,), (32, 64)),
             decoder_hidden=128,
             pointnet_widths={"local": (32, 32), "global": (64, 128), "head": (64,)},
+            uv_size=32,
+            query_uv_size=64,
+            unet_widths=SMALL_UNET,
+            code_smooth_layers=2,
+            code_smooth_kernel=3,
         )
         kw.update(overrides)
         return cls(**kw)
@@ -189,7 +200,8 @@ class ClosetModel(nn.Module):
     #: eval-mode decoder chunk size in points (0 = no chunking); see the module docstring
     decode_chunk: int = 16384
 
-    def __init__(self, config: ClosetConfig, template_vertices: torch.Tensor, faces: torch.Tensor):
+    def __init__(self, config: ClosetConfig, template_vertices: torch.Tensor, faces: torch.Tensor,
+                 uv: torch.Tensor | None = None, uv_faces: torch.Tensor | None = None):
         super().__init__()
         self.config = c = config
         tv = torch.as_tensor(template_vertices).detach().float()
@@ -197,8 +209,8 @@ class ClosetModel(nn.Module):
         self.register_buffer("faces", torch.as_tensor(faces).detach().long().clone())
         V = tv.shape[0]
         self.num_vertices = V
-        self.garment_codes = nn.Parameter(torch.randn(c.num_outfits, V, c.code_dim) * c.code_init_std)
         pose_in = 6 if c.pose_input_rest else 3
+        code_rows = V
         if c.encoder == "pointnet2":
             self.index = TemplateIndex(tv, c.level_points, c.radii, c.nsample, c.level_policy, c.ball_order)
             self.pose_encoder: nn.Module = PointNet2(pose_in, c.pose_dim, c.pose_sa, c.pose_fp, self.index, c.norm)
@@ -208,8 +220,16 @@ class ClosetModel(nn.Module):
             pw = c.pointnet_widths
             self.pose_encoder = PointNetEncoder(pose_in, c.pose_dim, tv, pw["local"], pw["global"], pw["head"], c.norm)
             self.garment_encoder = PointNetEncoder(c.code_dim, c.garment_dim, tv, pw["local"], pw["global"], pw["head"], c.norm)
+        elif c.encoder == "uv":
+            if uv is None or uv_faces is None:
+                raise ValueError("encoder='uv' (the POP baseline) needs the body's UV layout (uv, uv_faces)")
+            self.index = None
+            self._init_uv(torch.as_tensor(uv).float(), torch.as_tensor(uv_faces).long(), pose_in)
+            code_rows = c.uv_size * c.uv_size
         else:
-            raise ValueError(f"unknown encoder {c.encoder!r} (pointnet2 | pointnet)")
+            raise ValueError(f"unknown encoder {c.encoder!r} (pointnet2 | pointnet | uv)")
+        # per outfit: one code row per template vertex, or per pixel of the UV code map (encoder="uv")
+        self.garment_codes = nn.Parameter(torch.randn(c.num_outfits, code_rows, c.code_dim) * c.code_init_std)
         if c.etd:
             self.garment_decoder: PopDecoder | None = PopDecoder(c.garment_dim + 3, c.decoder_hidden, norm=c.decoder_norm,
                                                                act=c.decoder_activation)
@@ -230,24 +250,77 @@ class ClosetModel(nn.Module):
                         d.out_n.weight.zero_()
                         d.out_n.bias.zero_()
 
+    def _init_uv(self, uv: torch.Tensor, uv_faces: torch.Tensor, pose_in: int) -> None:
+        """The POP baseline's parts: the UNet pose encoder, the code smoother, and the constant pixel tables
+        (derived from the body's UV layout, so not saved)."""
+        c = self.config
+        self.pose_encoder = UNet(pose_in, c.pose_dim, c.unet_widths, c.norm)
+        self.garment_encoder = CodeSmoother(c.code_dim, c.garment_dim, c.code_smooth_layers, c.code_smooth_kernel, c.norm)
+        self.register_buffer("uv", uv.clone(), persistent=False)
+        self.register_buffer("uv_faces", uv_faces.clone(), persistent=False)
+        for name, size in (("map", c.uv_size), ("query", c.query_uv_size)):
+            pixel, fi, b = rasterize_uv(uv.numpy(), uv_faces.numpy(), size)
+            self.register_buffer(f"{name}_pixel", torch.as_tensor(pixel).long(), persistent=False)
+            self.register_buffer(f"{name}_face", torch.as_tensor(fi).long(), persistent=False)
+            self.register_buffer(f"{name}_bary", torch.as_tensor(b).float(), persistent=False)
+
+    @property
+    def uv_features(self) -> bool:
+        """Whether features live in UV maps (the POP baseline) instead of on the template vertices."""
+        return self.config.encoder == "uv"
+
     # ---- encoders ------------------------------------------------------------------------------------
     def encode_garment(self, outfit_idx: torch.Tensor | None = None, code: torch.Tensor | None = None) -> torch.Tensor:
-        """Garment features on the template vertices ``(B, V, C_g)``.
+        """Garment features on the template vertices ``(B, V, C_g)`` (UV maps ``(B, C_g, S, S)`` for
+        ``encoder="uv"``).
 
-        ``outfit_idx (B,)`` picks the learned codes; or pass ``code (B, V, code_dim)`` directly (e.g. a
+        ``outfit_idx (B,)`` picks the learned codes; or pass ``code (B, rows, code_dim)`` directly (e.g. a
         code being fitted to an unseen outfit)."""
         if code is None:
             if outfit_idx is None:
                 raise ValueError("encode_garment needs outfit_idx or code")
             code = self.garment_codes.index_select(0, outfit_idx.reshape(-1).long())
+        if self.uv_features:
+            S = self.config.uv_size
+            return self.garment_encoder(code.transpose(1, 2).reshape(code.shape[0], -1, S, S))
         return self.garment_encoder(code)
 
     def encode_pose(self, posed_verts: torch.Tensor) -> torch.Tensor:
-        """Pose features on the template vertices ``(B, V, C_p)`` from posed vertices ``(B, V, 3)`` (Eq. 1)."""
+        """Pose features on the template vertices ``(B, V, C_p)`` from posed vertices ``(B, V, 3)`` (Eq. 1);
+        for ``encoder="uv"``, the UNet over the posed body's UV position map, ``(B, C_p, S, S)``."""
         x = posed_verts
         if self.config.pose_input_rest:
             x = torch.cat([x, self.template.expand_as(posed_verts)], -1)
+        if self.uv_features:
+            x = position_map(x, self.faces, self.map_pixel, self.map_face, self.map_bary, self.config.uv_size)
         return self.pose_encoder(x)
+
+    def features_at(self, features: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+        """Encoder features at query points ``(B, M, C)``: the barycentric blend of per-vertex features
+        ``(B, V, C)`` (Eq. 2), or for ``encoder="uv"`` the bilinear sample of a UV map ``(B, C, S, S)`` at the
+        points' UV coordinates."""
+        if self.uv_features:
+            return sample_uv_map(features, points_uv(self.uv, self.uv_faces, face_idx, bary))
+        return interpolate(features, self.faces, face_idx, bary)
+
+    # ---- query points --------------------------------------------------------------------------------
+    def sample_queries(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fresh training query points ``face_idx (n,)``, ``bary (n,3)``: uniform on the body surface, or for
+        ``encoder="uv"`` ``n`` valid pixels of the query UV map drawn at random (POP's query points)."""
+        if self.uv_features:
+            P = self.query_face.shape[0]
+            pick = torch.randperm(P, generator=generator)[:n] if n <= P else torch.randint(P, (n,), generator=generator)
+            return self.query_face[pick], self.query_bary[pick]
+        return sample_random(self.template, self.faces, n, generator)
+
+    def fixed_queries(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The evaluation's query points: ``n`` stratified surface samples, or for ``encoder="uv"`` every valid
+        pixel of the query UV map (``n`` evenly spaced ones where there are more)."""
+        if self.uv_features:
+            P = self.query_face.shape[0]
+            pick = torch.arange(P) if n >= P else torch.linspace(0, P - 1, n).round().long()
+            return self.query_face[pick], self.query_bary[pick]
+        return sample_fixed(self.template, self.faces, n)
 
     # ---- decoders ------------------------------------------------------------------------------------
     def _run_decoder(self, dec: PopDecoder, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -332,7 +405,7 @@ class ClosetModel(nn.Module):
             uniq, inv, counts = torch.unique(outfit_idx.reshape(-1), return_inverse=True, return_counts=True)
             if uniq.numel() < outfit_idx.numel() and bool((counts == counts[0]).all()):
                 outfit_idx, inverse = uniq, inv
-        phi_g = interpolate(self.encode_garment(outfit_idx, code), self.faces, face_idx, bary)
+        phi_g = self.features_at(self.encode_garment(outfit_idx, code), face_idx, bary)
         r_g, n_g = self.decode_garment(phi_g, self.rest_points(face_idx, bary))
         prior = self.normal_prior(face_idx, bary)
         if prior is not None:
@@ -367,7 +440,7 @@ class ClosetModel(nn.Module):
         B = posed_verts.shape[0]
         s = self.config.frame_scale
         p_t = self.rest_points(face_idx, bary)
-        phi_p = interpolate(self.encode_pose(posed_verts), self.faces, face_idx, bary)
+        phi_p = self.features_at(self.encode_pose(posed_verts), face_idx, bary)
         phi_g = phi_g.expand(B, -1, -1)
         r_g = r_g.expand(B, -1, -1)
         n_g = n_g.expand(B, -1, -1)

@@ -1,1 +1,1 @@
-"""Geometry algorithms written once: rotations, LBS, mesh quantities, surface sampling, local frames."""
+"""Geometry algorithms written once: rotations, LBS, mesh quantities, surface sampling, local frames, UV maps."""

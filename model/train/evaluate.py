@@ -1,7 +1,8 @@
 """Evaluation on unseen motions: the model and two trivial baselines, in the paper's units.
 
-* **CloSET** - the trained model at a fixed set of 50K query points (``sample_fixed``);
-* **body** - the posed unclothed body surface at the same points (what you get with no garment at all);
+* **CloSET** - the trained model at a fixed set of 50K query points (``ClosetModel.fixed_queries``: stratified
+  surface samples; for the POP baseline its valid UV pixels);
+* **body** - the posed unclothed body surface at 50K stratified points (what you get with no garment at all);
 * **skinned template** - the rest garment mesh skinned to the pose by LBS with weights borrowed from the
   body (what you get with no network and no cloth solve), "scanned" exactly like the ground truth (the
   exposed body plus the garment, covered skin dropped; :func:`closet.model.data.scan.make_scan`) with 50K points.
@@ -71,7 +72,8 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
     Returns:
         ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "n_points": M, "frames": names}``.
     """
-    fi, b = sample_fixed(model.template, model.faces, n_points)
+    fi, b = model.fixed_queries(n_points)
+    body_fi, body_b = sample_fixed(model.template, model.faces, n_points)
     methods: dict[str, list] = {"closet": [], "body": []}
     if garments and joint_transforms is not None:
         methods["skinned_template"] = []
@@ -82,7 +84,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         lab = frames["scan_labels"][i].numpy() if "scan_labels" in frames else None
         p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b)
         methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
-        p, n = body_surface(body, frames["verts"][sl], fi, b)
+        p, n = body_surface(body, frames["verts"][sl], body_fi, body_b)
         methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         if "skinned_template" in methods:
             p, n = skinned_template(garments[outfit_names[oid]], frames["verts"][sl], body.faces.numpy(),
@@ -138,7 +140,7 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
     """PNG: for a few frames, prediction (red) next to the ground-truth scan (green), front and side."""
     from ..viz.render import frame_bounds, render_points, save_png
 
-    fi, b = sample_fixed(model.template, model.faces, n_points)
+    fi, b = model.fixed_queries(n_points)
     N = len(frames["outfit"])
     sel = np.unique(np.linspace(0, N - 1, min(n_frames, N)).round().astype(int))
     grid, grid_titles = [], []

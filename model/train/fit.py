@@ -19,7 +19,6 @@ import numpy as np
 import torch
 
 from ..ops.canonical import canonical_body, to_canonical
-from ..ops.sampling import sample_random
 from .losses import LossWeights, closet_loss, subsample_scan
 from .trainer import common_scan_subset, plot_curves
 
@@ -73,7 +72,7 @@ def fit_garment_code(model, frames: dict, cfg: FitConfig | None = None, progress
         for s in steps:
             i = s % n_frames
             sl = slice(i, i + 1)
-            fi, b = sample_random(model.template, model.faces, cfg.query_points, g)
+            fi, b = model.sample_queries(cfg.query_points, g)
             full, full_n = frames["scan"][sl], frames["scan_n"][sl]
             scan, scan_n = subsample_scan(full, full_n, cfg.scan_points, g)
             gb = model.garment_branch(None, fi, b, code=code)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..ops.sampling import sample_random
+from ..config import check_fields
 from .losses import LossWeights, closet_loss, subsample_scan
 
 
@@ -63,10 +63,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown training settings: {', '.join(sorted(unknown))}")
+        check_fields(cls, d, "training settings")
         if "loss" in d and isinstance(d["loss"], dict):
             # configs saved before the one schedule carry loss.normal_start_epoch: TrainConfig.normal_start rules
             d["loss"] = LossWeights(**{k: v for k, v in d["loss"].items() if k != "normal_start_epoch"})
@@ -83,7 +80,7 @@ def build_network(cfg: TrainConfig, body, num_outfits: int):
     if cfg.network not in ("small", "paper"):
         raise ValueError(f"network must be 'paper' or 'small', got {cfg.network!r}")
     ncfg = base(num_outfits=num_outfits, **cfg.network_overrides)
-    return ClosetModel(ncfg, body.rest_vertices, body.faces)
+    return ClosetModel(ncfg, body.rest_vertices, body.faces, getattr(body, "uv", None), getattr(body, "uv_faces", None))
 
 
 def _frame_rng(seed: int, name: str) -> np.random.Generator:
@@ -196,7 +193,7 @@ class Trainer:
     # ---- training ------------------------------------------------------------------------------
     def step(self, idx: torch.Tensor, use_normal: bool) -> dict[str, float]:
         f, c = self.frames, self.cfg
-        fi, b = sample_random(self.model.template, self.model.faces, c.query_points, self.gen)
+        fi, b = self.model.sample_queries(c.query_points, self.gen)
         full, full_n = f["scan"][idx], f["scan_n"][idx]
         scan, scan_n = subsample_scan(full, full_n, c.scan_points, self.gen)
         oid = f["outfit"][idx]
@@ -292,6 +289,7 @@ def load_checkpoint_model(path: str | Path, body=None):
     body = body if body is not None else load_body_model(ck["train_config"]["body"])
     if ck["topology"] != body.topology_hash():
         raise ValueError(f"{path}: trained on body {ck['body']}, which is not {body.name}")
-    model = ClosetModel(ClosetConfig.from_dict(ck["network_config"]), body.rest_vertices, body.faces)
+    model = ClosetModel(ClosetConfig.from_dict(ck["network_config"]), body.rest_vertices, body.faces,
+                        getattr(body, "uv", None), getattr(body, "uv_faces", None))
     model.load_state_dict(ck["model"])
     return model.eval(), ck, body
