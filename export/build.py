@@ -282,15 +282,13 @@ def body_example(body, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...
 
 @contextlib.contextmanager
 def _quiet_exporter():
-    """The exporter's per-run notices (absent optional torchvision ops, tracer hints) off, errors kept."""
+    """The exporter's per-run log notices (every optional torchvision operator it does not find) off; its
+    warnings and errors are kept."""
     log = logging.getLogger("torch.onnx")
     level = log.level
     log.setLevel(logging.ERROR)
     try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.(onnx|export|_export)")
-            warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.(onnx|export|_export)")
-            yield
+        yield
     finally:
         log.setLevel(level)
 

@@ -44,7 +44,10 @@ repeats would change the BatchNorm statistics, so they are computed per item as 
 
 ``etd=False`` is the "w/o ETD" ablation: no garment decoder, a single decoder
 ``D(phi_g ++ phi_p ++ p^t) -> (r, n)`` (reported as ``r_p``; ``r_g = 0``). ``encoder="pointnet"`` is the
-PointNet (global feature) backbone ablation. ``pose_decoder_garment=False`` is the Supp. ablation that
+PointNet (global feature) backbone ablation. ``encoder="uv"`` is the POP baseline: UV feature maps (a UNet
+on the posed body's UV position map, a UV garment code map) sampled at the query points' UV coordinates,
+and query points at the valid pixels of a UV map (:meth:`ClosetModel.features_at`,
+:meth:`ClosetModel.sample_queries`; docs/method.md, "The POP baseline and the ablation"). ``pose_decoder_garment=False`` is the Supp. ablation that
 feeds only ``phi_p`` to the pose decoder.
 
 Export: :meth:`ClosetModel.garment_branch` depends only on the outfit and the query points, so for a fixed
@@ -54,8 +57,8 @@ constants; :meth:`ClosetModel.pose_branch` is the per-request part.
 Inference chunking: in eval mode the decoders run over the query points in chunks of
 ``ClosetModel.decode_chunk`` (16,384) points. The result is identical (the decoders are per point once
 BatchNorm uses running statistics), but 50K x 256 fp32 activations (51 MB each) are no longer allocated
-and page-faulted afresh for every layer, which roughly halves a 50K-point decoder pass on CPU
-(``bench/bench_export.py``). Chunking is off in training mode (BatchNorm needs the whole batch) and while
+and page-faulted afresh for every layer, which makes a 50K-point decoder pass on CPU faster (measured by
+``bench/bench_export.py``). Chunking is off in training mode (BatchNorm needs the whole batch) and while
 tracing/exporting (a traced loop would bake the point count in); set ``decode_chunk = 0`` to disable it.
 """
 
@@ -191,7 +194,8 @@ class ClosetConfig:
 class ClosetModel(nn.Module):
     """CloSET. ``ClosetModel(config, template_vertices (V,3), faces (F,3))``.
 
-    Parameters: ``garment_codes (num_outfits, V, code_dim)``, the encoders ``pose_encoder`` (F_p) and
+    Parameters: ``garment_codes (num_outfits, V, code_dim)`` (``(num_outfits, uv_size^2, code_dim)`` for
+    ``encoder="uv"``; the body's ``uv (T,2)``, ``uv_faces (F,3)`` are then required), the encoders ``pose_encoder`` (F_p) and
     ``garment_encoder`` (F_g), the decoders ``garment_decoder`` (D_g; absent without ETD) and
     ``pose_decoder`` (D_p). Buffers: ``template (V,3)``, ``faces (F,3)`` and the encoders' shared
     :class:`~closet.model.network.pointnet2.TemplateIndex`.
