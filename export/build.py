@@ -369,14 +369,15 @@ def export_body_graph(body, out_dir: Path, program: bool = True, torchscript: bo
     with torch.no_grad():
         outputs = graph(*ex)
     files = ["body.onnx"] + ["body.pt2"] * program + ["body.pt"] * torchscript
-    cached = _BODY_GRAPHS.get(_body_digest(graph))
+    digest = _body_digest(graph)
+    cached = _BODY_GRAPHS.get(digest)
     if cached is None or not (cached / "body.onnx").is_file():
         cached = Path(tempfile.mkdtemp(prefix="closet-body-"))
         atexit.register(shutil.rmtree, cached, True)
         ep = export_program(graph, ex, (({0: BATCH},) * len(ex),))
         write_onnx(ep, cached / "body.onnx", names, ["vertices", "joint_transforms"])
         torch.export.save(ep, str(cached / "body.pt2"))
-        _BODY_GRAPHS[_body_digest(graph)] = cached
+        _BODY_GRAPHS[digest] = cached
     if torchscript and not (cached / "body.pt").is_file():
         with torch.no_grad():
             write_torchscript(graph, ex, cached / "body.pt")

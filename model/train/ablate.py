@@ -120,8 +120,9 @@ def run_ablation(cfg: AblationConfig, body=None, train_frames: dict | None = Non
         ck = _train_variant(vcfg, body, train_frames, progress)
         model, ckd, _ = load_checkpoint_model(ck, body=body)
         models[name] = model
-        if done.is_file() and json.loads(done.read_text()).get("epochs") == int(ckd["epoch"]):
-            results[name] = json.loads(done.read_text())
+        previous = json.loads(done.read_text()) if done.is_file() else None
+        if previous is not None and previous.get("epochs") == int(ckd["epoch"]):
+            results[name] = previous
             continue
         with torch.no_grad():
             res = evaluate(model, body, test_frames, list(t.outfits), n_points=cfg.eval_points)
