@@ -40,7 +40,17 @@ sys.path.insert(0, str(HERE))  # the bench_* scripts beside this file
 from bench_export import timeit as timed  # noqa: E402  (median seconds of repeated calls after warm-up)
 from machine import ISA, cpu_info  # noqa: E402
 
-BEGIN, END = "<!-- bench:begin (python -m bench) -->", "<!-- bench:end -->"
+END = "<!-- bench:end -->"
+
+
+def markers(only: list[str] | None) -> tuple[str, str, str]:
+    """Begin marker, end marker and heading of the RESULTS.md block a run replaces: the whole table, or one
+    block per ``--only`` selection (so timing one group never erases the others' numbers)."""
+    if not only:
+        return "<!-- bench:begin (python -m bench) -->", END, "## The whole table (`python -m bench`)"
+    key = " ".join(only)
+    return f"<!-- bench:begin (python -m bench --only {key}) -->", f"<!-- bench:end ({key}) -->", \
+        f"## `python -m bench --only {key}`"
 
 
 def peak_mb() -> float:
@@ -412,12 +422,16 @@ def table(res: dict, args: dict) -> str:
     return head + body
 
 
-def write_results(text: str, path: Path) -> None:
-    """Replace the marked block of ``path`` (or insert it after the first paragraph)."""
+def write_results(text: str, path: Path, only: list[str] | None = None) -> None:
+    """Replace the block of ``path`` that this selection of groups writes (or insert it after the first
+    paragraph)."""
+    begin, end, heading = markers(only)
     old = path.read_text() if path.exists() else "# Benchmark results\n\n"
-    block = f"{BEGIN}\n## The whole table (`python -m bench`)\n\n{text}{END}"
-    if BEGIN in old and END in old:
-        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END) :]
+    block = f"{begin}\n{heading}\n\n{text}{end}"
+    if begin in old and end in old[old.find(begin):]:
+        start = old.index(begin)
+        stop = old.index(end, start) + len(end)
+        new = old[:start] + block + old[stop:]
     else:
         cut = old.find("\n\n", old.find("\n\n") + 2)
         cut = len(old) if cut < 0 else cut + 2
@@ -451,7 +465,7 @@ def main(argv: list[str] | None = None) -> None:
     text = table(res, args)
     print(text)
     if not a.no_write:
-        write_results(text, HERE / "RESULTS.md")
+        write_results(text, HERE / "RESULTS.md", a.only)
         print(f"written to {HERE / 'RESULTS.md'}")
 
 

@@ -18,6 +18,7 @@ app.command(name="export")(train_cmd.export)
 app.command(name="upgrade-bundle")(train_cmd.upgrade_bundle)
 app.command(name="fit-outfit")(train_cmd.fit_outfit)
 app.command(name="ablate")(train_cmd.ablate)
+app.command(name="fit-eval")(train_cmd.fit_eval)
 app.command(name="serve")(serve)
 app.command(name="animate")(animate)
 

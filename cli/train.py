@@ -1,4 +1,4 @@
-"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit`` and ``closet ablate``."""
+"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit``, ``closet ablate`` and ``closet fit-eval``."""
 
 from __future__ import annotations
 
@@ -216,4 +216,42 @@ def ablate(
         raise typer.BadParameter(str(exc)) from None
     run_ablation(cfg)
     typer.echo((Path(cfg.out_dir) / "ablation.md").read_text())
+    typer.echo(f"written to {cfg.out_dir}")
+
+
+def fit_eval(
+    config: Path = typer.Option(Path("configs/holdout.json"), help="JSON of HoldoutConfig fields (train: TrainConfig, "
+                                                                    "fit: FitConfig)."),
+    data: Path = typer.Option(None, help="Packed dataset root (overrides train.data_root)."),
+    out: Path = typer.Option(None, help="Study folder: base/, specific/, holdout.md/json, fit.png, renders.png."),
+    holdout: str = typer.Option(None, help="The outfit the base network never sees (one of train.outfits)."),
+    specific: Path = typer.Option(None, help="Checkpoint of an outfit-specific model with the same settings (for "
+                                             "example <ablation>/csf_etd/last.pt) instead of training one."),
+    fit_frames: int = typer.Option(None, help="Scans of the held-out outfit the code is fitted to."),
+    steps: int = typer.Option(None, help="Fit steps (overrides fit.steps)."),
+    eval_stride: int = typer.Option(None, help="Evaluate every k-th test frame."),
+) -> None:
+    """Unseen outfits, evaluated (POP's protocol): train a network on the other outfits, fit a garment code of the
+    held-out outfit to one scan with that network frozen, and compare it with the outfit-specific model on the
+    held-out outfit's unseen motions (resumable: run it again to continue). Writes a markdown table and renders."""
+    from closet.model.train.holdout import HoldoutConfig, run_holdout
+
+    try:
+        d = json.loads(config.read_text())
+        for key, value in (("holdout", holdout), ("specific", None if specific is None else str(specific)),
+                           ("fit_frames", fit_frames), ("eval_stride", eval_stride), ("out_dir", None if out is None
+                                                                                       else str(out))):
+            if value is not None:
+                d[key] = value
+        if data is not None:
+            d.setdefault("train", {})["data_root"] = str(data)
+        if steps is not None:
+            d.setdefault("fit", {})["steps"] = steps
+        cfg = HoldoutConfig.from_dict(d)
+        if cfg.specific and not Path(cfg.specific).is_file():
+            raise ValueError(f"--specific: no checkpoint at {cfg.specific}")
+        run_holdout(cfg)
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo((Path(cfg.out_dir) / "holdout.md").read_text())
     typer.echo(f"written to {cfg.out_dir}")

@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from ..config import check_fields
-from .trainer import TrainConfig, Trainer, load_checkpoint_model, load_frames
+from .trainer import TrainConfig, load_checkpoint_model, load_frames, train_resumable
 
 __all__ = ["VARIANTS", "AblationConfig", "run_ablation", "ablation_table"]
 
@@ -84,16 +84,6 @@ class AblationConfig:
         return cls(**d)
 
 
-def _train_variant(cfg: TrainConfig, body, frames: dict | None, progress: bool) -> Path:
-    ck = Path(cfg.out_dir) / "last.pt"
-    trainer = Trainer(cfg, frames=frames, body=body, progress=progress)
-    if ck.is_file():
-        trainer.resume(ck)
-    if trainer.epoch < cfg.epochs:
-        trainer.fit()
-    return ck
-
-
 def run_ablation(cfg: AblationConfig, body=None, train_frames: dict | None = None, test_frames: dict | None = None,
                  progress: bool = True) -> dict:
     """Train and evaluate every variant of ``cfg`` (resumable), then write the table and renders.
@@ -101,7 +91,7 @@ def run_ablation(cfg: AblationConfig, body=None, train_frames: dict | None = Non
     ``train_frames`` / ``test_frames`` (from :func:`load_frames`) and ``body`` may be passed in (tests);
     otherwise they are loaded from ``cfg.train.data_root``. Returns ``{variant: eval result}``."""
     from ..body import load_body_model
-    from .evaluate import evaluate
+    from .evaluate import evaluate, render_rows
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +107,7 @@ def run_ablation(cfg: AblationConfig, body=None, train_frames: dict | None = Non
     for name in cfg.variants:
         vcfg = cfg.variant_config(name)
         done = Path(vcfg.out_dir) / "eval.json"
-        ck = _train_variant(vcfg, body, train_frames, progress)
+        ck = train_resumable(vcfg, body, train_frames, progress)
         model, ckd, _ = load_checkpoint_model(ck, body=body)
         models[name] = model
         previous = json.loads(done.read_text()) if done.is_file() else None
@@ -136,7 +126,7 @@ def run_ablation(cfg: AblationConfig, body=None, train_frames: dict | None = Non
                                                        "train_seconds": r["train_seconds"]}
                                                    for k, r in results.items()}, indent=2))
     (out / "ablation.md").write_text(ablation_table(results, cfg))
-    _render(models, body, test_frames, out / "renders.png", cfg.eval_points)
+    render_rows({LABELS[k]: m for k, m in models.items()}, body, test_frames, out / "renders.png", cfg.eval_points)
     return results
 
 
@@ -158,27 +148,3 @@ def ablation_table(results: dict[str, dict], cfg: AblationConfig) -> str:
                  f"points (POP: its valid UV pixels, up to that many); every variant: network {t.network!r}, "
                  f"{t.epochs} epochs, seed {t.seed}, {t.query_points} query / {t.scan_points} scan points per step."]
     return "\n".join(rows) + "\n"
-
-
-def _render(models: dict, body, frames: dict, path: Path, n_points: int) -> Path:
-    """One unseen frame (the middle one), one row per variant: prediction front and side, then the scan."""
-    from ..viz.render import frame_bounds, render_points, save_png
-    from .evaluate import predict
-
-    i = len(frames["outfit"]) // 2
-    sl = slice(i, i + 1)
-    gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
-    grid, titles = [], []
-    for name, model in models.items():
-        fi, b = model.fixed_queries(n_points)
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
-        row, row_titles = [], []
-        for view in ("front", "side"):
-            bounds = frame_bounds(p[0], gt, view=view)
-            row.append(render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds))
-            row_titles.append(f"{LABELS[name]} {view}")
-        row.append(render_points(gt, "gt", gtn, view="front", size=(300, 400), bounds=frame_bounds(p[0], gt)))
-        row_titles.append(f"scan {frames['names'][i]}")
-        grid.append(row)
-        titles.append(row_titles)
-    return save_png(grid, path, titles)

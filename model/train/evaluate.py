@@ -157,3 +157,29 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
         grid.append(images)
         grid_titles.append(titles)
     return save_png(grid, out_path, grid_titles)
+
+
+def render_rows(models: dict, body, frames: dict, path: str | Path, n_points: int = 50_000, frame: int | None = None
+                ) -> Path:
+    """PNG comparing models on one unseen frame (default: the middle one), one row per model: its prediction
+    front and side, then the scan. ``models`` maps a row label to a model; each predicts at its own fixed
+    queries (``fixed_queries(n_points)``) for the frame's outfit."""
+    from ..viz.render import frame_bounds, render_points, save_png
+
+    i = len(frames["outfit"]) // 2 if frame is None else frame
+    sl = slice(i, i + 1)
+    gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
+    grid, titles = [], []
+    for label, model in models.items():
+        fi, b = model.fixed_queries(n_points)
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
+        row, row_titles = [], []
+        for view in ("front", "side"):
+            bounds = frame_bounds(p[0], gt, view=view)
+            row.append(render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds))
+            row_titles.append(f"{label} {view}")
+        row.append(render_points(gt, "gt", gtn, view="front", size=(300, 400), bounds=frame_bounds(p[0], gt)))
+        row_titles.append(f"scan {frames['names'][i]}")
+        grid.append(row)
+        titles.append(row_titles)
+    return save_png(grid, path, titles)

@@ -280,6 +280,18 @@ def plot_curves(history: list[dict], path: Path, x: str = "epoch") -> None:
     plt.close(fig)
 
 
+def train_resumable(cfg: TrainConfig, body=None, frames: dict | None = None, progress: bool = True) -> Path:
+    """Train ``cfg`` into ``cfg.out_dir``, continuing from its ``last.pt`` where one exists (exact resume) and
+    not at all where that checkpoint is at the budget already. Returns the checkpoint path."""
+    ck = Path(cfg.out_dir) / "last.pt"
+    trainer = Trainer(cfg, frames=frames, body=body, progress=progress)
+    if ck.is_file():
+        trainer.resume(ck)
+    if trainer.epoch < cfg.epochs:
+        trainer.fit()
+    return ck
+
+
 def load_checkpoint_model(path: str | Path, body=None):
     """A trained model (eval mode) and its checkpoint dict from ``last.pt``-style checkpoints."""
     from ..body import load_body_model
