@@ -27,11 +27,13 @@ from __future__ import annotations
 import atexit
 import contextlib
 import hashlib
+import inspect
 import json
 import logging
 import platform
 import shutil
 import tempfile
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -55,6 +57,11 @@ ENCODE_INPUTS = ["body_vertices", "joint_transforms"]
 ENCODE_OUTPUTS = ["vertex_features", "root"]
 DECODE_INPUTS = ["vertex_features", "root", "point_index"]
 DECODE_OUTPUTS = ["points", "normals"]
+
+
+def decode_dims() -> tuple[dict, ...]:
+    """The decode graph's dynamic shapes (``vertex_features``, ``root``, ``point_index``)."""
+    return {0: BATCH}, {0: BATCH}, {0: POINTS}
 
 
 def canonical_manifest(rest_root, root_name: str) -> dict:
@@ -293,6 +300,88 @@ def _quiet_exporter():
         log.setLevel(level)
 
 
+#: onnxscript's ATen-to-ONNX op registries built in this process, by the arguments of ``from_torchlib`` (opset)
+_OP_REGISTRIES: dict[tuple, object] = {}
+_OP_REGISTRY_LOCK = threading.RLock()
+_op_registry_shared = False
+
+
+def _copy_op_registry(registry):
+    """A copy of ``registry`` whose op table can be changed without changing the cached one (the functions
+    themselves are shared: they are not changed by an export)."""
+    import copy
+
+    out = copy.copy(registry)
+    out.functions = {k: list(v) for k, v in registry.functions.items()}
+    return out
+
+
+def _caching_from_torchlib():
+    """``(ONNXRegistry, its from_torchlib, a caching replacement)``, or None where the private API is not the
+    shape this was written for (torch 2.13: a classmethod ``from_torchlib(cls, opset_version=...)``)."""
+    try:
+        from torch.onnx._internal.exporter import _registration
+
+        cls = _registration.ONNXRegistry
+        original = cls.__dict__["from_torchlib"]
+        params = inspect.signature(original.__func__).parameters
+    except (ImportError, AttributeError, KeyError, TypeError, ValueError):
+        return None
+    if not isinstance(original, classmethod) or not params:
+        return None
+    build, sig, first = original.__func__, inspect.Signature(list(params.values())), next(iter(params))
+
+    def from_torchlib(klass, *args, **kwargs):
+        if klass is not cls:
+            return build(klass, *args, **kwargs)
+        try:
+            bound = sig.bind(klass, *args, **kwargs)
+            bound.apply_defaults()
+            key = tuple((k, v) for k, v in bound.arguments.items() if k != first)
+            hash(key)
+        except TypeError:
+            return build(klass, *args, **kwargs)
+        registry = _OP_REGISTRIES.get(key)
+        if registry is None:
+            registry = build(klass, *args, **kwargs)
+            if not isinstance(getattr(registry, "functions", None), dict):
+                return registry  # not the shape this was written for: no cache
+            _OP_REGISTRIES[key] = registry
+        return _copy_op_registry(registry)
+
+    return cls, original, classmethod(from_torchlib)
+
+
+@contextlib.contextmanager
+def _shared_op_registry():
+    """While an export of ours runs, ``torch.onnx.export`` gets onnxscript's op registry built once per process.
+
+    The dynamo exporter rebuilds the registry of torchlib functions on every call
+    (``torch.onnx._internal.exporter._registration.ONNXRegistry.from_torchlib``: it parses the source of
+    every torchlib function, seconds each time, several times per bundle), and ``torch.onnx.export`` has no
+    public parameter to pass one in (torch 2.13: ``registry`` is an argument of the private
+    ``_core.export`` only). The registry depends only on ``from_torchlib``'s arguments (the opset) and on
+    the installed torch and onnxscript, and an export only reads it; so ``from_torchlib`` is swapped, for
+    the duration of the export, for one that answers a copy of the first registry it built (a copy: a
+    caller that registers custom ops changes its own table, never the cached one). The written files are
+    byte for byte the same as without it (tests/test_export.py checks). This is private API: where it is
+    missing or has another shape, the export runs unchanged."""
+    global _op_registry_shared
+    with _OP_REGISTRY_LOCK:
+        patch = None if _op_registry_shared else _caching_from_torchlib()  # nested: already swapped
+        if patch is None:
+            yield
+            return
+        cls, original, replacement = patch
+        cls.from_torchlib = replacement
+        _op_registry_shared = True
+        try:
+            yield
+        finally:
+            cls.from_torchlib = original
+            _op_registry_shared = False
+
+
 def export_program(module: nn.Module, args: tuple, dynamic_shapes) -> torch.export.ExportedProgram:
     """``torch.export`` of one graph, with ``dynamic_shapes`` (``{dim: BATCH | POINTS}`` per input): the one
     trace that its ONNX file and its ``.pt2`` twin are written from. The example ``args`` must be distinct
@@ -311,7 +400,7 @@ def onnx_model(program: torch.export.ExportedProgram, input_names: list[str], ou
 
     ``fold_constants=False`` keeps subgraphs of constants as they are, for onnxruntime to fold when it opens
     the session (see :class:`DecodeGraph`); otherwise the exporter's optimiser folds them into the file."""
-    with _quiet_exporter():
+    with _quiet_exporter(), _shared_op_registry():
         onnx_program = torch.onnx.export(program, input_names=input_names, output_names=output_names,
                                          opset_version=OPSET, dynamo=True, optimize=fold_constants, verbose=False)
     proto = onnx_program.model_proto
@@ -401,6 +490,26 @@ def _body_frozen(body, path):
     )
 
 
+def export_copy(model):
+    """The network as :func:`export_bundle` exports it: eval mode, every BatchNorm folded into its linear
+    layer and the default Softplus in its graph form (:func:`graph_activations_`), on a copy (``model`` is only
+    put in eval mode)."""
+    model = model.eval()
+    if hasattr(model, "fuse_batchnorm_"):
+        import copy
+
+        model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
+    return model
+
+
+def write_decode_onnx(decode: DecodeGraph, example: tuple, path) -> None:
+    """``decode.onnx`` from a :class:`DecodeGraph` (``fold_at_load=True``) traced on ``example``
+    (``vertex_features, root, point_index``; batch and point count dynamic). The garment constants stay a
+    subgraph of constants, which onnxruntime folds when it opens the session (see :class:`DecodeGraph`)."""
+    write_onnx(export_program(decode, example, decode_dims()), path, DECODE_INPUTS, DECODE_OUTPUTS,
+               fold_constants=False)
+
+
 def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int = 0, num_points: int = 50_000,
                   seed: int = 0, metrics: dict | None = None, training: dict | None = None,
                   program: bool = True, torchscript: bool = False) -> Path:
@@ -425,11 +534,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    model = model.eval()
-    if hasattr(model, "fuse_batchnorm_"):
-        import copy
-
-        model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
+    model = export_copy(model)
     body = body.float().eval()
     fi, b = query_points(model.template, model.faces, num_points, seed)
     decode = DecodeGraph(model, fi, b, outfit_idx, fold_at_load=True).eval()  # computes the garment branch once
@@ -444,14 +549,11 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     write_onnx(ep, tmp / "encode.onnx", ENCODE_INPUTS, ENCODE_OUTPUTS)
     if program:
         torch.export.save(ep, str(tmp / "encode.pt2"))
-    decode_dims = ({0: BATCH}, {0: BATCH}, {0: POINTS})
-    # the garment constants stay a subgraph of constants, which onnxruntime folds at load (DecodeGraph)
-    write_onnx(export_program(decode, ex_decode, decode_dims), tmp / "decode.onnx", DECODE_INPUTS, DECODE_OUTPUTS,
-               fold_constants=False)
+    write_decode_onnx(decode, ex_decode, tmp / "decode.onnx")
     if program or torchscript:
         stored = DecodeGraph(model, fi, b, outfit_idx).eval()  # torch twins keep the terms as computed buffers
         if program:
-            torch.export.save(export_program(stored, ex_decode, decode_dims), str(tmp / "decode.pt2"))
+            torch.export.save(export_program(stored, ex_decode, decode_dims()), str(tmp / "decode.pt2"))
         if torchscript:
             with torch.no_grad():
                 write_torchscript(encode, (verts, transforms), tmp / "encode.pt")

@@ -1,4 +1,5 @@
-"""Shared fixtures: the decimated default body and a tiny synthetic SMPL-X file (random values, real keys)."""
+"""Shared fixtures: the decimated default body, a tiny synthetic SMPL-X file (random values, real keys) and the
+session's one exported test bundle (``bundle_fixtures``)."""
 
 from __future__ import annotations
 
@@ -69,3 +70,21 @@ def small_body():
 @pytest.fixture(scope="session")
 def smplx_file(tmp_path_factory):
     return make_smplx_npz(tmp_path_factory.mktemp("smplx") / "SMPLX_NEUTRAL.npz")
+
+
+@pytest.fixture(scope="session")
+def shared_bundle(tmp_path_factory):
+    """The session's one exported test bundle (``bundle_fixtures.SharedBundle``: model, body, path, eager)."""
+    from bundle_fixtures import shared_bundle as build
+
+    return build(tmp_path_factory)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Every test ends on one torch thread, as the suite starts: the trainer and the outfit fit set their own
+    count process-wide (``threads``, 2 by default), and two OpenMP threads on a shared 2-core machine made a
+    training step 10x slower (0.6 s -> 7 s) for every test after them. Tests that train pass ``threads=1``."""
+    yield
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)

@@ -69,7 +69,7 @@ def test_pop_learns_an_offset_surface(small_body, tmp_path, etd):
     frames = offset_frames(small_body, 4, seed=0, offset=0.03)
     cfg = TrainConfig(out_dir=str(tmp_path / "pop"), outfits=["loose"], network="small", epochs=25, batch_size=2,
                       lr=3e-3, lr_codes=3e-3, query_points=800, scan_points=1500, save_every=25, seed=0,
-                      body="anny-10pc", network_overrides={"encoder": "uv", "etd": etd})
+                      body="anny-10pc", network_overrides={"encoder": "uv", "etd": etd}, threads=1)
     tr = Trainer(cfg, frames=frames, body=small_body, progress=False)
     hist = tr.fit()
     # the CSF backbone gets to about 0.45x in this budget (12.6e-4 from 27.7e-4 m^2), POP to 0.5x
@@ -99,7 +99,7 @@ def test_tiny_ablation_trains_every_variant_writes_the_table_and_resumes(small_b
     train = offset_frames(small_body, 4, seed=0, offset=0.03)
     test = offset_frames(small_body, 2, seed=7, offset=0.03)
     t = TrainConfig(outfits=["loose"], network="small", epochs=2, batch_size=2, lr=3e-3, lr_codes=3e-3,
-                    query_points=400, scan_points=600, seed=0, body="anny-10pc")
+                    query_points=400, scan_points=600, seed=0, body="anny-10pc", threads=1)
     cfg = AblationConfig(train=t, variants=list(VARIANTS), out_dir=str(tmp_path / "abl"), eval_points=800)
     res = run_ablation(cfg, body=small_body, train_frames=train, test_frames=test, progress=False)
     assert set(res) == set(VARIANTS)

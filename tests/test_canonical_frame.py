@@ -13,31 +13,23 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from bundle_fixtures import SEED, random_pose
 from scipy.spatial.transform import Rotation
 from test_service_http import LiveServer
 
-from closet.export.build import ClotheGraph, export_bundle, query_points
+from closet.export.build import ClotheGraph, query_points
 from closet.export.bundle import BundleError, load_bundle
 from closet.export.upgrade import upgrade_bundle
-from closet.model.body.pose import SMPLXPose
-from closet.model.network.closet import ClosetConfig, ClosetModel
 from closet.model.ops.canonical import canonical_body, root_frame, to_canonical, to_world
 from closet.model.ops.lbs import vertex_rotations
 from closet.service.settings import Settings
 
-SEED = int(os.environ.get("CLOSET_TEST_SEED", "20261216"))
 DEFAULT_BUNDLE = os.path.join(os.path.dirname(__file__), "..", "export", "default", "skirt")
 POINT_TOL = 1e-4  # metres (0.1 mm)
 NORMAL_TOL = 1e-4
 
 
-def _pose(rng: np.random.Generator, batch: int = 1) -> SMPLXPose:
-    p = SMPLXPose.zeros(batch)
-    p.global_orient[:] = Rotation.random(batch, random_state=rng).as_rotvec()
-    p.body_pose[:] = rng.normal(size=p.body_pose.shape) * 0.3
-    p.left_hand_pose[:] = rng.normal(size=p.left_hand_pose.shape) * 0.2
-    p.transl[:] = rng.uniform(-2, 2, size=(batch, 3))
-    return p
+_pose = random_pose  # the session bundle trains on the same distribution of poses
 
 
 def _rigid(rng: np.random.Generator, max_t: float) -> np.ndarray:
@@ -121,37 +113,11 @@ def test_canonical_body_against_an_independent_computation(small_body):
 
 
 # ---- a non-constant network in every runtime -----------------------------------------------------------
-def _train_pose_dependent(model: ClosetModel, body, steps: int, rng: np.random.Generator) -> ClosetModel:
-    """A few Adam steps towards targets that depend strongly on the pose (the canonical body's own
-    deformation, in local units), so that the network's outputs move by centimetres from pose to pose."""
-    fi, b = query_points(model.template, model.faces, 200, seed=2)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    model.train()
-    for _ in range(steps):
-        p = _pose(rng, batch=4)
-        out = body.forward_pose(p)
-        v, A, _, _ = canonical_body(out.vertices, out.joint_transforms, body.rest_joints[0])
-        o = model(v, body.vertex_frames(A), torch.zeros(4, dtype=torch.long), fi, b)
-        target = (o["body_points"] - model.rest_points(fi, b)).detach() * 20
-        loss = ((o["r_p"] - target) ** 2).mean() + ((o["n_local"] - target.roll(1, -1)) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return model.eval()
-
-
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory, small_body):
-    torch.manual_seed(SEED)
-    body = small_body
-    model = ClosetModel(ClosetConfig.small(normal_prior=True, normal_prior_space="posed"), body.rest_vertices, body.faces)
-    _train_pose_dependent(model, body, 30, np.random.default_rng(SEED))
-    path = export_bundle(model, body, tmp_path_factory.mktemp("canon") / "skirt", outfit="skirt", num_points=1500, seed=1)
-    fi, b = query_points(model.template, model.faces, 1500, seed=1)
-    with torch.no_grad():
-        baked = model.garment_branch(torch.tensor([0]), fi, b)
-    eager = ClotheGraph(model, body.weights, body.rest_joints[0], fi, b, baked).eval()
-    return model, body, path, eager
+def exported(shared_bundle):
+    """The session's bundle (``bundle_fixtures``): a network trained towards pose-dependent outputs, its bundle
+    and the eager ``ClotheGraph`` of the bundle's query points."""
+    return shared_bundle.model, shared_bundle.body, shared_bundle.path, shared_bundle.eager
 
 
 def _torch_runner(graph, n: int):

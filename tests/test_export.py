@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from bundle_fixtures import NUM_POINTS
 
 from closet.export.build import OPSET, export_bundle, query_points
 from closet.export.bundle import BundleError, load_bundle
@@ -23,16 +24,21 @@ SEED = int(os.environ.get("CLOSET_TEST_SEED", "4242"))
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    torch.manual_seed(0)
-    body = load_body_model("anny-10pc")
-    model = ClosetModel(ClosetConfig.small(), body.rest_vertices, body.faces).eval()
-    with torch.no_grad():  # non-trivial decoder outputs, so the parity check means something
-        for p in model.parameters():
-            p.add_(torch.randn_like(p) * 0.05)
-    path = export_bundle(model, body, tmp_path_factory.mktemp("b") / "skirt", outfit="skirt", num_points=3000, seed=1,
-                         torchscript=True)
-    return model, body, path
+def exported(shared_bundle):
+    """The session's bundle (``bundle_fixtures``: exported once, with the ``.pt2`` and TorchScript twins) and
+    its network, trained towards pose-dependent outputs so that the parity checks mean something."""
+    return shared_bundle.model, shared_bundle.body, shared_bundle.path
+
+
+def _eager_world(model, body, out, fi, b) -> dict:
+    """The eager network on a posed body ``out``, in the canonical frame (root rotation R and pelvis p
+    removed) written out here in full, and its points and normals moved back to the world."""
+    R, pel = out.joint_transforms[:, 0, :3, :3], out.joints[:, 0]
+    cv = torch.einsum("bvi,bij->bvj", out.vertices - pel[:, None], R)
+    vt = torch.einsum("bji,bvjk->bvik", R, body.vertex_frames(out.joint_transforms))
+    can = model(cv, vt, torch.zeros(len(cv), dtype=torch.long), fi, b)
+    return {"points": torch.einsum("bij,bmj->bmi", R, can["points"]) + pel[:, None],
+            "normals": torch.einsum("bij,bmj->bmi", R, can["normals"])}
 
 
 def _random_pose(body, batch, seed):
@@ -46,23 +52,18 @@ def _random_pose(body, batch, seed):
 def test_eager_onnx_twins_parity(exported, batch):
     model, body, path = exported
     bundle = load_bundle(path)
+    M = bundle.max_points
     args = _random_pose(body, batch, SEED + batch)
     with torch.no_grad():
         out = body.forward_smplx(*args)
-        fi, b = query_points(model.template, model.faces, 3000, seed=1)
-        # the network in the canonical frame (root rotation R and pelvis p removed), written out here in full
-        R, pel = out.joint_transforms[:, 0, :3, :3], out.joints[:, 0]
-        cv = torch.einsum("bvi,bij->bvj", out.vertices - pel[:, None], R)
-        vt = torch.einsum("bji,bvjk->bvik", R, body.vertex_frames(out.joint_transforms))
-        can = model(cv, vt, torch.zeros(batch, dtype=torch.long), fi, b)
-        eager = {"points": torch.einsum("bij,bmj->bmi", R, can["points"]) + pel[:, None],
-                 "normals": torch.einsum("bij,bmj->bmi", R, can["normals"])}
+        fi, b = query_points(model.template, model.faces, M, seed=bundle.manifest["query"]["seed"])
+        eager = _eager_world(model, body, out, fi, b)
     pose = parse_pose({k: a.numpy() for k, a in zip(
         ["global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl"], args)})
     v, A = bundle.pose_to_body(pose)
     assert np.abs(v - out.vertices.numpy()).max() < 1e-5, f"seed {SEED}"
     pts, nrm = bundle.clothe(v, A)
-    assert pts.shape == (batch, 3000, 3)
+    assert pts.shape == (batch, M, 3)
     assert np.abs(pts - eager["points"].numpy()).max() <= 1e-4, f"seed {SEED}"
     assert np.abs(nrm - eager["normals"].numpy()).max() <= 1e-3, f"seed {SEED}"
     programs = [torch.export.load(str(path / f"{g}.pt2")).module() for g in ("body", "encode", "decode")]
@@ -71,7 +72,7 @@ def test_eager_onnx_twins_parity(exported, batch):
         scripted = [torch.jit.load(str(path / f"{g}.pt")) for g in ("body", "encode", "decode")]
     for twin_body, enc, dec in (programs, scripted):
         with torch.no_grad():
-            tp, tn = dec(*enc(torch.as_tensor(v), torch.as_tensor(A)), torch.arange(3000))
+            tp, tn = dec(*enc(torch.as_tensor(v), torch.as_tensor(A)), torch.arange(M))
             tv, _ = twin_body(*args)
         assert np.abs(tp.numpy() - pts).max() <= 1e-4 and np.abs(tn.numpy() - nrm).max() <= 1e-3, f"seed {SEED}"
         assert np.abs(tv.numpy() - v).max() < 1e-5
@@ -94,7 +95,7 @@ def test_point_subset_is_a_prefix_and_even(exported):
     with pytest.raises(ValueError, match="chunk must be at least 1"):
         bundle.clothe(v, A, chunk=0)
     with pytest.raises(ValueError, match="num_points must be in"):
-        bundle.clothe(v, A, num_points=3001)
+        bundle.clothe(v, A, num_points=bundle.max_points + 1)
     with pytest.raises(ValueError, match="vertices must be"):
         bundle.clothe(v[:, :10], A)
 
@@ -103,9 +104,10 @@ def test_template_and_manifest(exported):
     model, body, path = exported
     bundle = load_bundle(path)
     pts, nrm = read_ply_points(path / "template.ply")
-    assert pts.shape == (3000, 3) and np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
+    M = NUM_POINTS
+    assert pts.shape == (M, 3) and np.allclose(np.linalg.norm(nrm, axis=1), 1, atol=1e-5)
     m = bundle.manifest
-    assert m["body"]["topology_sha256"] == body.topology_hash() and m["query"]["max_points"] == 3000
+    assert m["body"]["topology_sha256"] == body.topology_hash() and m["query"]["max_points"] == M == bundle.max_points
     assert set(m["files"]) >= {"body.onnx", "encode.onnx", "decode.onnx", "body.pt2", "encode.pt2", "decode.pt2",
                                "body.pt", "encode.pt", "decode.pt", "body.npz", "template.ply"}
     assert m["graphs"]["decode"]["program"] == "decode.pt2" and m["graphs"]["decode"]["opset"] == OPSET
@@ -198,23 +200,41 @@ def test_face_poses_are_refused_on_bodies_without_face_joints(exported):
 
 
 @pytest.mark.parametrize("act", ["relu", "leaky_relu", "silu"])
-def test_decoder_activations_export_with_parity(act, tmp_path):
+def test_decoder_activations_export_with_parity(act, small_body, tmp_path):
+    """Each decoder activation through the dynamo exporter, against the eager network. The activations run in
+    the per-point graph only (the pose decoder; the garment decoder's outputs are baked into it), so that is
+    the graph exported here, as ``export_bundle`` writes it; onnxruntime runs it on the eager per-pose half's
+    outputs (the whole bundle, with the default Softplus, is checked by ``test_eager_onnx_twins_parity``)."""
+    import onnxruntime as ort
+
+    from closet.export.build import DecodeGraph, EncodeGraph, export_copy, write_decode_onnx
     from closet.model.network.decoder import make_activation
 
-    body = load_body_model("anny-10pc")
+    body = small_body
     torch.manual_seed(SEED)
     model = ClosetModel(ClosetConfig.small(decoder_activation=act), body.rest_vertices, body.faces).eval()
     acts = {type(m) for m in model.pose_decoder.modules()}
     assert type(make_activation(act)) in acts and torch.nn.Softplus not in acts
-    path = export_bundle(model, body, tmp_path / act, outfit=act, num_points=400, seed=1, program=False)
-    bundle = load_bundle(path)
-    v, A = bundle.pose_to_body(SMPLXPose.zeros(1))
-    pts, _ = bundle.clothe(v, A)
-    fi, b = query_points(model.template, model.faces, 400, seed=1)
-    with torch.no_grad():  # zero pose: the canonical frame is a shift by the rest pelvis
-        j0 = body.rest_joints[0]
-        out = model(torch.as_tensor(v) - j0, body.vertex_frames(torch.as_tensor(A)), torch.zeros(1, dtype=torch.long), fi, b)
-    np.testing.assert_allclose(pts, (out["points"] + j0).numpy(), atol=1e-4)
+    with torch.no_grad():  # non-trivial decoder outputs, so the parity check means something
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    n = 400
+    fi, b = query_points(model.template, model.faces, n, seed=1)
+    graph = export_copy(model)
+    encode = EncodeGraph(graph, body.weights, body.rest_joints[0]).eval()
+    with torch.no_grad():
+        out = body.forward_smplx(*_random_pose(body, 2, SEED + 11))
+        feats, root = encode(out.vertices, out.joint_transforms)
+        eager = _eager_world(model, body, out, fi, b)
+    write_decode_onnx(DecodeGraph(graph, fi, b, 0, fold_at_load=True).eval(), (feats, root, torch.arange(257)),
+                      tmp_path / "decode.onnx")
+    sess = ort.InferenceSession(str(tmp_path / "decode.onnx"), providers=["CPUExecutionProvider"])
+    for batch in (1, 2):  # batch and point count differ from the traced example's
+        pts, nrm = sess.run(None, {"vertex_features": feats[:batch].numpy(), "root": root[:batch].numpy(),
+                                   "point_index": np.arange(n)})
+        assert pts.shape == nrm.shape == (batch, n, 3)
+        assert np.abs(pts - eager["points"][:batch].numpy()).max() <= 1e-4, f"{act}, seed {SEED}"
+        assert np.abs(nrm - eager["normals"][:batch].numpy()).max() <= 1e-3, f"{act}, seed {SEED}"
     with pytest.raises(ValueError, match="unknown activation"):
         ClosetModel(ClosetConfig.small(decoder_activation="tanh"), body.rest_vertices, body.faces)
 
@@ -251,3 +271,39 @@ def test_encode_decode_halves_equal_the_whole_network(overrides):
             idx = torch.randperm(700)[:300]
             p, n = dec(feats, root, idx)
             assert torch.allclose(p, ref[0][:, idx], atol=2e-6) and torch.allclose(n, ref[1][:, idx], atol=2e-5)
+
+
+def test_the_op_registry_is_shared_and_changes_nothing(monkeypatch):
+    """``onnx_model`` builds onnxscript's op registry once per process (private API: ``_shared_op_registry``).
+    The copies it hands out are independent, the exporter's own ``from_torchlib`` is back after each export,
+    and a graph exported with the shared registry is byte for byte the one exported without it."""
+    import contextlib
+
+    from closet.export import build
+
+    class Tiny(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b, self.act = torch.nn.Linear(4, 8), torch.nn.Linear(8, 3), build.GraphSoftplus()
+
+        def forward(self, x):
+            return self.b(self.act(self.a(x))).softmax(-1)
+
+    torch.manual_seed(SEED)
+    ep = build.export_program(Tiny().eval(), (torch.randn(2, 4),), ({0: build.BATCH},))
+    shared = [build.onnx_model(ep, ["x"], ["y"]).SerializeToString() for _ in range(2)]
+    try:
+        from torch.onnx._internal.exporter._registration import ONNXRegistry
+    except ImportError:  # the private API is gone: exports run unshared (the bytes are compared below)
+        ONNXRegistry = None
+    if ONNXRegistry is not None and "from_torchlib" in ONNXRegistry.__dict__:
+        original = ONNXRegistry.__dict__["from_torchlib"]
+        assert build._OP_REGISTRIES, "the registry was not shared"
+        with build._shared_op_registry():
+            r1, r2 = ONNXRegistry.from_torchlib(opset_version=OPSET), ONNXRegistry().from_torchlib(OPSET)
+            assert r1 is not r2 and r1.functions is not r2.functions and r1.functions == r2.functions
+            assert r1.opset_version == OPSET
+        assert ONNXRegistry.__dict__["from_torchlib"] is original
+    monkeypatch.setattr(build, "_shared_op_registry", contextlib.nullcontext)
+    alone = build.onnx_model(ep, ["x"], ["y"]).SerializeToString()
+    assert shared[0] == shared[1] == alone

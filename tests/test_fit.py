@@ -18,13 +18,14 @@ from closet.model.train.trainer import TrainConfig, Trainer
 
 @pytest.fixture(scope="module")
 def trained(small_body, tmp_path_factory):
-    """A small network trained on two outfits: the body pushed out by 1 cm and by 4 cm."""
+    """A small network trained on two outfits: the body pushed out by 1 cm and by 4 cm. On one torch thread, like
+    the rest of the suite (conftest.py): two OpenMP threads on a shared 2-core machine made a step 10x slower."""
     a, b = offset_frames(small_body, 4, seed=0, offset=0.01), offset_frames(small_body, 4, seed=1, offset=0.04)
     frames = {k: (torch.cat([a[k], b[k]]) if torch.is_tensor(a[k]) else a[k] + b[k]) for k in a}
     frames["outfit"] = torch.tensor([0] * 4 + [1] * 4)
     cfg = TrainConfig(out_dir=str(tmp_path_factory.mktemp("fit") / "run"), outfits=["tight", "loose"], network="small",
                       epochs=40, batch_size=2, lr=3e-3, lr_codes=3e-3, query_points=1500, scan_points=1500,
-                      save_every=40, seed=0, body="anny-10pc")
+                      save_every=40, seed=0, body="anny-10pc", threads=1)
     tr = Trainer(cfg, frames=frames, body=small_body, progress=False)
     tr.fit()
     return tr.model.eval()
@@ -45,7 +46,8 @@ def _chamfer(model, code, frames):
 def test_fit_recovers_an_outfit_with_the_network_frozen(trained, small_body, tmp_path):
     target = offset_frames(small_body, 2, seed=5, offset=0.04)  # unseen poses of the loose outfit
     before = {k: v.clone() for k, v in trained.state_dict().items()}
-    code, history = fit_garment_code(trained, target, FitConfig(steps=80, lr=3e-2, query_points=1500, scan_points=1500))
+    cfg = FitConfig(steps=80, lr=3e-2, query_points=1500, scan_points=1500, threads=1)  # one thread: see `trained`
+    code, history = fit_garment_code(trained, target, cfg)
     assert all(torch.equal(v, trained.state_dict()[k]) for k, v in before.items())  # frozen, untouched
     assert all(p.requires_grad for p in trained.parameters()) and not trained.training
     assert code.shape == (small_body.num_vertices, trained.config.code_dim) and len(history) == 80
@@ -54,7 +56,7 @@ def test_fit_recovers_an_outfit_with_the_network_frozen(trained, small_body, tmp
     tight, loose = (_chamfer(trained, trained.garment_codes[i].detach(), target) for i in (0, 1))
     assert fitted < 0.5 * initial and fitted < tight  # the fit finds the loose outfit, not the tight one
     assert fitted < 1.5 * loose
-    again, _ = fit_garment_code(trained, target, FitConfig(steps=80, lr=3e-2, query_points=1500, scan_points=1500))
+    again, _ = fit_garment_code(trained, target, cfg)
     assert torch.equal(code, again)  # seeded: deterministic
     from closet.export.build import export_bundle
 

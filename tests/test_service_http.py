@@ -1,5 +1,5 @@
 """The REST service end to end: a real uvicorn server on loopback (a thread of this process) serving a real
-(untrained, random-weight) test bundle, spoken to over HTTP with httpx."""
+test bundle (the small network, briefly trained: ``bundle_fixtures``), spoken to over HTTP with httpx."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
+from bundle_fixtures import OUTFIT, shared_bundle
 
 from closet.export.bundle import load_bundle
 from closet.model.body.pose import parse_pose, parse_pose_batch, preset_poses
@@ -28,19 +29,14 @@ from closet.service.settings import ApiKey, Settings
 from closet.service.validation import ClotheInput
 from closet.service.work import ClotheJob, ClotheResult
 
-OUTFIT = "test"
 CLOTHE = f"/v1/outfits/{OUTFIT}/clothe"
 KiB = 1024
 
 
 def service_bundle_dir(tmp_path_factory):
-    """One test bundle per session (shared by the service test modules)."""
-    from closet.export.fixtures import build_test_bundle
-
-    path = tmp_path_factory.getbasetemp() / "service-bundle" / OUTFIT
-    if not (path / "manifest.json").is_file():
-        build_test_bundle(path, outfit=OUTFIT)
-    return path
+    """The session's one test bundle (``bundle_fixtures``; shared by the service, export and canonical-frame
+    test modules: it is exported once)."""
+    return shared_bundle(tmp_path_factory).path
 
 
 class LiveServer:

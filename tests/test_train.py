@@ -21,6 +21,7 @@ def _cfg(tmp_path, **kw):
 
 def test_loss_falls_and_outputs_written(tmp_path, small_body):
     frames = tiny_frames(small_body)
+    # the trainer's default 2 threads: on 1 the network ends just short of the body below (19.45 vs 19.21e-4 m^2)
     tr = Trainer(_cfg(tmp_path, epochs=20), frames=frames, body=small_body, progress=False)
     hist = tr.fit()
     first, last = hist[0]["chamfer"], min(h["chamfer"] for h in hist[-3:])
@@ -47,12 +48,13 @@ def test_loss_falls_and_outputs_written(tmp_path, small_body):
 
 def test_training_is_deterministic_and_resumable(tmp_path, small_body):
     frames = tiny_frames(small_body)
-    a = Trainer(_cfg(tmp_path / "a", epochs=4, save_every=2), frames=frames, body=small_body, progress=False).fit()
-    b = Trainer(_cfg(tmp_path / "b", epochs=4, save_every=2), frames=frames, body=small_body, progress=False).fit()
+    kw = dict(epochs=4, save_every=2, threads=1)  # one torch thread, like the rest of the suite (conftest.py)
+    a = Trainer(_cfg(tmp_path / "a", **kw), frames=frames, body=small_body, progress=False).fit()
+    b = Trainer(_cfg(tmp_path / "b", **kw), frames=frames, body=small_body, progress=False).fit()
     assert [h["total"] for h in a] == [h["total"] for h in b]
-    c = Trainer(_cfg(tmp_path / "c", epochs=4, save_every=2), frames=frames, body=small_body, progress=False)
+    c = Trainer(_cfg(tmp_path / "c", **kw), frames=frames, body=small_body, progress=False)
     c.fit(epochs=2)
-    d = Trainer(_cfg(tmp_path / "c", epochs=4, save_every=2), frames=frames, body=small_body, progress=False)
+    d = Trainer(_cfg(tmp_path / "c", **kw), frames=frames, body=small_body, progress=False)
     d.resume(tmp_path / "c" / "run" / "last.pt")
     assert d.epoch == 2
     hist = d.fit()
