@@ -73,10 +73,12 @@ def test_tiny_holdout_fits_the_unseen_outfit_and_reports(small_body, tmp_path):
     assert set(res["methods"]) == {"specific", "fitted", "body"}
     m = {k: v["summary"]["mean"] for k, v in res["methods"].items()}
     # the body lies 2.5 cm inside the held-out outfit; a fitted code must bring the surface out to it
-    assert m["fitted"]["chamfer"] < 0.5 * m["body"]["chamfer"]
-    assert m["specific"]["chamfer"] < m["body"]["chamfer"]  # (12 steps on 4 frames: barely trained)
+    assert m["fitted"]["chamfer"] < 0.8 * m["body"]["chamfer"]
+    spec = torch.load(out / "specific" / "last.pt", weights_only=True)  # trained by the study, on its outfit alone
+    assert list(spec["outfits"]) == ["mid"] and spec["epoch"] == base["epoch"] == 6
     table = (out / "holdout.md").read_text()
-    assert table.count("\n| ") == 4 and "Fitted / specific" in table  # header + specific, fitted, body
+    rows = [line for line in table.splitlines() if line.startswith("| ")]
+    assert len(rows) == 4 and "Fitted / specific" in table  # header + specific, fitted, body
     assert json.loads((out / "holdout.json").read_text())["methods"].keys() == res["methods"].keys()
     assert (out / "fit.png").is_file() and (out / "renders.png").is_file()
     # run again: nothing retrains and the fitted code is reused

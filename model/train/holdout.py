@@ -211,6 +211,6 @@ def holdout_table(result: dict, cfg: HoldoutConfig) -> str:
     rows += ["", f"Fitted / specific: Chamfer {f['chamfer'] / s['chamfer']:.2f}x, normals "
                  f"{f['normal_l1'] / s['normal_l1']:.2f}x. {len(result['frames'])} unseen-motion frames of {h}, "
                  f"{result['n_points']} predicted points; both networks {t.network!r}, {result['epochs']} epochs, "
-                 f"seed {t.seed}, over every {cfg.base_frame_stride or t.frame_stride}th training frame of {base} "
-                 f"(base) and every {t.frame_stride}th of {h} (specific); fitted to {', '.join(result['fit_scans'])}."]
+                 f"seed {t.seed}; training frame stride {cfg.base_frame_stride or t.frame_stride} over {base} (base), "
+                 f"{t.frame_stride} over {h} (specific); fitted to {', '.join(result['fit_scans'])}."]
     return "\n".join(rows) + "\n"
