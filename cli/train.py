@@ -63,14 +63,14 @@ def evaluate(
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
 ) -> None:
     """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines."""
+    from closet.model.train.evaluate import baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
-    from closet.model.train.evaluate import markdown_table, render_predictions, write_results
     from closet.model.train.trainer import load_checkpoint_model, load_frames
 
     model, ck, body = load_checkpoint_model(checkpoint)
     outfits = list(ck["outfits"])
     frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
-    garments, transforms = _baseline_inputs(data, outfits, frames, body)
+    garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms)
     out = out or checkpoint.parent / "eval"
     write_results(res, out)
@@ -78,21 +78,6 @@ def evaluate(
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
     typer.echo(markdown_table(res))
     typer.echo(f"written to {out}")
-
-
-def _baseline_inputs(root, outfits, frames, body):
-    """Rest garments and joint transforms for the skinned-template baseline, when the dataset has them."""
-    try:
-        from closet.model.data.packed import load_garment, load_joint_transforms
-    except ImportError:
-        return None, None
-    garments = {}
-    for o in outfits:
-        g = load_garment(root, o)
-        if g is None:
-            return None, None
-        garments[o] = g
-    return garments, load_joint_transforms(root, frames["names"], body)
 
 
 def export(

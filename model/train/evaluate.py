@@ -61,6 +61,21 @@ def skinned_template(garment, body_verts: torch.Tensor, body_faces, joint_transf
     return np.stack(pts), np.stack(nrm)
 
 
+def baseline_inputs(root, outfits: list[str], names: list[str], body):
+    """Rest garments ``{outfit: (rest, faces, weights, cover_distance)}`` and joint transforms ``(N,J,4,4)`` of
+    the test frames ``names`` for the skinned-template baseline; ``(None, None)`` when the dataset has no rest
+    garments (real ReSynth/CAPE folders)."""
+    from ..data.packed import load_garment, load_joint_transforms
+
+    garments = {}
+    for o in outfits:
+        g = load_garment(root, o)
+        if g is None:
+            return None, None
+        garments[o] = g
+    return garments, load_joint_transforms(root, names, body)
+
+
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
              garments: dict | None = None, joint_transforms: torch.Tensor | None = None) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config import check_fields
 from ..ops.canonical import canonical_body, to_canonical
 from .losses import LossWeights, closet_loss, subsample_scan
 from .trainer import common_scan_subset, plot_curves
@@ -40,6 +41,14 @@ class FitConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FitConfig:
+        d = dict(d)
+        check_fields(cls, d, "fit settings")
+        if isinstance(d.get("loss"), dict):
+            d["loss"] = LossWeights(**d["loss"])
+        return cls(**d)
 
 
 def fit_garment_code(model, frames: dict, cfg: FitConfig | None = None, progress: bool = False

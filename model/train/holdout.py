@@ -87,13 +87,7 @@ class HoldoutConfig:
         if isinstance(d.get("train"), dict):
             d["train"] = TrainConfig.from_dict(d["train"])
         if isinstance(d.get("fit"), dict):
-            fit = dict(d["fit"])
-            check_fields(FitConfig, fit, "fit settings")
-            if isinstance(fit.get("loss"), dict):
-                from .losses import LossWeights
-
-                fit["loss"] = LossWeights(**fit["loss"])
-            d["fit"] = FitConfig(**fit)
+            d["fit"] = FitConfig.from_dict(d["fit"])
         return cls(**d)
 
 
@@ -117,7 +111,7 @@ def run_holdout(cfg: HoldoutConfig, body=None, frame_source: FrameSource | None 
     ``frame_source`` supplies frames (tests pass in-memory ones); by default they are loaded from
     ``cfg.train.data_root`` with :func:`load_frames`, test frames in their own outfit order."""
     from ..body import load_body_model
-    from .evaluate import evaluate, render_rows
+    from .evaluate import baseline_inputs, evaluate, render_rows
 
     t = cfg.train
     out = Path(cfg.out_dir)
@@ -163,12 +157,7 @@ def run_holdout(cfg: HoldoutConfig, body=None, frame_source: FrameSource | None 
     fitted = with_garment_code(base, code)
 
     test = frame_source([cfg.holdout], "test", cfg.eval_max_frames, cfg.eval_stride)
-    garments = transforms = None
-    if from_disk and Path(t.data_root, cfg.holdout, "garment.npz").is_file():
-        from ..data.packed import load_garment, load_joint_transforms
-
-        garments = {cfg.holdout: load_garment(t.data_root, cfg.holdout)}
-        transforms = load_joint_transforms(t.data_root, test["names"], body)
+    garments, transforms = baseline_inputs(t.data_root, [cfg.holdout], test["names"], body) if from_disk else (None, None)
     with torch.no_grad():
         res_spec = evaluate(specific, body, test, [cfg.holdout], cfg.eval_points, garments, transforms)
         res_fit = evaluate(fitted, body, test, [cfg.holdout], cfg.eval_points)
