@@ -25,6 +25,7 @@ def train(
     max_frames: int = typer.Option(None, help="Use only the first N training frames per outfit."),
     frame_stride: int = typer.Option(None, help="Use every k-th training frame."),
     lr_codes: float = typer.Option(None, help="Garment-code learning rate (POP: 5e-4)."),
+    lr_schedule: str = typer.Option(None, help="'constant' (paper) or 'cosine' (decays both rates to lr_final x)."),
     seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
 ) -> None:
@@ -32,15 +33,12 @@ def train(
     from closet.model.train.trainer import TrainConfig, Trainer
 
     d = json.loads(config.read_text()) if config else {}
-    cfg = TrainConfig.from_dict(d)
     flags = dict(data_root=None if data is None else str(data), outfits=list(outfit) if outfit else None,
                  out_dir=None if out is None else str(out), body=body, network=network, epochs=epochs,
                  batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
-                 frame_stride=frame_stride, lr_codes=lr_codes, seed=seed)
-    for k, v in flags.items():
-        if v is not None:
-            setattr(cfg, k, v)
+                 frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed)
     try:
+        cfg = TrainConfig.from_dict({**d, **{k: v for k, v in flags.items() if v is not None}})
         trainer = Trainer(cfg)
     except (ValueError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc)) from None

@@ -44,7 +44,7 @@ from torch import nn
 
 from ..model.body.frozen_format import save_frozen
 from ..model.data.ply import write_ply_points
-from ..model.ops.canonical import canonical_body, points_to_world
+from ..model.ops.canonical import WORLD_UP, canonical_body, gravity_direction, points_to_world
 from ..model.ops.lbs import vertex_rotations
 from ..model.ops.sampling import interpolate, sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
@@ -64,12 +64,20 @@ def decode_dims() -> tuple[dict, ...]:
     return {0: BATCH}, {0: BATCH}, {0: POINTS}
 
 
-def canonical_manifest(rest_root, root_name: str) -> dict:
-    """The manifest's record of the canonical frame baked into ``clothe`` (see ``closet.model.ops.canonical``)."""
-    return {"root_joint": root_name, "rest_root": [float(x) for x in rest_root],
-            "description": "clothe removes the root joint's rotation and position (x_can = R^T (x - o), R the "
-                           "root's world rotation, o its posed position) before the network and puts them back on "
-                           "the points and normals; clothing moves rigidly with the body, gravity is not seen"}
+def canonical_manifest(rest_root, root_name: str, gravity: bool = False) -> dict:
+    """The manifest's record of the canonical frame baked into ``clothe`` (see ``closet.model.ops.canonical``);
+    ``gravity``: whether the network also sees the world's down direction in that frame."""
+    out = {"root_joint": root_name, "rest_root": [float(x) for x in rest_root],
+           "description": "clothe removes the root joint's rotation and position (x_can = R^T (x - o), R the "
+                          "root's world rotation, o its posed position) before the network and puts them back on "
+                          "the points and normals; clothing moves rigidly with the body, gravity is not seen"}
+    if gravity:
+        out["gravity_up"] = list(WORLD_UP)
+        out["description"] = ("clothe removes the root joint's rotation and position (x_can = R^T (x - o)) before the "
+                              "network and puts them back on the points and normals; the network also sees the world's "
+                              "down direction R^T (-up), up = gravity_up: clothing moves rigidly with the body under "
+                              "turns about the up axis and translations, and drapes anew when the body tilts")
+    return out
 
 
 class GraphSoftplus(nn.Module):
@@ -91,11 +99,17 @@ def graph_activations_(module: nn.Module) -> nn.Module:
     return module
 
 
+def _gravity(model, rotation: torch.Tensor) -> torch.Tensor | None:
+    """The down direction in the canonical frame ``(B, 3)`` for a ``gravity_input`` network, else None: read
+    off the root rotation inside the graph, so the graphs' inputs are the same either way."""
+    return gravity_direction(rotation) if model.config.gravity_input else None
+
+
 def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, phi_g, r_g, n_g, face_idx, bary):
     """The network on a posed world-space body: canonicalise (:mod:`closet.model.ops.canonical`), run the
     pose branch, and move the canonical points and normals back to the body's world frame."""
     v, A, R, o = canonical_body(body_vertices, joint_transforms, rest_root)
-    out = model.pose_branch(v, vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary)
+    out = model.pose_branch(v, vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary, _gravity(model, R))
     return points_to_world(out["points"], out["normals"], R, o)
 
 
@@ -143,7 +157,7 @@ class EncodeGraph(nn.Module):
 
     def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor):
         v, A, R, o = canonical_body(body_vertices, joint_transforms, self.rest_root)
-        parts = [self.model.encode_pose(v), vertex_rotations(self.weights, A).flatten(-2), v]
+        parts = [self.model.encode_pose(v, _gravity(self.model, R)), vertex_rotations(self.weights, A).flatten(-2), v]
         prior = self.model.posed_prior_vertices(v)
         if prior is not None:
             parts.append(prior)
@@ -577,7 +591,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
                   "order": "fixed stratified surface samples in a seeded random order: any prefix is an even subset"},
         "units": "metres",
         "frame": FRAME_NOTE,
-        "canonical": canonical_manifest(body.rest_joints[0], body.joint_names[0]),
+        "canonical": canonical_manifest(body.rest_joints[0], body.joint_names[0], model.config.gravity_input),
         "network": {"config": model.config.to_dict() if hasattr(model.config, "to_dict") else {},
                     "parameters": model.parameter_summary() if hasattr(model, "parameter_summary") else {}},
         "graphs": {

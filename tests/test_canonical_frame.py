@@ -32,10 +32,15 @@ NORMAL_TOL = 1e-4
 _pose = random_pose  # the session bundle trains on the same distribution of poses
 
 
-def _rigid(rng: np.random.Generator, max_t: float) -> np.ndarray:
-    """A random rigid motion (any rotation axis, translation up to ``max_t`` m per axis) as float64 (4,4)."""
+def _rigid(rng: np.random.Generator, max_t: float, up=None) -> np.ndarray:
+    """A random rigid motion (translation up to ``max_t`` m per axis) as float64 (4,4): about any rotation axis,
+    or, with ``up`` (a bundle whose network sees gravity: it is rigid only under turns about that axis),
+    about ``up``."""
     M = np.eye(4)
-    M[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    if up is None:
+        M[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    else:
+        M[:3, :3] = Rotation.from_rotvec(np.asarray(up, np.float64) * rng.uniform(-np.pi, np.pi)).as_matrix()
     M[:3, 3] = rng.uniform(-max_t, max_t, 3)
     return M
 
@@ -51,7 +56,8 @@ def _unmove(v2: np.ndarray, M: np.ndarray) -> np.ndarray:
     return ((v2.astype(np.float64) - M[:3, 3]) @ M[:3, :3]).astype(np.float32)
 
 
-def check_rigid(clothe, v: np.ndarray, A: np.ndarray, rng: np.random.Generator, trials: int = 3, max_t: float = 10.0):
+def check_rigid(clothe, v: np.ndarray, A: np.ndarray, rng: np.random.Generator, trials: int = 3, max_t: float = 10.0,
+                up=None):
     """``clothe(M body) == M clothe(body)`` for random rigid ``M``: points within 0.1 mm, normals within
     1e-4. Float32 inputs metres from the origin carry ~1e-6 m of rounding, which tilts the normals of the
     smallest triangles by more than 1e-4 however exact the graph is; so the normal bound is
@@ -60,7 +66,7 @@ def check_rigid(clothe, v: np.ndarray, A: np.ndarray, rng: np.random.Generator, 
     P, N = clothe(v, A)
     worst = [0.0, 0.0]
     for _ in range(trials):
-        M = _rigid(rng, max_t)
+        M = _rigid(rng, max_t, up)
         v2, A2 = _move(v, A, M)
         P2, N2 = clothe(v2, A2)
         dp = np.abs(P2 - (P.astype(np.float64) @ M[:3, :3].T + M[:3, 3])).max()
@@ -263,10 +269,15 @@ def default_bundle():
     return load_bundle(DEFAULT_BUNDLE)
 
 
+def _up(bundle):
+    """The up axis of a bundle whose network sees gravity (rigid only under turns about it), else None."""
+    return bundle.manifest["canonical"].get("gravity_up")
+
+
 def test_default_bundle_moves_rigidly(default_bundle):
     rng = np.random.default_rng(SEED + 5)
     v, A = default_bundle.pose_to_body(_pose(rng))
-    check_rigid(lambda v, A: default_bundle.clothe(v, A, 20_000), v, A, rng, trials=2)
+    check_rigid(lambda v, A: default_bundle.clothe(v, A, 20_000), v, A, rng, trials=2, up=_up(default_bundle))
 
 
 def test_default_bundle_moves_rigidly_over_http(default_bundle):
@@ -289,7 +300,7 @@ def test_default_bundle_moves_rigidly_over_http(default_bundle):
         P, N = clothe_pose(pose)
         pelvis = np.asarray(default_bundle.manifest["canonical"]["rest_root"]) + tr  # SMPL-X: transl moves the pelvis
         for _ in range(2):
-            M = _rigid(rng, 10.0)
+            M = _rigid(rng, 10.0, _up(default_bundle))
             R_new = M[:3, :3] @ Rotation.from_rotvec(go).as_matrix()
             p_new = M[:3, :3] @ pelvis + M[:3, 3]  # where the pelvis goes; the root turns about it
             moved = dict(pose, global_orient=Rotation.from_matrix(R_new).as_rotvec().tolist(), transl=(tr + p_new - pelvis).tolist())
@@ -308,4 +319,4 @@ def test_default_bundle_moves_rigidly_over_http(default_bundle):
                 return z["points"][None] if z["points"].ndim == 2 else z["points"], \
                     z["normals"][None] if z["normals"].ndim == 2 else z["normals"]
 
-        check_rigid(clothe_vertices, v, A, rng, trials=2)
+        check_rigid(clothe_vertices, v, A, rng, trials=2, up=_up(default_bundle))

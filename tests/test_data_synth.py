@@ -143,6 +143,34 @@ def test_cloth_is_pose_dependent(body, garments, stepping, skirt_solve):
     assert st_step["dist_mean"] > 1.5 * st_rest["dist_mean"], (st_rest, st_step)
 
 
+def test_cloth_hem_falls_within_a_few_frames(body, garments):
+    """A skirt left sticking out behind a standing body (as after getting up from the floor) hangs again
+    within a few frames with the equilibrium test (``settle_tol``: up to ``max_substeps`` substeps, about 11 cm
+    of fall, per frame); with the fixed two substeps its hem falls at most ``2 g h^2`` (5 mm) per frame, so the
+    shape depends on the motion's history for seconds."""
+    from scipy.spatial.transform import Rotation
+
+    g = garments["skirt"]
+    T = 5
+    with torch.no_grad():
+        so = body.forward_pose(SMPLXPose.zeros(T))
+    v, A = so.vertices, so.joint_transforms
+    settled = ClothSolver(g, body.faces, ClothConfig()).solve_sequence(v[:1], A[:1])[0][0]
+    top = settled[:, 1].max()
+    pivot = settled[settled[:, 1] > top - 0.02].mean(0)  # the waistband
+    R = torch.as_tensor(Rotation.from_rotvec([-1.3, 0.0, 0.0]).as_matrix(), dtype=settled.dtype)  # swung back
+    swung = (settled - pivot) @ R.T + pivot
+    hem = {}
+    for tol in (0.0, ClothConfig().settle_tol):
+        x, info = ClothSolver(g, body.faces, ClothConfig(settle_tol=tol)).solve_sequence(v, A, init=(swung, A[0]))
+        hem[tol] = ([round(float(f[:, 1].min()), 3) for f in x], [i["substeps"] for i in info])
+    low = float(settled[:, 1].min())
+    (fixed, n_fixed), (settle, n_settle) = hem[0.0], hem[ClothConfig().settle_tol]
+    assert set(n_fixed) == {ClothConfig().substeps} and max(n_settle) > ClothConfig().substeps
+    assert settle[-1] - low < 0.03, (hem, low)  # hanging: within 3 cm of the settled hem
+    assert fixed[-1] - low > 0.1, (hem, low)  # still sticking out
+
+
 def test_reskin_warm_start_is_exact_for_rigid_motion(body, garments):
     solver = ClothSolver(garments["trousers"], body.faces)
     p = SMPLXPose.zeros(2)

@@ -132,6 +132,14 @@ class BodyModel(torch.nn.Module):
         ``(B,J,3,3)`` rotations in this model's joint order."""
         raise NotImplementedError
 
+    def root_rotation(self, global_orient: torch.Tensor) -> torch.Tensor:
+        """The root joint's world rotation ``(B, 3, 3)`` for SMPL-X ``global_orient (B, 3)``: the rotation of
+        the root's rest-to-posed transform (the canonical frame's, :func:`closet.model.ops.canonical.root_frame`),
+        which depends on no other joint."""
+        B = global_orient.shape[0]
+        z3, z15 = global_orient.new_zeros(B, 3), global_orient.new_zeros(B, 15, 3)
+        return self.smplx_to_pose(global_orient, global_orient.new_zeros(B, 21, 3), z15, z15, z3, z3, z3)[:, 0]
+
     def forward_smplx(
         self,
         global_orient: torch.Tensor,

@@ -17,6 +17,13 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
    rounds, and every round picks the nearest of those); a vertex closer than ``thickness`` to the
    tangent plane there (or behind it) is pushed out along the normal.
 
+A frame runs ``substeps`` substeps and then, while one substep still moves the 99th percentile of the free
+vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-static step moves cloth by at
+most ``g h^2`` (2.7 mm at 60 substeps/s), so without this a garment far from equilibrium (a skirt left
+spread out behind a body that gets up from the floor) takes seconds of frames to fall and the shape
+depends on the motion's history, which no pose-conditioned model can learn. With it such a garment
+falls up to about 11 cm per frame; a frame near equilibrium stops after its ``substeps`` as before.
+
 Deterministic: no RNG; scatter sums are ``index_add_`` on the CPU, a fixed order.
 """
 
@@ -44,6 +51,12 @@ class ClothConfig:
     substeps: int = 2
     iterations: int = 16
     settle_substeps: int = 20
+    #: equilibrium test: after the frame's ``substeps``, more substeps run (up to ``max_substeps`` in all) while
+    #: the 99th percentile of the free vertices' movement over one substep exceeds this (metres); 0 disables.
+    #: Without it a garment far from equilibrium (a skirt left behind a body getting up from the floor) falls
+    #: at most ``g h^2`` per substep, about 5 mm per frame, and the shape depends on the motion's history.
+    settle_tol: float = 1.5e-3
+    max_substeps: int = 40
     gravity: float = 9.81
     thickness: float = 0.005
     collision_radius: float = 0.08
@@ -227,8 +240,11 @@ class ClothSolver:
         self._ops = ops
         return ops
 
-    def relax(self, x: torch.Tensor, body: PosedBody, substeps: int) -> torch.Tensor:
-        """Relax ``x (N,3)`` against ``body`` for ``substeps`` substeps; returns the new positions."""
+    def relax(self, x: torch.Tensor, body: PosedBody, substeps: int, max_substeps: int | None = None,
+              tol: float = 0.0) -> tuple[torch.Tensor, int]:
+        """Relax ``x (N,3)`` against ``body`` for ``substeps`` substeps, then, with ``tol > 0``, more (up to
+        ``max_substeps`` in all) until one substep moves the 99th percentile of the free vertices less than
+        ``tol`` metres. Returns the new positions and the substeps run."""
         cfg = self.cfg
         x = x.clone()
         h = 1.0 / (cfg.fps * cfg.substeps)
@@ -243,7 +259,10 @@ class ClothSolver:
         one = torch.ones(3, dtype=x.dtype)
         thick, rad2 = cfg.thickness, cfg.collision_radius**2
         anchor_pos = targets[self.tether_anchor] if targets is not None else None
-        for _ in range(substeps):
+        limit = substeps if (tol <= 0 or max_substeps is None) else max(substeps, int(max_substeps))
+        moving = self.free.bool()
+        done = 0
+        while done < limit:
             x_start = x.clone()
             x[:, 1] -= gdy * free[:, 0]
             lam_b = torch.zeros_like(self.bend_len)
@@ -298,7 +317,11 @@ class ClothSolver:
                     x -= slide * (cfg.friction * (act[:, None] & self.free[:, None]).to(x.dtype))
             if targets is not None and self.hard_pins:
                 x[self.pins] = targets
-        return x
+            done += 1
+            if done >= substeps and tol > 0 and done < limit and bool(moving.any()):
+                if float(torch.quantile((x - x_start)[moving].norm(dim=1), 0.99)) < tol:
+                    break
+        return x, done
 
     def solve_sequence(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor,
                        init: tuple[torch.Tensor, torch.Tensor] | None = None, callback=None,
@@ -342,11 +365,13 @@ class ClothSolver:
                     x = self.skinned(A)
                 else:
                     x = self.reskin(x, A_prev, A)
-                x = self.relax(x, body, cfg.settle_substeps if first else cfg.substeps)
+                x, n_sub = self.relax(x, body, cfg.settle_substeps if first else cfg.substeps,
+                                      max(cfg.max_substeps, cfg.settle_substeps), cfg.settle_tol)
                 first = False
                 A_prev = A
                 out[t] = x
-                info.append({"seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0})
+                info.append({"seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+                             "substeps": n_sub})
                 if callback is not None:
                     callback(t, x)
         return out, info

@@ -127,6 +127,7 @@ class ClosetConfig:
     pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
     encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation) | "uv" (the POP baseline)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
+    gravity_input: bool = False  #: also feed F_p the world's down direction in the canonical frame (ours; paper: off)
     frame_scale: float = 0.02  #: POP's local-displacement scale (metres per unit)
     level_points: tuple[int, ...] = PAPER_LEVEL_POINTS
     level_policy: str = "clamp"  #: how level sizes adapt to a small template: "clamp" | "scale"
@@ -213,7 +214,7 @@ class ClosetModel(nn.Module):
         self.register_buffer("faces", torch.as_tensor(faces).detach().long().clone())
         V = tv.shape[0]
         self.num_vertices = V
-        pose_in = 6 if c.pose_input_rest else 3
+        pose_in = 3 + (3 if c.pose_input_rest else 0) + (3 if c.gravity_input else 0)
         code_rows = V
         if c.encoder == "pointnet2":
             self.index = TemplateIndex(tv, c.level_points, c.radii, c.nsample, c.level_policy, c.ball_order)
@@ -289,12 +290,22 @@ class ClosetModel(nn.Module):
             return self.garment_encoder(code.transpose(1, 2).reshape(code.shape[0], -1, S, S))
         return self.garment_encoder(code)
 
-    def encode_pose(self, posed_verts: torch.Tensor) -> torch.Tensor:
+    def encode_pose(self, posed_verts: torch.Tensor, gravity: torch.Tensor | None = None) -> torch.Tensor:
         """Pose features on the template vertices ``(B, V, C_p)`` from posed vertices ``(B, V, 3)`` (Eq. 1);
-        for ``encoder="uv"``, the UNet over the posed body's UV position map, ``(B, C_p, S, S)``."""
+        for ``encoder="uv"``, the UNet over the posed body's UV position map, ``(B, C_p, S, S)``.
+
+        ``gravity (B, 3)``: the world's down direction in the canonical frame
+        (:func:`closet.model.ops.canonical.gravity_direction`), required exactly when ``gravity_input`` is on;
+        every vertex gets it as three more input channels."""
         x = posed_verts
         if self.config.pose_input_rest:
             x = torch.cat([x, self.template.expand_as(posed_verts)], -1)
+        if self.config.gravity_input:
+            if gravity is None:
+                raise ValueError("this network takes the gravity direction (gravity_input=True): pass gravity (B,3)")
+            x = torch.cat([x, gravity.to(x.dtype)[:, None, :].expand(-1, x.shape[1], -1)], -1)
+        elif gravity is not None:
+            raise ValueError("this network was trained without the gravity direction (gravity_input=False)")
         if self.uv_features:
             x = position_map(x, self.faces, self.map_pixel, self.map_face, self.map_bary, self.config.uv_size)
         return self.pose_encoder(x)
@@ -427,6 +438,7 @@ class ClosetModel(nn.Module):
         n_g: torch.Tensor,
         face_idx: torch.Tensor,
         bary: torch.Tensor,
+        gravity: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-pose part, given the garment branch's outputs at the same query points.
 
@@ -435,6 +447,7 @@ class ClosetModel(nn.Module):
             vtransf: ``(B, V, 3, 3)`` per-vertex local frames (``body.vertex_frames``).
             phi_g, r_g, n_g: from :meth:`garment_branch` (``(B, M, .)``; batch 1 broadcasts).
             face_idx ``(M,)``, bary ``(M, 3)``: the query points.
+            gravity: ``(B, 3)`` the down direction in the canonical frame, for a ``gravity_input`` network.
         Returns:
             ``points (B, M, 3)``, ``normals (B, M, 3)`` unit, ``r_g``, ``r_p``, ``r = r_g + r_p`` (local
             units), ``n_local``, ``offset = x - p^u`` and ``offset_p = T s r_p`` (metres, world axes; the
@@ -444,7 +457,7 @@ class ClosetModel(nn.Module):
         B = posed_verts.shape[0]
         s = self.config.frame_scale
         p_t = self.rest_points(face_idx, bary)
-        phi_p = self.features_at(self.encode_pose(posed_verts), face_idx, bary)
+        phi_p = self.features_at(self.encode_pose(posed_verts, gravity), face_idx, bary)
         phi_g = phi_g.expand(B, -1, -1)
         r_g = r_g.expand(B, -1, -1)
         n_g = n_g.expand(B, -1, -1)
@@ -478,11 +491,13 @@ class ClosetModel(nn.Module):
         outfit_idx: torch.Tensor,
         face_idx: torch.Tensor,
         bary: torch.Tensor,
+        gravity: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Full model: ``posed_verts (B,V,3)``, ``vtransf (B,V,3,3)``, ``outfit_idx (B,)``, query points
-        ``face_idx (M,)``, ``bary (M,3)`` -> the dict of :meth:`pose_branch`."""
+        ``face_idx (M,)``, ``bary (M,3)`` (and ``gravity (B,3)`` for a ``gravity_input`` network) -> the
+        dict of :meth:`pose_branch`."""
         g = self.garment_branch(outfit_idx, face_idx, bary)
-        return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary)
+        return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary, gravity)
 
     # ---- utilities -------------------------------------------------------------------------------------
     def garment_template_normals(self, n_g: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,11 @@
 POP's packed data and CloSET's network work in a body-centred frame: the pelvis (root joint) at the
 origin and the global orientation removed. A clothed body that moves rigidly (turns, walks, falls over)
 then looks the same to the network, and so does its clothing: the output moves rigidly with the body.
-The gravity direction is discarded with the root rotation, as in POP.
+The gravity direction is discarded with the root rotation, as in POP; a network that needs it (a skirt
+drapes differently on a body lying down) gets it back as an explicit input, :func:`gravity_direction`: the
+world's down direction in the canonical frame. That input is invariant to turning about the vertical axis
+and to translation, so clothing still moves rigidly with the body under those, and changes, as cloth does,
+when the body tilts against gravity.
 
 The root frame is read off the root joint's rest-to-posed transform ``A_0`` (rotation ``R = A_0[:3,:3]``)
 and the body's rest root joint ``j_0``: the root's posed position is ``o = A_0 [j_0; 1]``. The frame maps
@@ -27,7 +31,10 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["root_frame", "to_canonical", "to_world", "canonical_body", "points_to_world"]
+__all__ = ["root_frame", "to_canonical", "to_world", "canonical_body", "points_to_world", "gravity_direction", "WORLD_UP"]
+
+#: the world's up axis of the body models (SMPL-X and Anny: +Y)
+WORLD_UP = (0.0, 1.0, 0.0)
 
 
 def root_frame(joint_transforms: torch.Tensor, rest_root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,3 +97,12 @@ def points_to_world(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The network's canonical outputs back in the world: points ``(B, N, 3)`` moved, normals rotated."""
     return to_world(points, rotation, origin), to_world(normals, rotation)
+
+
+def gravity_direction(rotation: torch.Tensor, up: tuple[float, float, float] = WORLD_UP) -> torch.Tensor:
+    """The world's down direction in each body's canonical frame: ``R^T (-up)``, a unit vector ``(B, 3)``.
+
+    ``rotation (B, 3, 3)`` is the canonical-to-world rotation (:func:`root_frame`); ``up`` the world's up
+    axis (unit). Standing upright gives about ``(0, -1, 0)``, lying on the back about ``(0, 0, -1)``."""
+    down = -torch.as_tensor(up, dtype=rotation.dtype, device=rotation.device)
+    return down @ rotation  # row vector times R is R^T applied to it

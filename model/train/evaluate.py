@@ -22,15 +22,19 @@ import torch
 from ..ops.lbs import skin
 from ..ops.sampling import sample_fixed, surface_points
 from .metrics import chamfer_pop, summarize
+from .trainer import gravity_of
 
 
 @torch.no_grad()
-def predict(model, verts: torch.Tensor, vtransf: torch.Tensor, outfit_idx: int, face_idx, bary, chunk: int = 2):
-    """Model points/normals for frames ``(N,V,3)`` at fixed query points, in small batches: ``(N,M,3)`` x2."""
+def predict(model, verts: torch.Tensor, vtransf: torch.Tensor, outfit_idx: int, face_idx, bary, chunk: int = 2,
+            gravity: torch.Tensor | None = None):
+    """Model points/normals for frames ``(N,V,3)`` at fixed query points, in small batches: ``(N,M,3)`` x2.
+    ``gravity (N,3)`` for a ``gravity_input`` network."""
     pts, nrm = [], []
     for s in range(0, len(verts), chunk):
         v = verts[s: s + chunk]
-        out = model(v, vtransf[s: s + chunk], torch.full((len(v),), outfit_idx, dtype=torch.long), face_idx, bary)
+        g = None if gravity is None else gravity[s: s + chunk]
+        out = model(v, vtransf[s: s + chunk], torch.full((len(v),), outfit_idx, dtype=torch.long), face_idx, bary, g)
         pts.append(out["points"])
         nrm.append(out["normals"])
     return torch.cat(pts).numpy(), torch.cat(nrm).numpy()
@@ -97,7 +101,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         oid = int(frames["outfit"][i])
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
         lab = frames["scan_labels"][i].numpy() if "scan_labels" in frames else None
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b)
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b, gravity=gravity_of(model, frames, sl))
         methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         p, n = body_surface(body, frames["verts"][sl], body_fi, body_b)
         methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
@@ -114,14 +118,50 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
     return {
         "methods": {k: {"summary": summarize(v), "per_frame": v} for k, v in methods.items()},
         "outfits": by_outfit,
+        "motions": by_motion(methods, list(frames["names"])),
         "n_points": n_points,
         "frames": list(frames["names"]),
     }
 
 
+def motion_of(name: str) -> str:
+    """The motion clip of a frame id ``outfit/<clip>_<frame>``: ``"skirt/dance_b_0016"`` -> ``"skirt/dance_b"``."""
+    head, _, tail = name.rpartition("_")
+    return head if head and tail.isdigit() else name
+
+
+def by_motion(methods: dict[str, list], names: list[str]) -> dict:
+    """Summaries per test motion (``outfit/clip``): ``{motion: {"frames": n, "methods": {name: summary}}}``. One
+    motion can dominate a mean (a body lying on the floor), so the tables show them apart."""
+    clips = [motion_of(n) for n in names]
+    out = {}
+    for clip in dict.fromkeys(clips):
+        rows = [j for j, c in enumerate(clips) if c == clip]
+        out[clip] = {"frames": len(rows), "methods": {m: summarize([v[j] for j in rows]) for m, v in methods.items()}}
+    return out
+
+
+def motion_table(result: dict) -> list[str]:
+    """Markdown rows: Chamfer, normal and outlier means of every method per test motion."""
+    motions = result.get("motions") or {}
+    if not motions:
+        return []
+    names = list(result["methods"])
+    rows = ["| motion | frames | " + " | ".join(f"{m}: Chamfer / normal / outliers %" for m in names) + " |",
+            "|---|---|" + "---|" * len(names)]
+    for clip, o in motions.items():
+        cells = []
+        for m in names:
+            a = o["methods"][m]["mean"]
+            out = f" / {100 * a['outliers']:.1f}" if "outliers" in a else ""
+            cells.append(f"{a['chamfer']:.3f} / {a['normal_l1']:.3f}{out}")
+        rows.append(f"| {clip} | {o['frames']} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def markdown_table(result: dict) -> str:
-    """The summary as markdown (paper units; outliers in percent): one table over all frames, and one per
-    outfit when there are several."""
+    """The summary as markdown (paper units; outliers in percent): one table over all frames, one per
+    outfit when there are several, and the means per test motion."""
 
     def table(summaries: dict) -> list[str]:
         rows = ["| method | Chamfer mean (1e-4 m^2) | Chamfer max | normal mean (1e-1) | normal max | outliers > 3 cm (%) "
@@ -140,6 +180,9 @@ def markdown_table(result: dict) -> str:
     if len(outfits) > 1:
         for name, o in outfits.items():
             rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
+    per_motion = motion_table(result)
+    if per_motion:
+        rows += ["", "Per test motion (means; Chamfer 1e-4 m^2, normals 1e-1, outliers > 3 cm in %):", "", *per_motion]
     return "\n".join(rows) + f"\n\n{len(result['frames'])} unseen-motion frames, {result['n_points']} predicted points.\n"
 
 
@@ -162,7 +205,8 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
     for i in sel:
         images, titles = [], []
         sl = slice(int(i), int(i) + 1)
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b,
+                       gravity=gravity_of(model, frames, sl))
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
         for view in ("front", "side"):
             bounds = frame_bounds(p[0], gt, view=view)
@@ -187,7 +231,8 @@ def render_rows(models: dict, body, frames: dict, path: str | Path, n_points: in
     grid, titles = [], []
     for label, model in models.items():
         fi, b = model.fixed_queries(n_points)
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b)
+        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b,
+                       gravity=gravity_of(model, frames, sl))
         row, row_titles = [], []
         for view in ("front", "side"):
             bounds = frame_bounds(p[0], gt, view=view)

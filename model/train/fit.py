@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from ..config import check_fields
-from ..ops.canonical import canonical_body, to_canonical
+from ..ops.canonical import canonical_body, gravity_direction, to_canonical
 from .losses import LossWeights, closet_loss, subsample_scan
-from .trainer import common_scan_subset, plot_curves
+from .trainer import common_scan_subset, frame_gravity, gravity_of, plot_curves
 
 __all__ = ["FitConfig", "fit_garment_code", "load_scans", "with_garment_code"]
 
@@ -85,7 +85,8 @@ def fit_garment_code(model, frames: dict, cfg: FitConfig | None = None, progress
             full, full_n = frames["scan"][sl], frames["scan_n"][sl]
             scan, scan_n = subsample_scan(full, full_n, cfg.scan_points, g)
             gb = model.garment_branch(None, fi, b, code=code)
-            out = model.pose_branch(frames["verts"][sl], frames["vtransf"][sl], gb["phi_g"], gb["r_g"], gb["n_g"], fi, b)
+            out = model.pose_branch(frames["verts"][sl], frames["vtransf"][sl], gb["phi_g"], gb["r_g"], gb["n_g"], fi, b,
+                                    gravity_of(model, frames, sl))
             use_normal = s >= int(cfg.normal_start * cfg.steps)
             loss, terms = closet_loss(out, scan, scan_n, code, cfg.loss, use_normal=use_normal, pose_reg=c.etd,
                                       normal_ref=(full, full_n) if use_normal else None)
@@ -121,7 +122,7 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
     from ..body.pose import parse_pose
     from ..data.ply import read_ply_points
 
-    verts, frames, pts, nrm = [], [], [], []
+    verts, frames, pts, nrm, grav = [], [], [], [], []
     for p in map(Path, paths):
         if p.suffix == ".npz":
             with np.load(p) as z:
@@ -131,6 +132,8 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
                     frames.append(torch.as_tensor(z["vtransf"], dtype=torch.float32))
                     pts.append(torch.as_tensor(z["scan_pc"], dtype=torch.float32))
                     nrm.append(torch.as_tensor(z["scan_n"], dtype=torch.float32))
+                    go = z["global_orient"] if "global_orient" in keys else None
+                    grav.append(None if go is None else frame_gravity(body, torch.as_tensor(go, dtype=torch.float32)[None])[0])
                     continue
                 if not {"points", "normals"} <= keys:
                     raise ValueError(f"{p}: an .npz scan needs points and normals (or a packed frame), has {sorted(keys)}")
@@ -154,13 +157,17 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
             pts.append(to_canonical(torch.as_tensor(x)[None], R, o)[0])
             nn = to_canonical(torch.as_tensor(n)[None], R)[0]
             nrm.append(nn / nn.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+            grav.append(gravity_direction(R)[0])
     if not pts:
         raise ValueError("no scans given")
     names = [str(p) for p in paths]
     common_scan_subset(pts, nrm, [None] * len(pts), names, seed=0)
-    return {"verts": torch.stack(verts), "vtransf": torch.stack(frames), "scan": torch.stack(pts),
-            "scan_n": torch.stack(nrm), "outfit": torch.zeros(len(pts), dtype=torch.long),
-            "names": [Path(p).stem for p in paths]}
+    out = {"verts": torch.stack(verts), "vtransf": torch.stack(frames), "scan": torch.stack(pts),
+           "scan_n": torch.stack(nrm), "outfit": torch.zeros(len(pts), dtype=torch.long),
+           "names": [Path(p).stem for p in paths]}
+    if all(g is not None for g in grav):  # the down direction, for a gravity_input network
+        out["gravity"] = torch.stack(grav).float()
+    return out
 
 
 def write_report(history: list[dict], cfg: FitConfig, out_dir: str | Path) -> Path:

@@ -92,8 +92,8 @@ class HoldoutConfig:
 
 
 #: training settings that must agree between the base and the outfit-specific model
-SHARED = ("network", "epochs", "batch_size", "lr", "lr_codes", "normal_start", "query_points", "scan_points", "seed",
-          "loss", "body")
+SHARED = ("network", "epochs", "batch_size", "lr", "lr_codes", "lr_schedule", "lr_final", "normal_start", "query_points",
+          "scan_points", "seed", "loss", "body")
 
 
 def _differences(base: dict, spec: dict) -> list[str]:

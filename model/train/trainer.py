@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -47,6 +48,8 @@ class TrainConfig:
     lr: float = 3e-4
     lr_codes: float = 5e-4  #: POP's garment-code learning rate
     normal_start: float = 250 / 400  #: fraction of the epochs after which L_n is on
+    lr_schedule: str = "constant"  #: "constant" (the paper) | "cosine": both rates decay to lr_final x over the run
+    lr_final: float = 0.05  #: the cosine schedule's last rate, as a fraction of the first
     query_points: int = 10_000  #: fresh random surface points per step (evaluation uses 50K)
     scan_points: int = 10_000  #: scan points per step (random subset of the ~40K)
     normal_full_scan: bool = True  #: L_n looks up normals in the whole scan, not the subset (as the paper)
@@ -71,6 +74,22 @@ class TrainConfig:
 
     def normal_start_epoch(self) -> int:
         return int(round(self.epochs * self.normal_start))
+
+    def lr_factor(self, progress: float) -> float:
+        """The learning-rate multiplier at ``progress`` in [0, 1] (steps done / all steps of the run): 1 for
+        ``constant``; for ``cosine``, ``f + (1 - f) (1 + cos(pi progress)) / 2`` with ``f = lr_final``. A pure
+        function of the step, so a resumed run follows the same schedule."""
+        if self.lr_schedule == "constant":
+            return 1.0
+        if self.lr_schedule == "cosine":
+            p = min(max(float(progress), 0.0), 1.0)
+            return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * p))
+        raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+
+    def __post_init__(self):
+        self.lr_factor(0.0)  # an unknown schedule is refused when the settings are made, not mid-run
+        if not 0.0 < self.lr_final <= 1.0:
+            raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
 
 
 def build_network(cfg: TrainConfig, body, num_outfits: int):
@@ -105,8 +124,9 @@ def common_scan_subset(points: list, normals: list, labels: list, names: list[st
 
 def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, seed: int = 0):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
-    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and ``scan_labels (N,K)`` where every
-    frame has them. ``stride`` keeps every k-th frame;
+    ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and, where every frame has what they
+    need, ``scan_labels (N,K)`` and ``gravity (N,3)`` (the down direction in the canonical frame, from the
+    frames' ``global_orient``). ``stride`` keeps every k-th frame;
     ``max_frames`` caps the frames kept per outfit.
 
     Scans of uneven size are cut to the smallest (:func:`common_scan_subset`, seeded by ``seed`` and the
@@ -114,7 +134,7 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     points first, then garment points), so a prefix would drop the garment points of the larger scans."""
     from ..data.packed import PackedDataset
 
-    verts, frames, pts, nrm, labels, oid, names = [], [], [], [], [], [], []
+    verts, frames, pts, nrm, labels, oid, names, orient = [], [], [], [], [], [], [], []
     for i, outfit in enumerate(outfits):
         ds = PackedDataset(root, outfit, split, body_model=body)
         n = len(ds) if max_frames is None else min(len(ds), max_frames * stride)
@@ -127,6 +147,7 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
             labels.append(None if item.get("scan_labels") is None else np.asarray(item["scan_labels"], np.int16))
             oid.append(i)
             names.append(f"{outfit}/{item['scan_name']}")
+            orient.append(None if item.get("global_orient") is None else np.asarray(item["global_orient"], np.float32))
     if not verts:
         raise ValueError(f"no {split} frames for outfits {outfits} under {root}")
     common_scan_subset(pts, nrm, labels, names, seed)
@@ -140,7 +161,28 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     }
     if all(lab is not None for lab in labels):  # the scan's labels (0 skin, k garment), for evaluation
         out["scan_labels"] = torch.as_tensor(np.stack(labels))
+    if all(o is not None for o in orient):  # the world's down direction in each canonical frame
+        out["gravity"] = frame_gravity(body, torch.as_tensor(np.stack(orient)))
     return out
+
+
+def frame_gravity(body, global_orient: torch.Tensor) -> torch.Tensor:
+    """The down direction ``(N, 3)`` in the canonical frame of frames posed with ``global_orient (N, 3)``."""
+    from ..ops.canonical import gravity_direction
+
+    return gravity_direction(body.root_rotation(global_orient.float())).float()
+
+
+def gravity_of(model, frames: dict, idx) -> torch.Tensor | None:
+    """The ``gravity (B, 3)`` argument for ``model`` on ``frames[idx]``: None for a network without the input;
+    a clear error where the frames do not record their orientation (packed data without ``global_orient``,
+    such as POP's own ReSynth/CAPE folders)."""
+    if not model.config.gravity_input:
+        return None
+    if "gravity" not in frames:
+        raise ValueError("this network takes the gravity direction, but these frames have no global_orient "
+                         "(their canonical frame discards it); train it with network_overrides gravity_input=false")
+    return frames["gravity"][idx]
 
 
 class Trainer:
@@ -197,7 +239,7 @@ class Trainer:
         full, full_n = f["scan"][idx], f["scan_n"][idx]
         scan, scan_n = subsample_scan(full, full_n, c.scan_points, self.gen)
         oid = f["outfit"][idx]
-        out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b)
+        out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b, gravity_of(self.model, f, idx))
         ref = (full, full_n) if (use_normal and c.normal_full_scan) else None
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
                                   pose_reg=self.model.config.etd, normal_ref=ref)
@@ -219,6 +261,7 @@ class Trainer:
         bar = tqdm(total=total * steps_per_epoch, initial=self.epoch * steps_per_epoch, desc="train", unit="step",
                    disable=not self.progress)
         self.model.train()
+        base_lrs = (c.lr, c.lr_codes)
         while self.epoch < total:
             t0 = time.perf_counter()
             use_normal = self.epoch >= c.normal_start_epoch()
@@ -229,6 +272,9 @@ class Trainer:
                 idx = order[s: s + c.batch_size]
                 if len(idx) < 2 and N >= 2:  # BatchNorm needs more than one frame per batch
                     continue
+                factor = c.lr_factor((self.epoch * steps_per_epoch + steps) / (c.epochs * steps_per_epoch))
+                for group, lr in zip(self.optim.param_groups, base_lrs):
+                    group["lr"] = lr * factor
                 terms = self.step(idx, use_normal)
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v
@@ -237,7 +283,8 @@ class Trainer:
                 bar.set_postfix(epoch=self.epoch + 1, chamfer=f"{terms['chamfer'] * 1e4:.2f}e-4", total=f"{terms['total']:.3f}")
             self.epoch += 1
             row = {"epoch": self.epoch, **{k: v / max(steps, 1) for k, v in sums.items()},
-                   "normal_on": int(use_normal), "seconds": time.perf_counter() - t0}
+                   "normal_on": int(use_normal), "lr": self.optim.param_groups[0]["lr"],
+                   "seconds": time.perf_counter() - t0}
             self.history.append(row)
             if self.epoch % c.save_every == 0 or self.epoch == total:
                 self.save(self.out / "last.pt")
