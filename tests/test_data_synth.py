@@ -145,13 +145,13 @@ def test_cloth_is_pose_dependent(body, garments, stepping, skirt_solve):
 
 def test_cloth_hem_falls_within_a_few_frames(body, garments):
     """A skirt left sticking out behind a standing body (as after getting up from the floor) hangs again
-    within a few frames with the equilibrium test (``settle_tol``: up to ``max_substeps`` substeps, about 11 cm
+    within a few frames with the equilibrium test (``settle_tol``: up to ``max_substeps`` substeps, about 4 cm
     of fall, per frame); with the fixed two substeps its hem falls at most ``2 g h^2`` (5 mm) per frame, so the
     shape depends on the motion's history for seconds."""
     from scipy.spatial.transform import Rotation
 
     g = garments["skirt"]
-    T = 5
+    T = 12
     with torch.no_grad():
         so = body.forward_pose(SMPLXPose.zeros(T))
     v, A = so.vertices, so.joint_transforms

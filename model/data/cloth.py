@@ -22,7 +22,7 @@ vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-stat
 most ``g h^2`` (2.7 mm at 60 substeps/s), so without this a garment far from equilibrium (a skirt left
 spread out behind a body that gets up from the floor) takes seconds of frames to fall and the shape
 depends on the motion's history, which no pose-conditioned model can learn. With it such a garment
-falls up to about 11 cm per frame; a frame near equilibrium stops after its ``substeps`` as before.
+falls up to about 4 cm per frame; a frame near equilibrium stops after its ``substeps`` as before.
 
 Deterministic: no RNG; scatter sums are ``index_add_`` on the CPU, a fixed order.
 """
@@ -56,7 +56,7 @@ class ClothConfig:
     #: Without it a garment far from equilibrium (a skirt left behind a body getting up from the floor) falls
     #: at most ``g h^2`` per substep, about 5 mm per frame, and the shape depends on the motion's history.
     settle_tol: float = 1.5e-3
-    max_substeps: int = 40
+    max_substeps: int = 16
     gravity: float = 9.81
     thickness: float = 0.005
     collision_radius: float = 0.08
@@ -366,7 +366,8 @@ class ClothSolver:
                 else:
                     x = self.reskin(x, A_prev, A)
                 x, n_sub = self.relax(x, body, cfg.settle_substeps if first else cfg.substeps,
-                                      max(cfg.max_substeps, cfg.settle_substeps), cfg.settle_tol)
+                                      max(cfg.max_substeps, cfg.settle_substeps) if first else cfg.max_substeps,
+                                      cfg.settle_tol)
                 first = False
                 A_prev = A
                 out[t] = x
