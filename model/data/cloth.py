@@ -51,10 +51,8 @@ class ClothConfig:
     substeps: int = 2
     iterations: int = 16
     settle_substeps: int = 20
-    #: equilibrium test: after the frame's ``substeps``, more substeps run (up to ``max_substeps`` in all) while
-    #: the 99th percentile of the free vertices' movement over one substep exceeds this (metres); 0 disables.
-    #: Without it a garment far from equilibrium (a skirt left behind a body getting up from the floor) falls
-    #: at most ``g h^2`` per substep, about 5 mm per frame, and the shape depends on the motion's history.
+    #: equilibrium test (module docstring): more substeps, up to ``max_substeps``, while the 99th percentile of
+    #: the free vertices' movement over one substep exceeds this (metres); 0 disables
     settle_tol: float = 1.5e-3
     max_substeps: int = 16
     gravity: float = 9.81
