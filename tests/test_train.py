@@ -91,6 +91,17 @@ def test_normal_term_looks_up_the_whole_scan():
     assert abs(float(t_full["normal"]) - float(ref)) < 1e-6
     assert abs(float(t_sub["normal"]) - float(ref)) > 1e-3  # the subset's lookup is a different (noisier) target
     assert float(t_full["chamfer"]) == float(t_sub["chamfer"])  # the Chamfer term still uses the subset
+    # prebuilt trees of the whole scans (the trainer's per-frame cache) give the same lookup
+    from closet.model.train.losses import nn_indices, point_tree
+
+    trees = [point_tree(x) for x in scan]
+    _, t_tree = closet_loss(out, sub, sub_n, None, use_normal=True, normal_ref=(scan, scan_n), normal_ref_trees=trees)
+    assert float(t_tree["normal"]) == float(t_full["normal"])
+    assert torch.equal(nn_indices(pred, scan, trees), nn)
+    with pytest.raises(ValueError, match="one tree of 2000 points per batch item"):
+        nn_indices(pred, scan, trees[:1])
+    with pytest.raises(ValueError, match="one tree of 200 points"):
+        nn_indices(pred, sub, trees)
 
 
 def _write_uneven_scans(root, body, sizes, seed=0):

@@ -34,6 +34,7 @@ on ``M`` and ``K``; only the variance does.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,7 @@ from scipy.spatial import cKDTree
 __all__ = [
     "LossWeights",
     "nn_indices",
+    "point_tree",
     "chamfer_loss",
     "normal_loss",
     "regularization",
@@ -68,16 +70,29 @@ def _np64(x: torch.Tensor) -> np.ndarray:
     return x.detach().to("cpu", torch.float64).numpy()
 
 
+def point_tree(points: torch.Tensor) -> cKDTree:
+    """The KD-tree of one point set ``(K, 3)`` that :func:`nn_indices` searches (float64 coordinates)."""
+    return cKDTree(_np64(points))
+
+
 @torch.no_grad()
-def nn_indices(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def nn_indices(a: torch.Tensor, b: torch.Tensor, trees: Sequence[cKDTree] | None = None) -> torch.Tensor:
     """For every point of ``a (B, N, 3)`` the index of its nearest point in ``b (B, K, 3)``: ``(B, N)`` long
-    (exact KD-tree search, no gradient)."""
+    (exact KD-tree search, no gradient).
+
+    ``trees``: optional :func:`point_tree` of each ``b[i]``, built beforehand. A frame's whole scan is
+    constant over training, so the trainer builds its tree once instead of every step; the answer is
+    the same."""
     if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0]:
         raise ValueError(f"expected (B,N,3) and (B,K,3), got {tuple(a.shape)} and {tuple(b.shape)}")
-    A, Bn = _np64(a), _np64(b)
+    if trees is not None and (len(trees) != b.shape[0] or any(t.n != b.shape[1] for t in trees)):
+        raise ValueError(f"need one tree of {b.shape[1]} points per batch item ({b.shape[0]})")
+    A = _np64(a)
+    if trees is None:
+        trees = [point_tree(x) for x in b]
     out = np.empty(a.shape[:2], dtype=np.int64)
     for i in range(a.shape[0]):
-        _, out[i] = cKDTree(Bn[i]).query(A[i], k=1, workers=-1)
+        _, out[i] = trees[i].query(A[i], k=1, workers=-1)
     return torch.from_numpy(out).to(a.device)
 
 
@@ -134,6 +149,7 @@ def closet_loss(
     use_normal: bool = False,
     pose_reg: bool = True,
     normal_ref: tuple[torch.Tensor, torch.Tensor] | None = None,
+    normal_ref_trees: Sequence[cKDTree] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The full loss on one batch.
 
@@ -150,6 +166,7 @@ def closet_loss(
             point's nearest scan normal, e.g. the whole scan when ``gt_points`` is a subset for speed (the
             paper uses whole scans; a 4K subset puts the nearest point ~2 cm away, often on another part
             of the surface). Default: ``gt_points`` / ``gt_normals``.
+        normal_ref_trees: optional prebuilt :func:`point_tree` of each ``normal_ref`` point set.
     Returns:
         ``(total, terms)`` with ``total = lambda_p L_p + lambda_n L_n + lambda_rgl L_rgl`` and detached
         ``terms``: ``chamfer`` (L_p, m^2), ``normal`` (L_n, 0 when off), ``rgl`` (the unweighted L_rgl of
@@ -164,7 +181,7 @@ def closet_loss(
             raise ValueError("use_normal needs gt_normals")
         if normal_ref is not None:
             ref_pts, ref_n = normal_ref
-            ln = normal_loss(out["normals"], ref_n, nn_indices(out["points"], ref_pts))
+            ln = normal_loss(out["normals"], ref_n, nn_indices(out["points"], ref_pts, normal_ref_trees))
         else:
             ln = normal_loss(out["normals"], gt_normals, idx_p2g)
         total = total + w.lambda_n * ln

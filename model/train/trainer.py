@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..config import check_fields
-from .losses import LossWeights, closet_loss, subsample_scan
+from .losses import LossWeights, closet_loss, point_tree, subsample_scan
 
 
 @dataclass
@@ -198,15 +198,17 @@ class Trainer:
         self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body,
                                                                     cfg.max_frames, cfg.frame_stride, cfg.seed)
         self.model = build_network(cfg, self.body, len(cfg.outfits))
+        # the fused kernel updates all parameters in one pass (the per-parameter loop is ~4% of a CPU step)
         self.optim = torch.optim.Adam([
             {"params": self.model.network_parameters(), "lr": cfg.lr},
             {"params": [self.model.garment_codes], "lr": cfg.lr_codes},
-        ])
+        ], fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)  # data order, query points, scan subsets
         self.epoch = 0
         self.history: list[dict] = []
         self.progress = progress
         self.out = Path(cfg.out_dir)
+        self._scan_trees: dict[int, object] = {}  # frame -> KD-tree of its whole scan (constant; built once)
 
     # ---- checkpoints ---------------------------------------------------------------------------
     def state(self) -> dict:
@@ -233,6 +235,12 @@ class Trainer:
         self.history = list(ck["history"])
 
     # ---- training ------------------------------------------------------------------------------
+    def scan_tree(self, i: int):
+        """The KD-tree of frame ``i``'s whole scan, in which the normal loss looks up normals."""
+        if i not in self._scan_trees:
+            self._scan_trees[i] = point_tree(self.frames["scan"][i])
+        return self._scan_trees[i]
+
     def step(self, idx: torch.Tensor, use_normal: bool) -> dict[str, float]:
         f, c = self.frames, self.cfg
         fi, b = self.model.sample_queries(c.query_points, self.gen)
@@ -241,8 +249,9 @@ class Trainer:
         oid = f["outfit"][idx]
         out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b, gravity_of(self.model, f, idx))
         ref = (full, full_n) if (use_normal and c.normal_full_scan) else None
+        trees = None if ref is None else [self.scan_tree(int(i)) for i in idx]
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
-                                  pose_reg=self.model.config.etd, normal_ref=ref)
+                                  pose_reg=self.model.config.etd, normal_ref=ref, normal_ref_trees=trees)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
