@@ -198,7 +198,7 @@ class Trainer:
         self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body,
                                                                     cfg.max_frames, cfg.frame_stride, cfg.seed)
         self.model = build_network(cfg, self.body, len(cfg.outfits))
-        # the fused kernel updates all parameters in one pass (the per-parameter loop is ~4% of a CPU step)
+        # the fused kernel updates all parameters in one pass, not one by one (bench/bench_train_step.py)
         self.optim = torch.optim.Adam([
             {"params": self.model.network_parameters(), "lr": cfg.lr},
             {"params": [self.model.garment_codes], "lr": cfg.lr_codes},
@@ -236,7 +236,8 @@ class Trainer:
 
     # ---- training ------------------------------------------------------------------------------
     def scan_tree(self, i: int):
-        """The KD-tree of frame ``i``'s whole scan, in which the normal loss looks up normals."""
+        """The KD-tree of frame ``i``'s whole scan, in which the normal loss looks up normals: built on first
+        use and kept, since the scan never changes (memory: bench/RESULTS.md, "One training step")."""
         if i not in self._scan_trees:
             self._scan_trees[i] = point_tree(self.frames["scan"][i])
         return self._scan_trees[i]
