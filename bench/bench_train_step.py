@@ -19,7 +19,6 @@ posed body with Gaussian noise as the "scan" (same sizes; the KD-tree times then
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import time
@@ -98,7 +97,7 @@ def trainer_for(cfg_dict: dict, body, frames, overrides: dict | None = None, tra
     d = dict(cfg_dict)
     d["network_overrides"] = {**d.get("network_overrides", {}), **(overrides or {})}
     d.update(train or {})
-    d["out_dir"] = "/tmp/bench_train_step"
+    d["out_dir"] = "/tmp/bench_train_step"  # never written: the bench calls step(), not fit()
     return Trainer(TrainConfig.from_dict(d), frames=frames, body=body, progress=False)
 
 
@@ -227,10 +226,6 @@ def main() -> None:
         base = base or t
         pts = tr.cfg.batch_size * tr.cfg.query_points
         print(f"| {name} | {t:.3f} | {t / base:.2f} | {t / pts * 1000:.4f} |")
-    with contextlib.suppress(OSError):
-        import shutil
-
-        shutil.rmtree("/tmp/bench_train_step")
 
 
 if __name__ == "__main__":
