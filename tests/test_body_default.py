@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -80,11 +82,11 @@ def test_frozen_file_round_trip(tmp_path, small_body):
 
 def test_parity_with_anny_package():
     """Our LBS on the frozen data against anny's own forward for random poses (needs `anny`)."""
-    anny = pytest.importorskip("anny")
-    from closet.model.body.freeze import C
+    pytest.importorskip("anny")
+    from closet.model.body.freeze import C, build_anny
 
     body = load_body_model("anny").double()
-    model = anny.Anny(rig="mixamo", topology="anny", skinning_method="lbs")
+    model = build_anny("anny")  # with the vectorised target reader (parity with anny's: the next test)
     g = torch.Generator().manual_seed(0)
     pose = torch.randn(3, body.num_joints, 3, dtype=torch.float64, generator=g) * 0.5
     transl = torch.randn(3, 3, dtype=torch.float64, generator=g) * 0.2
@@ -102,3 +104,49 @@ def test_parity_with_anny_package():
     err = (ref - out.vertices @ Cm[:3, :3].T).abs().max().item()
     print(f"anny parity: max vertex difference {err:.2e} m")
     assert err < 1e-5
+
+
+def test_target_reader_matches_annys_own():
+    """``read_target`` (what ``build_anny`` parses the blend shapes with) against anny's line-by-line reader, bit
+    for bit, on every 40th MPFB2 target (macrodetails, local changes, the empty ones included)."""
+    pytest.importorskip("anny")
+    import roma
+    from anny.models.full_model import load_blend_shape
+    from anny.paths import get_anny_root_dir
+
+    from closet.model.body.freeze import read_target
+
+    files = sorted(Path(get_anny_root_dir(), "data", "mpfb2", "targets").rglob("*.target.gz"))
+    assert len(files) > 1000
+    world = roma.Linear(0.1 * roma.euler_to_rotmat("X", [90], degrees=True, dtype=torch.float64))[None]
+    V = 19_158  # MPFB2 base.obj's vertex count (anny edits the mesh after the blend shapes are loaded)
+    empty = [f for f in files if "averagemuscle-averageweight" in f.name and f.name.startswith("universal-")]
+    assert len(empty) == 8  # the average body's own macrodetail targets: empty files, no vertex moves
+    for f in files[::40] + empty:
+        assert torch.equal(read_target(f, V, world, torch.float64), load_blend_shape(f, V, world, torch.float64)), f
+
+
+def test_target_reader_refuses_bad_lines(tmp_path):
+    import gzip
+
+    from closet.model.body.freeze import read_target
+
+    class Identity:
+        apply = staticmethod(lambda x: x)
+
+    def target(text):
+        path = tmp_path / "t.target.gz"
+        with gzip.open(path, "wt") as f:
+            f.write(text)
+        return path
+
+    got = read_target(target("2 0.1 -0.2 0.3\n0 1 0 0\n"), 4, Identity(), torch.float64)
+    assert torch.equal(got, torch.tensor([[1, 0, 0], [0, 0, 0], [0.1, -0.2, 0.3], [0, 0, 0]], dtype=torch.float64))
+    assert torch.equal(read_target(target(""), 4, Identity(), torch.float64), torch.zeros(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="columns"):
+        read_target(target("0 1 2\n"), 4, Identity(), torch.float64)
+    with pytest.raises(ValueError):
+        read_target(target("0 1 2 3\n1 1 2\n"), 4, Identity(), torch.float64)  # a ragged line
+    for bad in ("4 0 0 0\n", "-1 0 0 0\n", "0.5 0 0 0\n", "1 0 0 0\n1 1 1 1\n"):
+        with pytest.raises(ValueError, match="distinct integers"):
+            read_target(target(bad), 4, Identity(), torch.float64)

@@ -13,6 +13,7 @@ triangle. :func:`add_uv` attaches UVs to an existing frozen file without touchin
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +28,45 @@ LICENCE = ("Derived from Anny (NAVER LABS, https://github.com/naver/anny): code 
 
 
 def build_anny(topology: str = "anny"):
-    """An ``anny.Anny`` with the mixamo rig and pure-torch LBS (float64)."""
+    """An ``anny.Anny`` with the mixamo rig and pure-torch LBS (float64).
+
+    Its first construction on a machine parses MPFB2's ~1,100 blend-shape targets; it runs with
+    :func:`read_target` in place of anny's own line-by-line reader (same result, bit for bit; ``bench/RESULTS.md``
+    "Anny's first construction" has the times)."""
     try:
         import anny
+        from anny.models import full_model
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise RuntimeError("freezing needs the 'anny' package: pip install --no-deps anny==0.6.2 roma") from exc
-    return anny.Anny(rig="mixamo", topology=topology, skinning_method="lbs")
+    original = full_model.load_blend_shape
+    full_model.load_blend_shape = read_target
+    try:
+        return anny.Anny(rig="mixamo", topology=topology, skinning_method="lbs")
+    finally:
+        full_model.load_blend_shape = original
+
+
+def read_target(filename, vertices_count: int, world_transformation, dtype):
+    """One MakeHuman ``.target.gz`` blend shape as a ``(vertices_count, 3)`` tensor, in the frame of
+    ``world_transformation`` (a ``roma`` transform; the files are in decimetres): anny 0.6.2's
+    ``load_blend_shape``, vectorised. Each line is ``vertex_index dx dy dz``; unlisted vertices do not move.
+
+    Raises ValueError for a line without four numbers or a vertex index that is not an integer in range or
+    comes twice."""
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # an empty target is a valid (zero) blend shape
+        rows = np.loadtxt(filename, dtype=np.float64, ndmin=2)
+    out = np.zeros((vertices_count, 3))
+    if rows.size:
+        if rows.shape[1] != 4:
+            raise ValueError(f"{filename}: expected 'index dx dy dz' per line, got {rows.shape[1]} columns")
+        ids = rows[:, 0].astype(np.int64)
+        if (ids != rows[:, 0]).any() or ids.min() < 0 or ids.max() >= vertices_count or len(np.unique(ids)) < len(ids):
+            raise ValueError(f"{filename}: vertex indices must be distinct integers in [0, {vertices_count})")
+        out[ids] = rows[:, 1:]
+    return world_transformation.apply(torch.as_tensor(out, dtype=dtype))
 
 
 def anny_rest(model, phenotype: dict[str, float]):
