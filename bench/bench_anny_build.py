@@ -73,7 +73,7 @@ def main() -> None:
             p.join()
         print(f"  constructed with {reader}'s reader: {times[reader]:.1f} s ({V} vertices)", flush=True)
     r = _readers()
-    print("\n| blend-shape reader | first construction (s) | all %d targets alone (s) |" % r["files"])
+    print(f"\n| blend-shape reader | first construction (s) | all {r['files']} targets alone (s) |")
     print("|---|---|---|")
     for reader in ("anny", "read_target"):
         print(f"| {reader} | {times[reader]:.1f} | {r[reader]:.1f} |")

@@ -1,7 +1,8 @@
 """The test session's one exported bundle (imported by conftest.py and the service test modules).
 
 ONNX export (``torch.export`` and the dynamo exporter) is the slowest step of the suite, so the tests that need
-*a* bundle of the small body share one, built at most once per session into the session's base temp folder:
+*a* bundle of the small body share one, built at most once per run (all pytest-xdist workers together) into
+the run's temp folder:
 the export parity tests (eager vs ONNX vs the ``.pt2`` and TorchScript twins), the canonical-frame tests
 (which need a network whose output depends strongly on the pose, hence a few training steps) and the service
 tests (HTTP, processes, jobs, animation). Tests copy it before changing it; nobody writes into it.
@@ -72,10 +73,20 @@ class SharedBundle:
 _BUILT: dict[str, SharedBundle] = {}
 
 
+def _run_root(tmp_path_factory) -> Path:
+    """The folder every process of this test run shares: the session's base temp folder, or under pytest-xdist
+    (one process per worker, each with its own ``popen-gwN`` base temp) the run's folder above them."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 def shared_bundle(tmp_path_factory) -> SharedBundle:
-    """The session's bundle (see the module docstring), exported on first use."""
+    """The session's bundle (see the module docstring), exported on first use: once per run, by whichever
+    worker process asks first; the others wait on a file lock and load its trained weights instead of training."""
     key = str(tmp_path_factory.getbasetemp())
     if key not in _BUILT:
+        from filelock import FileLock
+
         from closet.export.build import ClotheGraph, export_bundle, query_points
         from closet.model.body import load_body_model
         from closet.model.network.closet import ClosetConfig, ClosetModel
@@ -84,10 +95,19 @@ def shared_bundle(tmp_path_factory) -> SharedBundle:
         torch.manual_seed(SEED)
         model = ClosetModel(ClosetConfig.small(normal_prior=True, normal_prior_space="posed"), body.rest_vertices,
                             body.faces)
-        train_pose_dependent(model, body, TRAIN_STEPS, np.random.default_rng(SEED))
-        path = export_bundle(model, body, tmp_path_factory.getbasetemp() / "shared-bundle" / OUTFIT, outfit=OUTFIT,
-                             num_points=NUM_POINTS, seed=QUERY_SEED, program=True, torchscript=True,
-                             training={"note": "test bundle: the small network, 30 steps towards pose-dependent targets"})
+        root = _run_root(tmp_path_factory) / "shared-bundle"
+        path, weights = root / OUTFIT, root / "weights.pt"
+        root.mkdir(parents=True, exist_ok=True)
+        with FileLock(str(root / ".lock")):
+            if weights.is_file():  # another worker built it: the same network, its bundle already on disk
+                model.load_state_dict(torch.load(weights, weights_only=True))
+                model.eval()
+            else:
+                train_pose_dependent(model, body, TRAIN_STEPS, np.random.default_rng(SEED))
+                export_bundle(model, body, path, outfit=OUTFIT, num_points=NUM_POINTS, seed=QUERY_SEED, program=True,
+                              torchscript=True,
+                              training={"note": "test bundle: the small network, 30 steps towards pose-dependent targets"})
+                torch.save(model.state_dict(), weights)  # last: its presence means the bundle is complete
         fi, b = query_points(model.template, model.faces, NUM_POINTS, seed=QUERY_SEED)
         with torch.no_grad():
             baked = model.garment_branch(torch.tensor([0]), fi, b)

@@ -40,8 +40,9 @@ def _source(body, calls: list | None = None):
 def _config(tmp_path, **kw) -> HoldoutConfig:
     kw.setdefault("base_frame_stride", 2)
     t = TrainConfig(outfits=list(OFFSETS), network="small", epochs=6, batch_size=2, lr=3e-3, lr_codes=3e-3,
-                    query_points=800, scan_points=1000, seed=0, body="anny-10pc")
-    return HoldoutConfig(train=t, holdout="mid", fit=FitConfig(steps=40, lr=3e-2, query_points=800, scan_points=1000),
+                    query_points=800, scan_points=1000, seed=0, body="anny-10pc", threads=1)  # as the suite (conftest.py)
+    return HoldoutConfig(train=t, holdout="mid",
+                         fit=FitConfig(steps=40, lr=3e-2, query_points=800, scan_points=1000, threads=1),
                          fit_frames=1, fit_stride=1, out_dir=str(tmp_path / "holdout"), eval_points=1200,
                          eval_stride=1, **kw)
 

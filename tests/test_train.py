@@ -21,8 +21,8 @@ def _cfg(tmp_path, **kw):
 
 def test_loss_falls_and_outputs_written(tmp_path, small_body):
     frames = tiny_frames(small_body)
-    # the trainer's default 2 threads: on 1 the network ends just short of the body below (19.45 vs 19.21e-4 m^2)
-    tr = Trainer(_cfg(tmp_path, epochs=20), frames=frames, body=small_body, progress=False)
+    # one torch thread, like the rest of the suite (conftest.py); 30 epochs leave the network well below the body
+    tr = Trainer(_cfg(tmp_path, threads=1), frames=frames, body=small_body, progress=False)
     hist = tr.fit()
     first, last = hist[0]["chamfer"], min(h["chamfer"] for h in hist[-3:])
     assert last < first / 2, (first, last)
