@@ -65,6 +65,41 @@ def info(root: Path = typer.Option(..., help="Dataset root (holding OUTFIT/{trai
     typer.echo(json.dumps(dataset_info(root), indent=2))
 
 
+@app.command()
+def check(
+    root: Path = typer.Option(..., help="Dataset root (holding OUTFIT/{train,test}/ folders and OUTFIT/garment.npz)."),
+    outfit: str = typer.Option("all", help="Outfit folder, comma-separated names, or 'all'."),
+    body: str = typer.Option("anny", help=BODY_HELP),
+    stride: int = typer.Option(1, min=1, help="Check every k-th frame of each split."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Ground-truth sanity: frames where a limb bone passes through the garment (a cloth-solve failure).
+
+    Prints one row per clip and writes OUTFIT/stats/limbs_through_garment.json with the frames and bones."""
+    from closet.model.body import load_body_model
+    from closet.model.data.check import check_outfit
+    from closet.model.data.packed import list_outfits
+
+    have = list_outfits(root)
+    outfits = have if outfit == "all" else [o.strip() for o in outfit.split(",")]
+    for o in outfits:
+        if o not in have:
+            raise typer.BadParameter(f"no outfit {o!r} under {root}; found: {', '.join(have) or 'none'}",
+                                     param_hint="--outfit")
+    bm = load_body_model(body)
+    for o in outfits:
+        try:
+            res = check_outfit(root, o, bm, stride=stride, progress=progress)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--root") from exc
+        out = root / o / "stats" / "limbs_through_garment.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1))
+        typer.echo(f"{o}: {res['pierced']} of {res['checked']} frames with a limb through the garment ({out})")
+        for clip, c in res["clips"].items():
+            typer.echo(f"  {clip:32s} {c['pierced']:4d} / {c['frames']:4d}")
+
+
 def _label_colors(labels):
     import numpy as np
 

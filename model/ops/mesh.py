@@ -58,3 +58,33 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, incidence: torch
         contrib = fn.unsqueeze(-2).expand(fn.shape[:-1] + (3, 3)).reshape(fn.shape[:-2] + (-1, 3))
         out = out.index_add(-2, idx, contrib)
     return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+
+def segment_crossings(p0: torch.Tensor, p1: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
+                      chunk: int = 65536) -> torch.Tensor:
+    """How many triangles each line segment passes through (Moller-Trumbore, both faces of a triangle).
+
+    Args:
+        p0, p1: ``(S, 3)`` segment end points.
+        vertices: ``(V, 3)``; faces: ``(F, 3)`` long.
+        chunk: faces per block (memory is ``S * chunk`` floats a few times over).
+    Returns:
+        ``(S,)`` long: the number of faces each segment meets between its end points. Segments parallel to a
+        face's plane never meet it."""
+    d = p1 - p0  # (S, 3)
+    out = torch.zeros(p0.shape[0], dtype=torch.long)
+    for s in range(0, faces.shape[0], chunk):
+        a, b, c = face_vectors(vertices, faces[s:s + chunk])  # (F, 3) each
+        e1, e2 = b - a, c - a
+        pv = torch.linalg.cross(d[:, None].expand(-1, e2.shape[0], -1), e2[None].expand(d.shape[0], -1, -1))
+        det = (e1[None] * pv).sum(-1)  # (S, F)
+        ok = det.abs() > 1e-12 * (e1.norm(dim=-1) * e2.norm(dim=-1))[None] * d.norm(dim=-1)[:, None]
+        inv = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)), torch.zeros_like(det))
+        tv = p0[:, None] - a[None]  # (S, F, 3)
+        u = (tv * pv).sum(-1) * inv
+        qv = torch.linalg.cross(tv, e1[None].expand_as(tv))
+        v = (d[:, None] * qv).sum(-1) * inv
+        t = (e2[None] * qv).sum(-1) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
+        out += hit.sum(1)
+    return out

@@ -1,0 +1,96 @@
+"""Ground-truth sanity of packed frames: does a limb pass through the garment?
+
+Cloth cannot leave a limb through its own fabric, so in a valid frame the middle of every long limb bone
+(thigh, shin, upper arm, forearm) lies inside the body and no garment triangle crosses it. A crossing means
+the cloth solve pushed fabric through the limb (``model/data/cloth.py`` collides each vertex with its
+nearest body sample and keeps no memory of the side it came from). The bone ends are left out (20% at each
+end): joints near the surface, where tight fabric lies within millimetres, would count cloth that only
+touches. ``docs/results/skirt_study.md`` section 6 has the measurements on the default data.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..ops.frames import JointRecovery
+from ..ops.mesh import segment_crossings
+from .packed import frame_path, load_garment, read_frame, scan_names
+
+#: the long limb bones, (joint, child joint) names, for each skeleton naming the project knows
+LIMB_BONES = {
+    "mixamo": [(f"mixamorig:{s}{a}", f"mixamorig:{s}{b}") for s in ("Left", "Right")
+               for a, b in (("UpLeg", "Leg"), ("Leg", "Foot"), ("Arm", "ForeArm"), ("ForeArm", "Hand"))],
+    "smplx": [(f"{s}_{a}", f"{s}_{b}") for s in ("left", "right")
+              for a, b in (("hip", "knee"), ("knee", "ankle"), ("shoulder", "elbow"), ("elbow", "wrist"))],
+}
+TRIM = 0.2  #: fraction of each bone left out at either end
+
+
+def limb_bones(joint_names: list[str]) -> np.ndarray:
+    """``(L, 2)`` joint indices of the long limb bones of a skeleton; ValueError for an unknown naming."""
+    for pairs in LIMB_BONES.values():
+        if all(a in joint_names and b in joint_names for a, b in pairs):
+            return np.array([(joint_names.index(a), joint_names.index(b)) for a, b in pairs])
+    raise ValueError("no limb bones for this skeleton: expected mixamo (mixamorig:LeftUpLeg, ...) or SMPL-X "
+                     f"(left_hip, ...) joint names, got {joint_names[:4]}...")
+
+
+def posed_joints(joint_transforms: np.ndarray, rest_joints: np.ndarray) -> np.ndarray:
+    """Joint positions ``(J, 3)`` from rest-to-posed transforms ``(J, 4, 4)`` and rest joints ``(J, 3)``."""
+    return np.einsum("jab,jb->ja", joint_transforms[:, :3, :3], rest_joints) + joint_transforms[:, :3, 3]
+
+
+def limbs_through_garment(garment_vertices: np.ndarray, garment_faces: np.ndarray, joints: np.ndarray,
+                          bones: np.ndarray) -> np.ndarray:
+    """Which limb bones the garment crosses: ``(L,)`` bool for garment ``(N, 3)``/``(F, 3)``, joints ``(J, 3)``
+    and ``bones (L, 2)`` (:func:`limb_bones`), all in one frame of reference."""
+    j = torch.as_tensor(joints, dtype=torch.float64)
+    a, b = j[bones[:, 0]], j[bones[:, 1]]
+    p0, p1 = a + TRIM * (b - a), a + (1 - TRIM) * (b - a)
+    n = segment_crossings(p0, p1, torch.as_tensor(garment_vertices, dtype=torch.float64),
+                          torch.as_tensor(np.asarray(garment_faces), dtype=torch.long))
+    return (n > 0).numpy()
+
+
+def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("train", "test"),
+                 progress: bool = False) -> dict:
+    """Limbs through the garment over every ``stride``-th frame of a synthetic outfit (its ``garment.npz``
+    gives the faces; each frame's ``garment_verts`` the cloth). The joints come from the frame's own
+    ``body_verts`` (:class:`~closet.model.ops.frames.JointRecovery`), so the check needs no pose parameters.
+
+    Returns ``{"frames": {split/scan: [bone names crossed]}, "clips": {split/clip: {"frames", "pierced"}},
+    "pierced": count, "checked": count}``; frames without ``garment_verts`` raise ValueError."""
+    g = load_garment(root, outfit)
+    if g is None:
+        raise ValueError(f"{Path(root) / outfit} has no garment.npz: only synthetic outfits can be checked")
+    faces = g[1]
+    bones = limb_bones(list(body.joint_names))
+    names = [f"{body.joint_names[a]}-{body.joint_names[b]}" for a, b in bones]
+    rec = JointRecovery(body.rest_vertices.detach().double().numpy(), body.weights.detach().double().numpy(),
+                        body.parents)
+    rest_j = body.rest_joints.detach().double().numpy()
+    todo = [(s, n) for s in splits for n in scan_names(root, outfit, s)[::stride]]
+    if not todo:
+        raise ValueError(f"no frames under {Path(root) / outfit} in splits {', '.join(splits)}")
+    if progress:
+        from tqdm import tqdm
+
+        todo = tqdm(todo, desc=f"check {outfit}", unit="frame")
+    frames, clips = {}, defaultdict(lambda: {"frames": 0, "pierced": 0})
+    for split, scan in todo:
+        f = read_frame(frame_path(root, outfit, split, scan), ("body_verts", "garment_verts"))
+        if "garment_verts" not in f:
+            raise ValueError(f"{frame_path(root, outfit, split, scan)} has no garment_verts")
+        A = rec.recover(f["body_verts"])
+        hit = limbs_through_garment(f["garment_verts"], faces, posed_joints(A, rest_j), bones)
+        clip = clips[f"{split}/{scan.rsplit('_', 1)[0]}"]
+        clip["frames"] += 1
+        clip["pierced"] += int(hit.any())
+        if hit.any():
+            frames[f"{split}/{scan}"] = [n for n, h in zip(names, hit) if h]
+    return {"outfit": outfit, "stride": stride, "checked": sum(c["frames"] for c in clips.values()),
+            "pierced": len(frames), "clips": dict(clips), "frames": frames}
