@@ -60,7 +60,9 @@ def evaluate(
     frame_stride: int = typer.Option(1, help="Evaluate every k-th test frame."),
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
 ) -> None:
-    """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines."""
+    """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines, and where
+    the data has its garments, also without the frames whose ground truth has a limb through the garment."""
+    from closet.model.data.check import flag_frames
     from closet.model.train.evaluate import baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
     from closet.model.train.trainer import load_checkpoint_model, load_frames
@@ -69,7 +71,9 @@ def evaluate(
     outfits = list(ck["outfits"])
     frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
     garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
-    res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms)
+    flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms)
+    res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms,
+                   flagged=flagged)
     out = out or checkpoint.parent / "eval"
     write_results(res, out)
     if renders:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from closet.model.data.check import check_outfit, limb_bones, limbs_through_garment
+from closet.model.data.check import check_outfit, flag_frames, limb_bones, limbs_through_garment
 from closet.model.data.packed import write_frame
 from closet.model.ops.mesh import segment_crossings
 
@@ -130,6 +130,9 @@ def test_check_outfit_and_cli_flag_the_pierced_frame(tmp_path, small_body):
     assert json.loads((tmp_path / "legs" / "stats" / "limbs_through_garment.json").read_text())["pierced"] == 1
     bad = CliRunner().invoke(app, ["check", "--root", str(tmp_path), "--outfit", "skirt", "--body", "anny-10pc"])
     assert bad.exit_code != 0 and "no outfit 'skirt'" in bad.output and "legs" in bad.output
+    eye = np.repeat(np.eye(4)[None, None], 2, 0).repeat(small_body.num_joints, 1)  # the rest pose, (2, J, 4, 4)
+    assert flag_frames(tmp_path, ["legs/stand_0000", "legs/stand_0001"], small_body, eye) == [False, True]
     (tmp_path / "legs" / "garment.npz").unlink()
+    assert flag_frames(tmp_path, ["legs/stand_0000"], small_body, eye[:1]) is None  # nothing to check against
     with pytest.raises(ValueError, match="no garment.npz"):
         check_outfit(tmp_path, "legs", small_body)

@@ -33,11 +33,19 @@ def test_loss_falls_and_outputs_written(tmp_path, small_body):
     assert (run / "last.pt").is_file() and (run / "epoch_0010.pt").is_file()
     assert hist[-1]["normal_on"] == 1 and hist[0]["normal_on"] == 0
     model, ck, _ = load_checkpoint_model(run / "last.pt", body=small_body)
-    res = evaluate(model, small_body, frames, ["test"], n_points=2000)
+    n = len(frames["outfit"])
+    with pytest.raises(ValueError, match="flagged has 1 entries"):
+        evaluate(model, small_body, frames, ["test"], n_points=10, flagged=[True])
+    flagged = [True] + [False] * (n - 1)  # as if the first frame's ground truth had a limb through the garment
+    res = evaluate(model, small_body, frames, ["test"], n_points=2000, flagged=flagged)
     s = {k: v["summary"]["mean"]["chamfer"] for k, v in res["methods"].items()}
     assert s["closet"] < s["body"], s  # the network has learnt the 3 cm offset the body lacks
+    valid = res["valid"]
+    assert valid["frames"] == n - 1 and valid["flagged"] == [frames["names"][0]]
+    rest = [r["chamfer"] for r in res["methods"]["closet"]["per_frame"][1:]]
+    assert abs(valid["methods"]["closet"]["mean"]["chamfer"] - 1e4 * sum(rest) / len(rest)) < 1e-9  # in 1e-4 m^2
     j, md = write_results(res, tmp_path / "eval")
-    assert "| closet |" in md.read_text()
+    assert "| closet |" in md.read_text() and "Without the 1 frames" in md.read_text()
     assert "closet" in markdown_table(res)
     png = render_predictions(model, small_body, frames, tmp_path / "eval" / "pred.png", n_frames=1, n_points=1000)
     img = np.asarray(Image.open(png).convert("RGB")).astype(int)

@@ -94,3 +94,27 @@ def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("
             frames[f"{split}/{scan}"] = [n for n, h in zip(names, hit) if h]
     return {"outfit": outfit, "stride": stride, "checked": sum(c["frames"] for c in clips.values()),
             "pierced": len(frames), "clips": dict(clips), "frames": frames}
+
+
+def flag_frames(root: str | Path, names: list[str], body, joint_transforms: np.ndarray | torch.Tensor,
+                split: str = "test") -> list[bool] | None:
+    """Which of the frames ``names`` (``outfit/scan_name``) have a limb through the garment, given their joint
+    transforms ``(N, J, 4, 4)`` (as :func:`~closet.model.data.packed.load_joint_transforms` recovers them for
+    the evaluation's baseline). None where an outfit has no ``garment.npz`` or a frame no ``garment_verts``
+    (real ReSynth/CAPE folders: nothing to check)."""
+    bones = limb_bones(list(body.joint_names))
+    rest_j = body.rest_joints.detach().double().numpy()
+    A = np.asarray(joint_transforms, np.float64)
+    faces, out = {}, []
+    for i, name in enumerate(names):
+        outfit, scan = name.split("/", 1)
+        if outfit not in faces:
+            g = load_garment(root, outfit)
+            if g is None:
+                return None
+            faces[outfit] = g[1]
+        f = read_frame(frame_path(root, outfit, split, scan), ("garment_verts",))
+        if "garment_verts" not in f:
+            return None
+        out.append(bool(limbs_through_garment(f["garment_verts"], faces[outfit], posed_joints(A[i], rest_j), bones).any()))
+    return out

@@ -81,16 +81,23 @@ def baseline_inputs(root, outfits: list[str], names: list[str], body):
 
 
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
-             garments: dict | None = None, joint_transforms: torch.Tensor | None = None) -> dict:
+             garments: dict | None = None, joint_transforms: torch.Tensor | None = None,
+             flagged: list[bool] | None = None) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.
 
     Args:
         frames: from :func:`closet.model.train.trainer.load_frames` (test split).
         garments: optional ``{outfit: (rest_verts, faces, weights, cover_distance)}`` for the skinned-template baseline,
             which also needs ``joint_transforms (N,J,4,4)`` of the frames.
+        flagged: optional, per frame: its ground truth has a limb through the garment
+            (:func:`closet.model.data.check.flag_frames`). The result then also summarises the other frames.
     Returns:
-        ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "n_points": M, "frames": names}``.
+        ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "outfits": ..., "motions": ..., "n_points": M,
+        "frames": names}``, with ``flagged`` given also ``"valid": {"frames", "flagged": [names], "methods",
+        "outfits"}`` over the unflagged frames.
     """
+    if flagged is not None and len(flagged) != len(frames["outfit"]):
+        raise ValueError(f"flagged has {len(flagged)} entries for {len(frames['outfit'])} frames")
     fi, b = model.fixed_queries(n_points)
     body_fi, body_b = sample_fixed(model.template, model.faces, n_points)
     methods: dict[str, list] = {"closet": [], "body": []}
@@ -110,18 +117,33 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
                                     joint_transforms[sl], n_points)
             methods["skinned_template"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
     oids = [int(o) for o in frames["outfit"]]
-    by_outfit = {}
-    for k, name in enumerate(outfit_names):
-        rows = [j for j, o in enumerate(oids) if o == k]
-        if rows:
-            by_outfit[name] = {"frames": len(rows), "methods": {m: summarize([v[j] for j in rows]) for m, v in methods.items()}}
-    return {
+    result = {
         "methods": {k: {"summary": summarize(v), "per_frame": v} for k, v in methods.items()},
-        "outfits": by_outfit,
+        "outfits": by_outfit(methods, oids, outfit_names),
         "motions": by_motion(methods, list(frames["names"])),
         "n_points": n_points,
         "frames": list(frames["names"]),
     }
+    if flagged is not None:
+        keep = [j for j, f in enumerate(flagged) if not f]
+        sub = {m: [v[j] for j in keep] for m, v in methods.items()}
+        result["valid"] = {
+            "frames": len(keep),
+            "flagged": [n for n, f in zip(frames["names"], flagged) if f],
+            "methods": {m: summarize(v) for m, v in sub.items()} if keep else {},
+            "outfits": by_outfit(sub, [oids[j] for j in keep], outfit_names),
+        }
+    return result
+
+
+def by_outfit(methods: dict[str, list], oids: list[int], outfit_names: list[str]) -> dict:
+    """Summaries per outfit: ``{outfit: {"frames": n, "methods": {name: summary}}}`` (outfits with frames)."""
+    out = {}
+    for k, name in enumerate(outfit_names):
+        rows = [j for j, o in enumerate(oids) if o == k]
+        if rows:
+            out[name] = {"frames": len(rows), "methods": {m: summarize([v[j] for j in rows]) for m, v in methods.items()}}
+    return out
 
 
 def motion_of(name: str) -> str:
@@ -180,6 +202,15 @@ def markdown_table(result: dict) -> str:
     if len(outfits) > 1:
         for name, o in outfits.items():
             rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
+    valid = result.get("valid")
+    if valid and valid["flagged"]:
+        rows += ["", f"Without the {len(valid['flagged'])} frames whose ground truth has a limb through the garment "
+                     f"(`closet data check`; {valid['frames']} frames left):", ""]
+        if valid["methods"]:
+            rows += table(valid["methods"])
+        if len(outfits) > 1:
+            for name, o in valid["outfits"].items():
+                rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
     per_motion = motion_table(result)
     if per_motion:
         rows += ["", "Per test motion (means; Chamfer 1e-4 m^2, normals 1e-1, outliers > 3 cm in %):", "", *per_motion]
