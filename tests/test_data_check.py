@@ -132,6 +132,12 @@ def test_check_outfit_and_cli_flag_the_pierced_frame(tmp_path, small_body):
     assert bad.exit_code != 0 and "no outfit 'skirt'" in bad.output and "legs" in bad.output
     eye = np.repeat(np.eye(4)[None, None], 2, 0).repeat(small_body.num_joints, 1)  # the rest pose, (2, J, 4, 4)
     assert flag_frames(tmp_path, ["legs/stand_0000", "legs/stand_0001"], small_body, eye) == [False, True]
+
+    class Renamed:  # the same body under a skeleton naming the check does not know: nothing to check
+        def __getattr__(self, k):
+            return [f"j{i}" for i in range(small_body.num_joints)] if k == "joint_names" else getattr(small_body, k)
+
+    assert flag_frames(tmp_path, ["legs/stand_0000"], Renamed(), eye[:1]) is None
     (tmp_path / "legs" / "garment.npz").unlink()
     assert flag_frames(tmp_path, ["legs/stand_0000"], small_body, eye[:1]) is None  # nothing to check against
     with pytest.raises(ValueError, match="no garment.npz"):

@@ -101,8 +101,11 @@ def flag_frames(root: str | Path, names: list[str], body, joint_transforms: np.n
     """Which of the frames ``names`` (``outfit/scan_name``) have a limb through the garment, given their joint
     transforms ``(N, J, 4, 4)`` (as :func:`~closet.model.data.packed.load_joint_transforms` recovers them for
     the evaluation's baseline). None where an outfit has no ``garment.npz`` or a frame no ``garment_verts``
-    (real ReSynth/CAPE folders: nothing to check)."""
-    bones = limb_bones(list(body.joint_names))
+    (real ReSynth/CAPE folders: nothing to check), or the body's skeleton has no known limb bones."""
+    try:
+        bones = limb_bones(list(body.joint_names))
+    except ValueError:
+        return None
     rest_j = body.rest_joints.detach().double().numpy()
     A = np.asarray(joint_transforms, np.float64)
     faces, out = {}, []
