@@ -82,11 +82,10 @@ def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("
         todo = tqdm(todo, desc=f"check {outfit}", unit="frame")
     frames, clips = {}, defaultdict(lambda: {"frames": 0, "pierced": 0})
     for split, scan in todo:
-        f = read_frame(frame_path(root, outfit, split, scan), ("body_verts", "garment_verts"))
-        if "garment_verts" not in f:
-            raise ValueError(f"{frame_path(root, outfit, split, scan)} has no garment_verts")
-        A = rec.recover(f["body_verts"])
-        hit = limbs_through_garment(f["garment_verts"], faces, posed_joints(A, rest_j), bones)
+        path = frame_path(root, outfit, split, scan)
+        hit = _frame_hits(path, faces, rec.recover(read_frame(path, ("body_verts",))["body_verts"]), rest_j, bones)
+        if hit is None:
+            raise ValueError(f"{path} has no garment_verts")
         clip = clips[f"{split}/{scan.rsplit('_', 1)[0]}"]
         clip["frames"] += 1
         clip["pierced"] += int(hit.any())
@@ -116,8 +115,18 @@ def flag_frames(root: str | Path, names: list[str], body, joint_transforms: np.n
             if g is None:
                 return None
             faces[outfit] = g[1]
-        f = read_frame(frame_path(root, outfit, split, scan), ("garment_verts",))
-        if "garment_verts" not in f:
+        hit = _frame_hits(frame_path(root, outfit, split, scan), faces[outfit], A[i], rest_j, bones)
+        if hit is None:
             return None
-        out.append(bool(limbs_through_garment(f["garment_verts"], faces[outfit], posed_joints(A[i], rest_j), bones).any()))
+        out.append(bool(hit.any()))
     return out
+
+
+def _frame_hits(path: Path, faces: np.ndarray, joint_transforms: np.ndarray, rest_joints: np.ndarray,
+                bones: np.ndarray) -> np.ndarray | None:
+    """:func:`limbs_through_garment` for one packed frame posed by ``joint_transforms (J, 4, 4)``; None when
+    the frame has no ``garment_verts``."""
+    f = read_frame(path, ("garment_verts",))
+    if "garment_verts" not in f:
+        return None
+    return limbs_through_garment(f["garment_verts"], faces, posed_joints(joint_transforms, rest_joints), bones)

@@ -197,20 +197,21 @@ def markdown_table(result: dict) -> str:
                         f"| {out} | {split} |")
         return rows
 
+    def per_outfit(outfits: dict) -> list[str]:
+        return [r for name, o in outfits.items() for r in ("", f"{name} ({o['frames']} frames):", "", *table(o["methods"]))]
+
     rows = table({k: r["summary"] for k, r in result["methods"].items()})
-    outfits = result.get("outfits", {})
-    if len(outfits) > 1:
-        for name, o in outfits.items():
-            rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
+    several = len(result.get("outfits", {})) > 1
+    if several:
+        rows += per_outfit(result["outfits"])
     valid = result.get("valid")
     if valid and valid["flagged"]:
         rows += ["", f"Without the {len(valid['flagged'])} frames whose ground truth has a limb through the garment "
                      f"(`closet data check`; {valid['frames']} frames left):", ""]
         if valid["methods"]:
             rows += table(valid["methods"])
-        if len(outfits) > 1:
-            for name, o in valid["outfits"].items():
-                rows += ["", f"{name} ({o['frames']} frames):", "", *table(o["methods"])]
+        if several:
+            rows += per_outfit(valid["outfits"])
     per_motion = motion_table(result)
     if per_motion:
         rows += ["", "Per test motion (means; Chamfer 1e-4 m^2, normals 1e-1, outliers > 3 cm in %):", "", *per_motion]
