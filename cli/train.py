@@ -52,7 +52,10 @@ def train(
 
 
 def evaluate(
-    checkpoint: Path = typer.Option(..., help="A training checkpoint (last.pt)."),
+    checkpoint: Path = typer.Option(None, help="A training checkpoint (last.pt)."),
+    bundle: list[Path] = typer.Option(None, help="Instead of --checkpoint: an exported bundle folder, run through "
+                                                 "onnxruntime from posed vertices as the service runs it; repeat "
+                                                 "for several outfits (needs --out)."),
     data: Path = typer.Option(Path("datasets/synth"), help="Packed dataset root."),
     out: Path = typer.Option(None, help="Output folder (default: <checkpoint folder>/eval)."),
     points: int = typer.Option(50_000, help="Predicted points per frame (paper: 50K)."),
@@ -60,16 +63,23 @@ def evaluate(
     frame_stride: int = typer.Option(1, help="Evaluate every k-th test frame."),
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
 ) -> None:
-    """Evaluate on the test split (unseen motions): JSON, markdown table, PNG renders; with baselines, and where
-    the data has its garments, also without the frames whose ground truth has a limb through the garment."""
+    """Evaluate a checkpoint or exported bundles on the test split (unseen motions): JSON, markdown table, PNG
+    renders; with baselines, and where the data has its garments, also without the frames whose ground truth
+    has a limb through the garment."""
     from closet.model.data.check import flag_frames
     from closet.model.train.evaluate import baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
-    from closet.model.train.trainer import load_checkpoint_model, load_frames
+    from closet.model.train.trainer import load_frames
 
-    model, ck, body = load_checkpoint_model(checkpoint)
-    outfits = list(ck["outfits"])
-    frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
+    if (checkpoint is None) == (not bundle):
+        raise typer.BadParameter("give either --checkpoint or --bundle (one or more)")
+    if bundle and out is None:
+        raise typer.BadParameter("--bundle needs --out (the bundle folders stay as they are)", param_hint="--out")
+    try:
+        model, outfits, body = _eval_model(checkpoint, bundle, points)
+        frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
+    except (ValueError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc)) from None
     garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
     flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms)
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms,
@@ -80,6 +90,28 @@ def evaluate(
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
     typer.echo(markdown_table(res))
     typer.echo(f"written to {out}")
+
+
+def _eval_model(checkpoint: Path | None, bundles: list[Path] | None, points: int):
+    """What ``closet eval`` evaluates: ``(model, outfit names, body)`` of a checkpoint, or of bundles on one
+    body (the body their ``body.npz`` holds)."""
+    from closet.model.body import load_body_model
+    from closet.model.train.evaluate import BundlePoints
+    from closet.model.train.trainer import load_checkpoint_model
+
+    if checkpoint is not None:
+        model, ck, body = load_checkpoint_model(checkpoint)
+        return model, list(ck["outfits"]), body
+    from closet.export.bundle import load_bundle
+
+    loaded = {}
+    for path in bundles:
+        b = load_bundle(path)
+        if b.name in loaded:
+            raise ValueError(f"two bundles for outfit {b.name!r}: {loaded[b.name].path} and {path}")
+        loaded[b.name] = b
+    outfits = list(loaded)
+    return BundlePoints(loaded, outfits, points), outfits, load_body_model(Path(bundles[0]) / "body.npz")
 
 
 def export(

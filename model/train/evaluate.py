@@ -7,6 +7,9 @@
   body (what you get with no network and no cloth solve), "scanned" exactly like the ground truth (the
   exposed body plus the garment, covered skin dropped; :func:`closet.model.data.scan.make_scan`) with 50K points.
 
+The CloSET rows come from a trained network (:class:`NetworkPoints`) or from exported bundles through
+onnxruntime, driven the way the service drives them from posed vertices (:class:`BundlePoints`).
+
 Metrics are :mod:`closet.model.train.metrics` (POP's Chamfer and normal discrepancy), reported as
 mean and max over the test frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
 """
@@ -38,6 +41,61 @@ def predict(model, verts: torch.Tensor, vtransf: torch.Tensor, outfit_idx: int, 
         pts.append(out["points"])
         nrm.append(out["normals"])
     return torch.cat(pts).numpy(), torch.cat(nrm).numpy()
+
+
+class NetworkPoints:
+    """A trained :class:`ClosetModel` as the evaluation sees it: frame ``i``'s points and normals ``(M,3)`` x2 at
+    the model's ``M`` fixed queries; ``template (V,3)`` and ``faces`` are the rest body the body baseline samples."""
+
+    def __init__(self, model, n_points: int):
+        self.model = model
+        self.template, self.faces = model.template, model.faces
+        self.face_idx, self.bary = model.fixed_queries(n_points)
+
+    def __call__(self, frames: dict, i: int) -> tuple[np.ndarray, np.ndarray]:
+        sl = slice(i, i + 1)
+        p, n = predict(self.model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), self.face_idx,
+                       self.bary, gravity=gravity_of(self.model, frames, sl))
+        return p[0], n[0]
+
+
+class BundlePoints:
+    """Exported bundles, one per outfit, as the evaluation sees them: each frame's posed vertices go in as a
+    ``vertices`` request does (joint transforms recovered from them, :meth:`Bundle.transforms_from_vertices`),
+    and the ONNX graphs give the first ``n_points`` of the bundle's baked queries (at the bundle's maximum,
+    the same stratified set as :meth:`ClosetModel.fixed_queries`, in another order).
+
+    ``bundles`` maps each name of ``outfit_names`` that the frames use to a loaded
+    :class:`closet.export.bundle.Bundle` on the frames' body."""
+
+    def __init__(self, bundles: dict, outfit_names: list[str], n_points: int):
+        first = next(iter(bundles.values()))
+        for name, b in bundles.items():
+            if name not in outfit_names:
+                raise ValueError(f"bundle for outfit {name!r}, which is not among {outfit_names}")
+            if not 1 <= n_points <= b.max_points:
+                raise ValueError(f"bundle {name!r} serves at most {b.max_points} points, asked for {n_points}")
+            if b.body.topology_sha256 != first.body.topology_sha256:
+                raise ValueError(f"bundles {first.name!r} and {name!r} are on different bodies")
+        self.bundles, self.outfit_names, self.n_points = bundles, list(outfit_names), n_points
+        self.template = torch.as_tensor(first.rest_vertices, dtype=torch.float32)
+        self.faces = torch.as_tensor(first.faces)
+
+    def __call__(self, frames: dict, i: int) -> tuple[np.ndarray, np.ndarray]:
+        name = self.outfit_names[int(frames["outfit"][i])]
+        if name not in self.bundles:
+            raise ValueError(f"frame {frames['names'][i]} is of outfit {name!r}, which has no bundle")
+        b = self.bundles[name]
+        v = frames["verts"][i : i + 1].numpy()
+        A, _ = b.transforms_from_vertices(v)
+        p, n = b.clothe(v, A, self.n_points)
+        return p[0], n[0]
+
+
+def as_points(model, n_points: int):
+    """``model`` as a frame -> points callable: a :class:`BundlePoints` as is, a network wrapped in
+    :class:`NetworkPoints`."""
+    return model if isinstance(model, BundlePoints) else NetworkPoints(model, n_points)
 
 
 def body_surface(body, verts: torch.Tensor, face_idx, bary):
@@ -86,6 +144,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
     """Per-frame metrics and summaries for the model and the baselines.
 
     Args:
+        model: a trained network or a :class:`BundlePoints`.
         frames: from :func:`closet.model.train.trainer.load_frames` (test split).
         garments: optional ``{outfit: (rest_verts, faces, weights, cover_distance)}`` for the skinned-template baseline,
             which also needs ``joint_transforms (N,J,4,4)`` of the frames.
@@ -98,8 +157,8 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
     """
     if flagged is not None and len(flagged) != len(frames["outfit"]):
         raise ValueError(f"flagged has {len(flagged)} entries for {len(frames['outfit'])} frames")
-    fi, b = model.fixed_queries(n_points)
-    body_fi, body_b = sample_fixed(model.template, model.faces, n_points)
+    points = as_points(model, n_points)
+    body_fi, body_b = sample_fixed(points.template, points.faces, n_points)
     methods: dict[str, list] = {"closet": [], "body": []}
     if garments and joint_transforms is not None:
         methods["skinned_template"] = []
@@ -108,8 +167,8 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         oid = int(frames["outfit"][i])
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
         lab = frames["scan_labels"][i].numpy() if "scan_labels" in frames else None
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], oid, fi, b, gravity=gravity_of(model, frames, sl))
-        methods["closet"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
+        p, n = points(frames, i)
+        methods["closet"].append(chamfer_pop(p, n, gt, gtn, lab))
         p, n = body_surface(body, frames["verts"][sl], body_fi, body_b)
         methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         if "skinned_template" in methods:
@@ -230,19 +289,17 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
     """PNG: for a few frames, prediction (red) next to the ground-truth scan (green), front and side."""
     from ..viz.render import frame_bounds, render_points, save_png
 
-    fi, b = model.fixed_queries(n_points)
+    points = as_points(model, n_points)
     N = len(frames["outfit"])
     sel = np.unique(np.linspace(0, N - 1, min(n_frames, N)).round().astype(int))
     grid, grid_titles = [], []
     for i in sel:
         images, titles = [], []
-        sl = slice(int(i), int(i) + 1)
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b,
-                       gravity=gravity_of(model, frames, sl))
+        p, n = points(frames, int(i))
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
         for view in ("front", "side"):
-            bounds = frame_bounds(p[0], gt, view=view)
-            images += [render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds),
+            bounds = frame_bounds(p, gt, view=view)
+            images += [render_points(p, "pred", n, view=view, size=(300, 400), bounds=bounds),
                        render_points(gt, "gt", gtn, view=view, size=(300, 400), bounds=bounds)]
             titles += [f"{frames['names'][i]} pred {view}", f"scan {view}"]
         grid.append(images)
@@ -258,19 +315,16 @@ def render_rows(models: dict, body, frames: dict, path: str | Path, n_points: in
     from ..viz.render import frame_bounds, render_points, save_png
 
     i = len(frames["outfit"]) // 2 if frame is None else frame
-    sl = slice(i, i + 1)
     gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
     grid, titles = [], []
     for label, model in models.items():
-        fi, b = model.fixed_queries(n_points)
-        p, n = predict(model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), fi, b,
-                       gravity=gravity_of(model, frames, sl))
+        p, n = as_points(model, n_points)(frames, i)
         row, row_titles = [], []
         for view in ("front", "side"):
-            bounds = frame_bounds(p[0], gt, view=view)
-            row.append(render_points(p[0], "pred", n[0], view=view, size=(300, 400), bounds=bounds))
+            bounds = frame_bounds(p, gt, view=view)
+            row.append(render_points(p, "pred", n, view=view, size=(300, 400), bounds=bounds))
             row_titles.append(f"{label} {view}")
-        row.append(render_points(gt, "gt", gtn, view="front", size=(300, 400), bounds=frame_bounds(p[0], gt)))
+        row.append(render_points(gt, "gt", gtn, view="front", size=(300, 400), bounds=frame_bounds(p, gt)))
         row_titles.append(f"scan {frames['names'][i]}")
         grid.append(row)
         titles.append(row_titles)

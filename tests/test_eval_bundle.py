@@ -1,0 +1,105 @@
+"""``closet eval`` of exported bundles: the ONNX graphs, driven from posed vertices as the service drives them,
+score what the eager network they came from scores; bad requests are refused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from bundle_fixtures import NUM_POINTS, OUTFIT, SEED, random_pose
+from typer.testing import CliRunner
+
+from closet.export.bundle import load_bundle
+from closet.model.ops.canonical import canonical_body
+from closet.model.ops.sampling import sample_random, surface_points
+from closet.model.train.evaluate import BundlePoints, evaluate
+
+
+def canonical_frames(body, n: int = 3, offset: float = 0.02) -> dict:
+    """Frames of random poses in the canonical frame the data is packed in, with 'scans' that are the body
+    pushed out along its normals (the network is not trained on them; they only have to be the same for both)."""
+    rng = np.random.default_rng(SEED)
+    out = body.forward_pose(random_pose(rng, batch=n))
+    v, A, _, _ = canonical_body(out.vertices, out.joint_transforms, body.rest_joints[0])
+    g = torch.Generator().manual_seed(SEED)
+    fi, b = sample_random(body.rest_vertices, body.faces, 3000, g)
+    p, nrm = surface_points(v, body.faces, fi, b)
+    return {"verts": v.float(), "vtransf": body.vertex_frames(A).float(), "scan": p + offset * nrm, "scan_n": nrm,
+            "outfit": torch.zeros(n, dtype=torch.long), "names": [f"{OUTFIT}/clip_{i:04d}" for i in range(n)]}
+
+
+@pytest.fixture(scope="module")
+def frames(shared_bundle):
+    with torch.no_grad():
+        return canonical_frames(shared_bundle.body)
+
+
+def test_bundle_scores_what_its_network_scores(shared_bundle, frames):
+    body = shared_bundle.body
+    net = evaluate(shared_bundle.model, body, frames, [OUTFIT], n_points=NUM_POINTS)
+    points = BundlePoints({OUTFIT: load_bundle(shared_bundle.path)}, [OUTFIT], NUM_POINTS)
+    onnx = evaluate(points, body, frames, [OUTFIT], n_points=NUM_POINTS)
+    for key in ("chamfer", "normal_l1", "outliers"):
+        a = np.array([r[key] for r in net["methods"]["closet"]["per_frame"]])
+        b = np.array([r[key] for r in onnx["methods"]["closet"]["per_frame"]])
+        # the same query set (the bundle's is a permutation of the network's fixed queries) and the same network:
+        # only the joint transforms (recovered from the vertices) and float32 rounding differ
+        assert np.allclose(a, b, rtol=2e-3, atol=1e-9), (key, a, b)
+    assert net["methods"]["body"] == onnx["methods"]["body"]  # the baseline samples the same rest body
+    # and the networks do differ from the body: the comparison is not trivially equal
+    assert net["methods"]["closet"]["summary"]["mean"]["chamfer"] != net["methods"]["body"]["summary"]["mean"]["chamfer"]
+
+
+def test_bundle_points_refuse_bad_requests(shared_bundle, frames):
+    b = load_bundle(shared_bundle.path)
+    with pytest.raises(ValueError, match="serves at most 2000 points"):
+        BundlePoints({OUTFIT: b}, [OUTFIT], NUM_POINTS + 1)
+    with pytest.raises(ValueError, match="not among"):
+        BundlePoints({"skirt": b}, [OUTFIT], 100)
+    points = BundlePoints({OUTFIT: b}, [OUTFIT, "other"], 100)
+    other = dict(frames, outfit=torch.ones(len(frames["outfit"]), dtype=torch.long))
+    with pytest.raises(ValueError, match="outfit 'other', which has no bundle"):
+        points(other, 0)
+
+
+def test_eval_cli_takes_bundles(shared_bundle, tmp_path):
+    from closet.cli.main import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["eval", "--bundle", str(shared_bundle.path)])
+    assert r.exit_code != 0 and "--bundle needs --out" in r.output
+    r = runner.invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--checkpoint", str(tmp_path / "x.pt"),
+                            "--out", str(tmp_path)])
+    assert r.exit_code != 0 and "either --checkpoint or --bundle" in r.output
+    r = runner.invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--bundle", str(shared_bundle.path),
+                            "--out", str(tmp_path)])
+    assert r.exit_code != 0 and "two bundles for outfit" in r.output
+    r = runner.invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--data", str(tmp_path / "none"),
+                            "--out", str(tmp_path / "eval"), "--points", "1000"])
+    assert r.exit_code != 0 and "no packed folder" in r.output
+    r = runner.invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--out", str(tmp_path / "eval")])
+    assert r.exit_code != 0 and "serves at most 2000 points, asked for 50000" in r.output
+    assert not (tmp_path / "eval").exists()
+
+
+def test_eval_cli_scores_a_bundle_on_packed_frames(shared_bundle, frames, tmp_path):
+    from closet.cli.main import app
+    from closet.model.data.packed import write_frame
+
+    root = tmp_path / "data"
+    for i, name in enumerate(frames["names"]):
+        clip = name.split("/")[1]
+        write_frame(root / OUTFIT / "test" / f"{clip}.npz", body_verts=frames["verts"][i], vtransf=frames["vtransf"][i],
+                    scan_pc=frames["scan"][i], scan_n=frames["scan_n"][i], scan_name=clip)
+    r = CliRunner().invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--data", str(root), "--out",
+                                 str(tmp_path / "eval"), "--points", "1000", "--renders", "1"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert res["frames"] == frames["names"] and res["n_points"] == 1000
+    want = evaluate(BundlePoints({OUTFIT: load_bundle(shared_bundle.path)}, [OUTFIT], 1000), shared_bundle.body, frames,
+                    [OUTFIT], n_points=1000)
+    got = [f["chamfer"] for f in res["methods"]["closet"]["per_frame"]]
+    assert np.allclose(got, [f["chamfer"] for f in want["methods"]["closet"]["per_frame"]], rtol=1e-5)
+    assert (tmp_path / "eval" / "predictions.png").stat().st_size > 10_000
