@@ -171,6 +171,43 @@ def test_cloth_hem_falls_within_a_few_frames(body, garments):
     assert fixed[-1] - low > 0.1, (hem, low)  # still sticking out
 
 
+def test_friction_keeps_a_trouser_leg_on_a_raised_leg(body, garments):
+    """Lying on the back with the legs raised and the knees bent, gravity runs along the thighs towards the
+    waist: without friction the trouser legs slide down them frame after frame and the hem rides up the shins
+    (what took the legs out of the trousers on getup_faceup); with the default friction they stay."""
+    from closet.model.data.check import posed_joints
+
+    T = 12
+    p = SMPLXPose.zeros(T)
+    w = np.minimum(np.arange(T) / 4, 1).astype(np.float32)
+    p.global_orient[:, 0] = -np.pi / 2 * w  # onto the back
+    p.body_pose[:, 0, 0] = p.body_pose[:, 1, 0] = -1.9 * w  # hips flexed: thighs up
+    p.body_pose[:, 3, 0] = p.body_pose[:, 4, 0] = 1.6 * w  # knees bent
+    with torch.no_grad():
+        out = body.forward_pose(p)
+    names = list(body.joint_names)
+    hip, knee, ankle = (names.index(f"mixamorig:Left{j}") for j in ("UpLeg", "Leg", "Foot"))
+    g = garments["trousers"]
+    leg = np.isin(g.weights.argmax(1), [hip, knee])  # the left trouser leg
+
+    def reach(x, t):
+        """How far down the shin the trouser leg goes: 0 at the knee, 1 at the ankle."""
+        j = posed_joints(out.joint_transforms[t].double().numpy(), body.rest_joints.double().numpy())
+        shin = j[ankle] - j[knee]
+        return float(((x[leg].double().numpy() - j[knee]) @ shin).max() / (shin @ shin))
+
+    got = {}
+    for friction in (0.0, ClothConfig().friction):
+        X, _ = ClothSolver(g, body.faces, ClothConfig(friction=friction)).solve_sequence(out.vertices,
+                                                                                         out.joint_transforms)
+        got[friction] = [reach(X[t], t) for t in range(T)]
+    slid, held = got[0.0], got[ClothConfig().friction]
+    assert ClothConfig().friction > 0
+    assert held[-1] - slid[-1] > 0.08, got  # about 5 cm of shin on this small body
+    assert slid[4] - slid[-1] > 0.02, got  # still sliding after the pose is reached (frame 4)
+    assert abs(held[4] - held[-1]) < 0.015, got  # at rest
+
+
 def test_reskin_warm_start_is_exact_for_rigid_motion(body, garments):
     solver = ClothSolver(garments["trousers"], body.faces)
     p = SMPLXPose.zeros(2)
@@ -320,8 +357,10 @@ def test_pipeline_writes_canonical_frames_and_is_resumable(tmp_path, body):
     third = run_synth(cfg, jobs=jobs, progress=False)
     assert third["last_run"]["written"] == 1
     new = read_frame(last)
-    assert np.allclose(new["garment_verts"], old["garment_verts"], atol=1e-4)
-    assert np.allclose(new["scan_pc"], old["scan_pc"], atol=1e-4)
+    # the predecessor is read back from float32 (~1e-7 m off the solver's state); contact decisions (inside the
+    # 5 mm thickness band or not, friction on or off) amplify that to about 0.1 mm
+    assert np.allclose(new["garment_verts"], old["garment_verts"], atol=3e-4, rtol=0)
+    assert np.allclose(new["scan_pc"], old["scan_pc"], atol=3e-4, rtol=0)
     assert np.array_equal(new["body_verts"], old["body_verts"])
 
 

@@ -15,7 +15,12 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
 5. collision: nearest posed-body sample (vertices with smooth normals and face centroids with face
    normals; a cKDTree gives each vertex its ``candidates`` nearest samples every ``query_every``
    rounds, and every round picks the nearest of those); a vertex closer than ``thickness`` to the
-   tangent plane there (or behind it) is pushed out along the normal.
+   tangent plane there (or behind it) is pushed out along the normal;
+6. friction: a vertex in contact loses ``friction`` of its sliding along the body since the substep began
+   (the tangential part of its move; the warm start already carried it with the body), every round, so
+   cloth in contact sticks to the skin unless the constraints pull it harder. Without it, a trouser leg on a
+   raised or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the
+   knees up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
 
 A frame runs ``substeps`` substeps and then, while one substep still moves the 99th percentile of the free
 vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-static step moves cloth by at
@@ -66,7 +71,8 @@ class ClothConfig:
     tether_slack: float = 0.02
     tether_mode: str = "euclidean"
     soft_pin_slack: float = 0.01
-    friction: float = 0.0
+    #: fraction of a contacting vertex's slide along the body removed per round (module docstring, step 6)
+    friction: float = 0.5
     chebyshev_rho: float = 0.99
     chebyshev_delay: int = 3
     threads: int = 1
