@@ -147,7 +147,8 @@ def test_cloth_hem_falls_within_a_few_frames(body, garments):
     """A skirt left sticking out behind a standing body (as after getting up from the floor) hangs again
     within a few frames with the equilibrium test (``settle_tol``: up to ``max_substeps`` substeps, about 4 cm
     of fall, per frame); with the fixed two substeps its hem falls at most ``2 g h^2`` (5 mm) per frame, so the
-    shape depends on the motion's history for seconds."""
+    shape depends on the motion's history for seconds. Without friction, which isolates the equilibrium test;
+    with the default friction the skirt drapes on the buttocks on its way down and still falls, more slowly."""
     from scipy.spatial.transform import Rotation
 
     g = garments["skirt"]
@@ -155,20 +156,23 @@ def test_cloth_hem_falls_within_a_few_frames(body, garments):
     with torch.no_grad():
         so = body.forward_pose(SMPLXPose.zeros(T))
     v, A = so.vertices, so.joint_transforms
-    settled = ClothSolver(g, body.faces, ClothConfig()).solve_sequence(v[:1], A[:1])[0][0]
+    settled = ClothSolver(g, body.faces, ClothConfig(friction=0.0)).solve_sequence(v[:1], A[:1])[0][0]
     top = settled[:, 1].max()
     pivot = settled[settled[:, 1] > top - 0.02].mean(0)  # the waistband
     R = torch.as_tensor(Rotation.from_rotvec([-1.3, 0.0, 0.0]).as_matrix(), dtype=settled.dtype)  # swung back
     swung = (settled - pivot) @ R.T + pivot
     hem = {}
-    for tol in (0.0, ClothConfig().settle_tol):
-        x, info = ClothSolver(g, body.faces, ClothConfig(settle_tol=tol)).solve_sequence(v, A, init=(swung, A[0]))
-        hem[tol] = ([round(float(f[:, 1].min()), 3) for f in x], [i["substeps"] for i in info])
+    tol = ClothConfig().settle_tol
+    for key, cfg in (("fixed", ClothConfig(settle_tol=0.0, friction=0.0)), ("settle", ClothConfig(friction=0.0)),
+                     ("friction", ClothConfig())):
+        x, info = ClothSolver(g, body.faces, cfg).solve_sequence(v, A, init=(swung, A[0]))
+        hem[key] = ([round(float(f[:, 1].min()), 3) for f in x], [i["substeps"] for i in info])
     low = float(settled[:, 1].min())
-    (fixed, n_fixed), (settle, n_settle) = hem[0.0], hem[ClothConfig().settle_tol]
-    assert set(n_fixed) == {ClothConfig().substeps} and max(n_settle) > ClothConfig().substeps
+    (fixed, n_fixed), (settle, n_settle), (rubbed, _) = hem["fixed"], hem["settle"], hem["friction"]
+    assert tol > 0 and set(n_fixed) == {ClothConfig().substeps} and max(n_settle) > ClothConfig().substeps
     assert settle[-1] - low < 0.03, (hem, low)  # hanging: within 3 cm of the settled hem
     assert fixed[-1] - low > 0.1, (hem, low)  # still sticking out
+    assert rubbed[0] - rubbed[-1] > 0.1 and rubbed[-2] > rubbed[-1], (hem, low)  # falls by over 10 cm, still falling
 
 
 def test_friction_keeps_a_trouser_leg_on_a_raised_leg(body, garments):

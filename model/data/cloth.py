@@ -16,11 +16,13 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
    normals; a cKDTree gives each vertex its ``candidates`` nearest samples every ``query_every``
    rounds, and every round picks the nearest of those); a vertex closer than ``thickness`` to the
    tangent plane there (or behind it) is pushed out along the normal;
-6. friction: a vertex in contact loses ``friction`` of its sliding along the body since the substep began
-   (the tangential part of its move; the warm start already carried it with the body), every round, so
-   cloth in contact sticks to the skin unless the constraints pull it harder. Without it, a trouser leg on a
-   raised or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the
-   knees up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
+6. friction (Coulomb, as position-based friction is usually written): a vertex in contact has its slide
+   along the body since the substep began (the tangential part of its move; the warm start already carried
+   it with the body) taken back, all of it while it is at most ``friction`` times the normal push the vertex
+   has received in this substep, else by that much. Cloth pressed onto the skin (by gravity, or by a tight
+   tube's tension) sticks; cloth pulled harder along the body slides. Without it, a trouser leg on a raised
+   or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the knees
+   up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
 
 A frame runs ``substeps`` substeps and then, while one substep still moves the 99th percentile of the free
 vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-static step moves cloth by at
@@ -71,7 +73,7 @@ class ClothConfig:
     tether_slack: float = 0.02
     tether_mode: str = "euclidean"
     soft_pin_slack: float = 0.01
-    #: fraction of a contacting vertex's slide along the body removed per round (module docstring, step 6)
+    #: Coulomb coefficient of cloth on skin (module docstring, step 6); 0 disables
     friction: float = 0.5
     chebyshev_rho: float = 0.99
     chebyshev_delay: int = 3
@@ -270,6 +272,7 @@ class ClothSolver:
             x_start = x.clone()
             x[:, 1] -= gdy * free[:, 0]
             lam_b = torch.zeros_like(self.bend_len)
+            pushed = torch.zeros_like(x[:, 0])  # normal push received in this substep (the friction's bound)
             cand = None
             x_old = x.clone()
             omega_c = 1.0
@@ -306,7 +309,7 @@ class ClothSolver:
                     if omega_c != 1.0:
                         x = x_old + omega_c * (x - x_old)
                     x_old = x_it
-                # collision with the posed body (+ static friction against sliding within the substep)
+                # collision with the posed body, then Coulomb friction against sliding within the substep
                 if it % cfg.query_every == 0 or cand is None:
                     cand = body.candidates(x, cfg.candidates)
                 p, nrm = PosedBody.pick(x, cand)
@@ -316,9 +319,13 @@ class ClothSolver:
                 push = torch.where(act, thick - dist, torch.zeros_like(dist))
                 x += (push[:, None] * nrm) * free
                 if cfg.friction > 0:
+                    pushed += push
                     slide = x - x_start
                     slide -= torch.mv(slide * nrm, one)[:, None] * nrm
-                    x -= slide * (cfg.friction * (act[:, None] & self.free[:, None]).to(x.dtype))
+                    s = torch.mv(slide * slide, one).sqrt_()
+                    bound = cfg.friction * pushed
+                    take = torch.where(s <= bound, torch.ones_like(s), bound / s.clamp_min(1e-12))
+                    x -= slide * (take * (act & self.free).to(x.dtype))[:, None]
             if targets is not None and self.hard_pins:
                 x[self.pins] = targets
             done += 1
