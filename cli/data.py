@@ -27,9 +27,13 @@ def synth(
     seed: int = typer.Option(0, help="Seed of the scan sampling."),
     workers: int = typer.Option(1, help="Worker processes (clips are spread over them; each uses one thread)."),
     compress: bool = typer.Option(False, help="np.savez_compressed instead of np.savez."),
+    friction: float = typer.Option(None, min=0.0, help="Coulomb friction of cloth on skin (default: "
+                                                         "ClothConfig's, 0.5; 0 gives the data of the committed "
+                                                         "default bundles)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
     """Generate (or resume) a synthetic dataset: motion clips -> quasi-static cloth -> scans -> packed .npz."""
+    from closet.model.data.cloth import ClothConfig
     from closet.model.data.garments import GARMENT_NAMES
     from closet.model.data.synth import SynthConfig, run_synth
 
@@ -40,7 +44,8 @@ def synth(
     for o in outfits:
         cfg = SynthConfig(outfit=o, out=str(out), body=body, clips=clips, test_clips=test_clips, fps=fps,
                           max_frames_per_clip=max_frames_per_clip, points=points, garment_verts=garment_verts, seed=seed,
-                          workers=workers, compress=compress)
+                          workers=workers, compress=compress,
+                          cloth=ClothConfig() if friction is None else ClothConfig(friction=friction))
         meta = run_synth(cfg, progress=progress)
         pd = meta["pose_dependence"]
         typer.echo(json.dumps({

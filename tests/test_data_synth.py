@@ -381,8 +381,11 @@ def test_pipeline_with_motion_clips_and_cli(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["synth", "--outfit", "tshirt", "--out", str(tmp_path), "--body", "anny-10pc", "--clips",
                               "walk,spinkick", "--max-frames-per-clip", "2", "--points", "1200", "--garment-verts", "500",
-                              "--no-progress"])
+                              "--friction", "0", "--no-progress"])
     assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "tshirt" / "meta.json").read_text())["config"]["cloth"]["friction"] == 0.0
+    bad = runner.invoke(app, ["synth", "--out", str(tmp_path), "--friction", "-1"])
+    assert bad.exit_code != 0 and "friction" in bad.output
     summary = json.loads(res.output.strip().splitlines()[-1])
     assert summary["written"] == 4 and summary["frames"] == {"train": 2, "test": 2}  # spinkick is a test motion
     assert scan_names(tmp_path, "tshirt", "test") == ["spinkick_0000", "spinkick_0001"]
