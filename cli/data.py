@@ -27,7 +27,7 @@ def synth(
     seed: int = typer.Option(0, help="Seed of the scan sampling."),
     workers: int = typer.Option(1, help="Worker processes (clips are spread over them; each uses one thread)."),
     compress: bool = typer.Option(False, help="np.savez_compressed instead of np.savez."),
-    friction: float = typer.Option(None, min=0.0, help="Coulomb friction of cloth on skin (default: "
+    friction: float = typer.Option(None, min=0.0, help="Coulomb-like friction of cloth on skin (default: "
                                                          "ClothConfig's, 0.5; 0 gives the data of the committed "
                                                          "default bundles)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),

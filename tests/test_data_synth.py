@@ -173,6 +173,7 @@ def test_cloth_hem_falls_within_a_few_frames(body, garments):
     assert settle[-1] - low < 0.03, (hem, low)  # hanging: within 3 cm of the settled hem
     assert fixed[-1] - low > 0.1, (hem, low)  # still sticking out
     assert rubbed[0] - rubbed[-1] > 0.1 and rubbed[-2] > rubbed[-1], (hem, low)  # falls by over 10 cm, still falling
+    assert rubbed[-1] > settle[-1] + 0.005, (hem, low)  # more slowly than without friction (9 mm higher at the end)
 
 
 def test_friction_keeps_a_trouser_leg_on_a_raised_leg(body, garments):
@@ -206,7 +207,6 @@ def test_friction_keeps_a_trouser_leg_on_a_raised_leg(body, garments):
                                                                                          out.joint_transforms)
         got[friction] = [reach(X[t], t) for t in range(T)]
     slid, held = got[0.0], got[ClothConfig().friction]
-    assert ClothConfig().friction > 0
     assert held[-1] - slid[-1] > 0.08, got  # about 5 cm of shin on this small body
     assert slid[4] - slid[-1] > 0.02, got  # still sliding after the pose is reached (frame 4)
     assert abs(held[4] - held[-1]) < 0.015, got  # at rest
@@ -362,10 +362,17 @@ def test_pipeline_writes_canonical_frames_and_is_resumable(tmp_path, body):
     assert third["last_run"]["written"] == 1
     new = read_frame(last)
     # the predecessor is read back from float32 (~1e-7 m off the solver's state); contact decisions (inside the
-    # 5 mm thickness band or not, friction on or off) amplify that to about 0.1 mm
+    # 5 mm thickness band or not, friction on or off) amplify that (0.11 mm measured; 0.3 mm allowed)
     assert np.allclose(new["garment_verts"], old["garment_verts"], atol=3e-4, rtol=0)
     assert np.allclose(new["scan_pc"], old["scan_pc"], atol=3e-4, rtol=0)
     assert np.array_equal(new["body_verts"], old["body_verts"])
+
+    # other cloth settings would mix two solves in one clip: refused, nothing written
+    other = SynthConfig.from_dict({**cfg.to_dict(), "cloth": {**cfg.cloth.to_dict(), "friction": 0.0}})
+    last.unlink()
+    with pytest.raises(ValueError, match=r"other cloth settings: friction 0.5 \(on disk\) vs 0.0"):
+        run_synth(other, jobs=jobs, progress=False)
+    assert not last.exists()
 
 
 def test_pipeline_with_motion_clips_and_cli(tmp_path):

@@ -64,6 +64,18 @@ def test_bundle_points_refuse_bad_requests(shared_bundle, frames):
         points(other, 0)
 
 
+def test_bundle_points_refuse_a_gravity_input_bundle(shared_bundle, tmp_path):
+    import shutil
+
+    path = tmp_path / "gravity"
+    shutil.copytree(shared_bundle.path, path)
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["canonical"]["gravity_up"] = [0.0, 1.0, 0.0]
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="takes the gravity direction"):
+        BundlePoints({OUTFIT: load_bundle(path)}, [OUTFIT], 100)
+
+
 def test_eval_cli_takes_bundles(shared_bundle, tmp_path):
     from closet.cli.main import app
 

@@ -16,11 +16,13 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
    normals; a cKDTree gives each vertex its ``candidates`` nearest samples every ``query_every``
    rounds, and every round picks the nearest of those); a vertex closer than ``thickness`` to the
    tangent plane there (or behind it) is pushed out along the normal;
-6. friction (Coulomb, as position-based friction is usually written): a vertex in contact has its slide
-   along the body since the substep began (the tangential part of its move; the warm start already carried
-   it with the body) taken back, all of it while it is at most ``friction`` times the normal push the vertex
-   has received in this substep, else by that much. Cloth pressed onto the skin (by gravity, or by a tight
-   tube's tension) sticks; cloth pulled harder along the body slides. Without it, a trouser leg on a raised
+6. friction, Coulomb-like: every round, a vertex in contact has its slide along the body since the substep
+   began (the tangential part of its move; the warm start already carried it with the body) taken back, all
+   of it while it is at most ``friction`` times the normal push the vertex has received so far in this
+   substep, else by that much. Cloth pressed onto the skin (by gravity, or by a tight tube's tension) sticks;
+   cloth pulled harder along the body slides. The bound applies anew every round, so over a substep more
+   than ``friction`` times the push can be taken back: ``friction`` is the rule's coefficient, not a
+   measured coefficient of the cloth, and its effect grows with ``iterations``. Without it, a trouser leg on a raised
    or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the knees
    up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
 
@@ -73,7 +75,7 @@ class ClothConfig:
     tether_slack: float = 0.02
     tether_mode: str = "euclidean"
     soft_pin_slack: float = 0.01
-    #: Coulomb coefficient of cloth on skin (module docstring, step 6); 0 disables
+    #: the friction rule's coefficient (module docstring, step 6); 0 disables
     friction: float = 0.5
     chebyshev_rho: float = 0.99
     chebyshev_delay: int = 3

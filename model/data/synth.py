@@ -289,6 +289,22 @@ def prepare_garment(cfg: SynthConfig, body, outfit_dir: Path) -> Garment:
     return g
 
 
+def check_same_cloth(cfg: SynthConfig, outfit_dir: Path) -> None:
+    """Refuse to add frames to a dataset solved with other cloth settings (its ``meta.json``): a clip resumed
+    from a frame of another solve would mix two solvers in one clip. Settings the older file does not record
+    are not compared."""
+    meta_path = outfit_dir / "meta.json"
+    if not meta_path.is_file():
+        return
+    old = json.loads(meta_path.read_text()).get("config", {}).get("cloth", {})
+    new = cfg.cloth.to_dict()
+    diff = {k: (old[k], new[k]) for k in old if k in new and old[k] != new[k] and k != "threads"}
+    if diff:
+        pairs = ", ".join(f"{k} {a} (on disk) vs {b}" for k, (a, b) in diff.items())
+        raise ValueError(f"{outfit_dir} was solved with other cloth settings: {pairs}; write to a new --out, or "
+                         "pass the same settings (closet data synth --friction)")
+
+
 def run_synth(cfg: SynthConfig, jobs: list[ClipJob] | None = None, progress: bool = True) -> dict:
     """Generate (or complete) one outfit's dataset; returns the summary written to ``meta.json``.
 
@@ -307,6 +323,7 @@ def run_synth(cfg: SynthConfig, jobs: list[ClipJob] | None = None, progress: boo
         t_start = time.perf_counter()
         body = load_body_model(cfg.body)
         outfit_dir = Path(cfg.out) / cfg.outfit
+        check_same_cloth(cfg, outfit_dir)
         outfit_dir.mkdir(parents=True, exist_ok=True)
         garment = prepare_garment(cfg, body, outfit_dir)
         jobs = motion_jobs(cfg) if jobs is None else list(jobs)

@@ -62,8 +62,10 @@ class NetworkPoints:
 class BundlePoints:
     """Exported bundles, one per outfit, as the evaluation sees them: each frame's posed vertices go in as a
     ``vertices`` request does (joint transforms recovered from them, :meth:`Bundle.transforms_from_vertices`),
-    and the ONNX graphs give the first ``n_points`` of the bundle's baked queries (at the bundle's maximum,
-    the same stratified set as :meth:`ClosetModel.fixed_queries`, in another order).
+    and the ONNX graphs give the first ``n_points`` of the bundle's baked queries: at the bundle's maximum the
+    same stratified set as :meth:`ClosetModel.fixed_queries`, in another order; below it an even subset of
+    that set, not the network's own ``fixed_queries(n_points)``, so a network and its bundle score the same
+    only at the maximum.
 
     ``bundles`` maps each name of ``outfit_names`` that the frames use to a loaded
     :class:`closet.export.bundle.Bundle` on the frames' body."""
@@ -77,6 +79,10 @@ class BundlePoints:
                 raise ValueError(f"bundle {name!r} serves at most {b.max_points} points, asked for {n_points}")
             if b.body.topology_sha256 != first.body.topology_sha256:
                 raise ValueError(f"bundles {first.name!r} and {name!r} are on different bodies")
+            if "gravity_up" in b.manifest.get("canonical", {}):
+                # packed frames are canonical: the bundle would see no root rotation, so the wrong down direction
+                raise ValueError(f"bundle {name!r} takes the gravity direction, which canonical packed frames do "
+                                 "not carry; evaluate its checkpoint instead")
         self.bundles, self.outfit_names, self.n_points = bundles, list(outfit_names), n_points
         self.template = torch.as_tensor(first.rest_vertices, dtype=torch.float32)
         self.faces = torch.as_tensor(first.faces)
@@ -310,8 +316,8 @@ def render_predictions(model, body, frames: dict, out_path: str | Path, n_frames
 def render_rows(models: dict, body, frames: dict, path: str | Path, n_points: int = 50_000, frame: int | None = None
                 ) -> Path:
     """PNG comparing models on one unseen frame (default: the middle one), one row per model: its prediction
-    front and side, then the scan. ``models`` maps a row label to a model; each predicts at its own fixed
-    queries (``fixed_queries(n_points)``) for the frame's outfit."""
+    front and side, then the scan. ``models`` maps a row label to a network or a :class:`BundlePoints`; each
+    predicts at its own ``n_points`` queries (:func:`as_points`) for the frame's outfit."""
     from ..viz.render import frame_bounds, render_points, save_png
 
     i = len(frames["outfit"]) // 2 if frame is None else frame
