@@ -28,6 +28,8 @@ def train(
     lr_schedule: str = typer.Option(None, help="'constant' (paper) or 'cosine' (decays both rates to lr_final x)."),
     seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
+    init_from: Path = typer.Option(None, "--init-from", help="Fine-tune: start from another run's checkpoint "
+                                   "(weights, optimiser, epoch count; same outfits and network) on this data."),
 ) -> None:
     """Train CloSET on a packed dataset, with a progress bar, CSV log, loss-curve PNG and checkpoints."""
     from closet.model.train.trainer import TrainConfig, Trainer
@@ -36,17 +38,30 @@ def train(
     flags = dict(data_root=None if data is None else str(data), outfits=list(outfit) if outfit else None,
                  out_dir=None if out is None else str(out), body=body, network=network, epochs=epochs,
                  batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
-                 frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed)
+                 frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed,
+                 init_from=None if init_from is None else str(init_from))
     try:
         cfg = TrainConfig.from_dict({**d, **{k: v for k, v in flags.items() if v is not None}})
         trainer = Trainer(cfg)
     except (ValueError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc)) from None
-    if resume:
-        ck = Path(cfg.out_dir) / "last.pt"
-        if not ck.is_file():
-            raise typer.BadParameter(f"--resume: no checkpoint at {ck}")
-        trainer.resume(ck)
+    ck = Path(cfg.out_dir) / "last.pt"
+    if resume and not ck.is_file():
+        raise typer.BadParameter(f"--resume: no checkpoint at {ck}")
+    start = ck if resume else (Path(cfg.init_from) if cfg.init_from else None)
+    if start is not None and not resume and ck.is_file():
+        raise typer.BadParameter(f"{cfg.out_dir} already holds a run (last.pt): --resume continues it; "
+                                 "fine-tune into an empty folder", param_hint="--init-from")
+    if start is not None:
+        if not start.is_file():
+            raise typer.BadParameter(f"no checkpoint at {start}", param_hint="--init-from")
+        try:
+            trainer.resume(start)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--resume" if resume else "--init-from") from None
+        if not resume and trainer.epoch >= cfg.epochs:
+            raise typer.BadParameter(f"{start} is at epoch {trainer.epoch} already; --epochs {cfg.epochs} "
+                                     "leaves nothing to train", param_hint="--epochs")
     trainer.fit()
     typer.echo(f"checkpoint: {Path(cfg.out_dir) / 'last.pt'}  curves: {Path(cfg.out_dir) / 'curves.png'}")
 

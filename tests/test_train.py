@@ -162,3 +162,67 @@ def test_load_frames_keeps_a_seeded_random_subset_of_uneven_scans(tmp_path, smal
     # the trainer loads its frames with the config's seed
     tr = Trainer(_cfg(tmp_path, data_root=str(tmp_path), seed=3), body=small_body, progress=False)
     assert torch.equal(tr.frames["scan"], fr["scan"])
+
+
+def test_fine_tuning_starts_from_another_runs_checkpoint(tmp_path, small_body):
+    """``init_from`` continues a checkpoint on other data: on the same data it is the resumed run exactly;
+    another outfit list or network is refused with the difference named."""
+    from closet.model.train.trainer import train_resumable
+
+    frames = tiny_frames(small_body)
+    kw = dict(epochs=3, save_every=1, threads=1)
+    full = Trainer(_cfg(tmp_path / "full", **kw), frames=frames, body=small_body, progress=False).fit()
+    Trainer(_cfg(tmp_path / "base", **kw), frames=frames, body=small_body, progress=False).fit(epochs=1)
+    base = tmp_path / "base" / "run" / "epoch_0001.pt"
+    ft = _cfg(tmp_path / "ft", init_from=str(base), **kw)
+    assert TrainConfig.from_dict(ft.to_dict()) == ft
+    train_resumable(ft, body=small_body, frames=frames, progress=False)
+    hist = torch.load(tmp_path / "ft" / "run" / "last.pt", weights_only=True)["history"]
+    np.testing.assert_allclose([h["total"] for h in hist], [h["total"] for h in full], rtol=1e-5)
+    # on other data (a thicker garment) the run goes on from the checkpoint's weights, not from scratch
+    other = tiny_frames(small_body, offset=0.05)
+    tr = Trainer(_cfg(tmp_path / "ft2", init_from=str(base), **kw), frames=other, body=small_body, progress=False)
+    tr.resume(base)
+    assert tr.epoch == 1 and len(tr.history) == 1
+    fresh = Trainer(_cfg(tmp_path / "x", **kw), frames=other, body=small_body, progress=False)
+    w = next(iter(tr.model.state_dict()))
+    assert not torch.equal(tr.model.state_dict()[w], fresh.model.state_dict()[w])
+    assert tr.fit()[-1]["epoch"] == 3
+    with pytest.raises(ValueError, match=r"outfits \['skirt'\], this run \['skirt', 'tshirt'\]"):
+        Trainer(_cfg(tmp_path / "y", outfits=["skirt", "tshirt"]), frames=frames, body=small_body, progress=False).resume(base)
+    with pytest.raises(ValueError, match="another network .*decoder_hidden"):
+        Trainer(_cfg(tmp_path / "z", network_overrides={"decoder_hidden": 32}), frames=frames, body=small_body,
+                progress=False).resume(base)
+
+
+def test_train_cli_fine_tunes_into_an_empty_folder(tmp_path, small_body):
+    from typer.testing import CliRunner
+
+    from closet.cli.main import app
+    from closet.model.data.packed import write_frame
+
+    frames = tiny_frames(small_body)
+    root = tmp_path / "data"
+    for i, name in enumerate(frames["names"]):
+        write_frame(root / "skirt" / "train" / f"{name}.npz", body_verts=frames["verts"][i],
+                    vtransf=frames["vtransf"][i], scan_pc=frames["scan"][i], scan_n=frames["scan_n"][i], scan_name=name)
+    common = ["train", "--data", str(root), "--body", "anny-10pc", "--network", "small", "--batch-size", "2",
+              "--query-points", "500", "--scan-points", "500"]
+    runner = CliRunner()
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "base"), "--epochs", "1"])
+    assert r.exit_code == 0, r.output
+    base = tmp_path / "base" / "last.pt"
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "base"), "--epochs", "2", "--init-from", str(base)])
+    assert r.exit_code != 0 and "already holds a run" in r.output
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "ft"), "--epochs", "2", "--init-from", str(tmp_path / "no.pt")])
+    assert r.exit_code != 0 and "no checkpoint at" in r.output
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "ft"), "--epochs", "1", "--init-from", str(base)])
+    assert r.exit_code != 0 and "at epoch 1 already" in r.output
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "ft"), "--epochs", "2", "--init-from", str(base),
+                                     "--network", "paper"])
+    assert r.exit_code != 0 and "another network" in r.output
+    assert not (tmp_path / "ft" / "last.pt").exists()
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "ft"), "--epochs", "2", "--init-from", str(base)])
+    assert r.exit_code == 0, r.output
+    ck = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
+    assert ck["epoch"] == 2 and len(ck["history"]) == 2 and ck["train_config"]["init_from"] == str(base)

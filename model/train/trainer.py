@@ -56,6 +56,9 @@ class TrainConfig:
     max_frames: int | None = None  #: use only the first N training frames (quick runs)
     frame_stride: int = 1  #: use every k-th training frame (consecutive 30 fps frames are near duplicates)
     seed: int = 0
+    #: a checkpoint whose weights, optimiser state, epoch count and history start this run: fine-tuning a
+    #: trained model on other data (same outfits, network and body); None starts from a seeded initialisation
+    init_from: str | None = None
     save_every: int = 50
     threads: int = 2
     loss: LossWeights = field(default_factory=LossWeights)
@@ -224,9 +227,19 @@ class Trainer:
         tmp.replace(path)
 
     def resume(self, path: Path) -> None:
+        """Continue from a checkpoint exactly: weights, optimiser, epoch, random streams and history. Also the
+        start of a fine-tuning run (``init_from``): the same state, trained on this run's data."""
+        from ..network.closet import ClosetConfig
+
         ck = torch.load(path, weights_only=True)
         if ck["topology"] != self.body.topology_hash():
             raise ValueError(f"{path}: checkpoint was trained on another body topology ({ck['body']})")
+        if list(ck["outfits"]) != list(self.cfg.outfits):
+            raise ValueError(f"{path}: checkpoint has outfits {list(ck['outfits'])}, this run {list(self.cfg.outfits)}")
+        theirs, ours = ClosetConfig.from_dict(ck["network_config"]).to_dict(), self.model.config.to_dict()
+        if theirs != ours:
+            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+            raise ValueError(f"{path}: checkpoint has another network (differs in {', '.join(diff)})")
         self.model.load_state_dict(ck["model"])
         self.optim.load_state_dict(ck["optim"])
         self.epoch = int(ck["epoch"])
@@ -344,6 +357,8 @@ def train_resumable(cfg: TrainConfig, body=None, frames: dict | None = None, pro
     trainer = Trainer(cfg, frames=frames, body=body, progress=progress)
     if ck.is_file():
         trainer.resume(ck)
+    elif cfg.init_from:
+        trainer.resume(Path(cfg.init_from))
     if trainer.epoch < cfg.epochs:
         trainer.fit()
     return ck
