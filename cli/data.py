@@ -80,7 +80,9 @@ def check(
 ) -> None:
     """Ground-truth sanity: frames where a limb bone passes through the garment (a cloth-solve failure).
 
-    Prints one row per clip and writes OUTFIT/stats/limbs_through_garment.json with the frames and bones."""
+    Prints one row per clip (frames with a crossing; frames from the clip's first crossing on, whose cloth
+    stays on the wrong side of the limb) and writes OUTFIT/stats/limbs_through_garment.json with the frames
+    and bones."""
     from closet.model.body import load_body_model
     from closet.model.data.check import check_outfit
     from closet.model.data.packed import list_outfits
@@ -100,9 +102,11 @@ def check(
         out = root / o / "stats" / "limbs_through_garment.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))
-        typer.echo(f"{o}: {res['pierced']} of {res['checked']} frames with a limb through the garment ({out})")
+        typer.echo(f"{o}: {res['pierced']} of {res['checked']} frames with a limb through the garment, "
+                   f"{res['after_first']} from a clip's first one on ({out})")
+        typer.echo(f"  {'clip':32s} {'pierced':>7s} {'from 1st':>8s} / frames")
         for clip, c in res["clips"].items():
-            typer.echo(f"  {clip:32s} {c['pierced']:4d} / {c['frames']:4d}")
+            typer.echo(f"  {clip:32s} {c['pierced']:7d} {c['after_first']:8d} / {c['frames']:4d}")
 
 
 def _label_colors(labels):

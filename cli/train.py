@@ -77,11 +77,14 @@ def evaluate(
     max_frames: int = typer.Option(None, help="Evaluate only the first N test frames per outfit."),
     frame_stride: int = typer.Option(1, help="Evaluate every k-th test frame."),
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
+    clip_history: bool = typer.Option(True, help="The summary without flagged frames also leaves out the "
+                                                 "evaluated frames after a clip's first flagged one (the cloth "
+                                                 "stays on the wrong side of the limb)."),
 ) -> None:
     """Evaluate a checkpoint or exported bundles on the test split (unseen motions): JSON, markdown table, PNG
     renders; with baselines, and where the data has its garments, also without the frames whose ground truth
     has a limb through the garment."""
-    from closet.model.data.check import flag_frames
+    from closet.model.data.check import after_first_failure, flag_frames
     from closet.model.train.evaluate import baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
     from closet.model.train.trainer import load_frames
@@ -97,8 +100,12 @@ def evaluate(
         raise typer.BadParameter(str(exc)) from None
     garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
     flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms)
+    rule = "whose ground truth has a limb through the garment"
+    if flagged is not None and clip_history:
+        flagged = after_first_failure(frames["names"], flagged)
+        rule += " or follows such a frame in its clip"
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms,
-                   flagged=flagged)
+                   flagged=flagged, flag_rule=rule)
     out = out or checkpoint.parent / "eval"
     write_results(res, out)
     if renders:

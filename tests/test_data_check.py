@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from closet.model.data.check import check_outfit, flag_frames, limb_bones, limbs_through_garment
+from closet.model.data.check import after_first_failure, check_outfit, clip_of, flag_frames, limb_bones, limbs_through_garment
 from closet.model.data.packed import write_frame
 from closet.model.ops.mesh import segment_crossings
 
@@ -102,13 +102,15 @@ def _leg_dataset(root, body):
     out = root / "legs"
     out.mkdir(parents=True)
     np.savez(out / "garment.npz", vertices=tube.astype(np.float32), faces=F,
-             weights=np.ones((len(tube), 1), np.float32), cover_distance=0.1)
+             weights=np.eye(body.num_joints, dtype=np.float32)[np.zeros(len(tube), int)],  # on the root
+             cover_distance=0.1)
     verts = body.rest_vertices.numpy()
     frames = np.repeat(np.eye(3)[None], len(verts), 0)
     side = np.cross(axis, [1.0, 0.0, 0.0])
     side /= np.linalg.norm(side)
     along = ((tube - hip) @ axis)[:, None] / np.linalg.norm(knee - hip)  # 0 at the hip, 1 at the knee
-    for split, k, shear in (("train", 0, 0.0), ("test", 0, 0.0), ("test", 1, 0.3)):
+    # the test clip: clean, the thigh through the tube, clean again (the tube back round the thigh)
+    for split, k, shear in (("train", 0, 0.0), ("test", 0, 0.0), ("test", 1, 0.3), ("test", 2, 0.0)):
         write_frame(out / split / f"stand_{k:04d}.npz", body_verts=verts, vtransf=frames, scan_pc=verts[:10],
                     scan_n=verts[:10], scan_name=f"stand_{k:04d}", garment_verts=tube + shear * along * side)
     return out
@@ -121,17 +123,21 @@ def test_check_outfit_and_cli_flag_the_pierced_frame(tmp_path, small_body):
 
     _leg_dataset(tmp_path, small_body)
     res = check_outfit(tmp_path, "legs", small_body)
-    assert res["checked"] == 3 and res["pierced"] == 1
+    assert res["checked"] == 4 and res["pierced"] == 1 and res["after_first"] == 2
     assert res["frames"] == {"test/stand_0001": ["mixamorig:LeftUpLeg-mixamorig:LeftLeg"]}
-    assert res["clips"] == {"train/stand": {"frames": 1, "pierced": 0}, "test/stand": {"frames": 2, "pierced": 1}}
+    assert res["clips"] == {"train/stand": {"frames": 1, "pierced": 0, "after_first": 0},
+                            "test/stand": {"frames": 3, "pierced": 1, "after_first": 2}}
     out = CliRunner().invoke(app, ["check", "--root", str(tmp_path), "--body", "anny-10pc", "--no-progress"])
     assert out.exit_code == 0, out.output
-    assert "legs: 1 of 3 frames" in out.output
+    assert "legs: 1 of 4 frames with a limb through the garment, 2 from a clip's first one on" in out.output
+    assert "test/stand" in out.output and "      1        2 /    3" in out.output
     assert json.loads((tmp_path / "legs" / "stats" / "limbs_through_garment.json").read_text())["pierced"] == 1
     bad = CliRunner().invoke(app, ["check", "--root", str(tmp_path), "--outfit", "skirt", "--body", "anny-10pc"])
     assert bad.exit_code != 0 and "no outfit 'skirt'" in bad.output and "legs" in bad.output
     eye = np.repeat(np.eye(4)[None, None], 2, 0).repeat(small_body.num_joints, 1)  # the rest pose, (2, J, 4, 4)
     assert flag_frames(tmp_path, ["legs/stand_0000", "legs/stand_0001"], small_body, eye) == [False, True]
+    three = ["legs/stand_0000", "legs/stand_0001", "legs/stand_0002"]
+    assert flag_frames(tmp_path, three, small_body, np.concatenate([eye, eye[:1]])) == [False, True, False]
 
     class Renamed:  # the same body under a skeleton naming the check does not know: nothing to check
         def __getattr__(self, k):
@@ -142,3 +148,39 @@ def test_check_outfit_and_cli_flag_the_pierced_frame(tmp_path, small_body):
     assert flag_frames(tmp_path, ["legs/stand_0000"], small_body, eye[:1]) is None  # nothing to check against
     with pytest.raises(ValueError, match="no garment.npz"):
         check_outfit(tmp_path, "legs", small_body)
+
+
+def test_after_first_failure_flags_the_rest_of_each_clip():
+    names = ["skirt/walk_0004", "skirt/walk_0000", "skirt/walk_0008", "skirt/roll_0000", "skirt/roll_0004",
+             "tshirt/walk_0000", "tshirt/walk_0004"]
+    flagged = [True, False, False, False, False, False, True]
+    # walk: frame 4 fails, so 8 follows it and 0 (listed after it) does not; roll is clean; another outfit's
+    # walk is its own clip
+    assert after_first_failure(names, flagged) == [True, False, True, False, False, False, True]
+    assert clip_of("skirt/walker_step_back_0012") == ("skirt/walker_step_back", 12)
+    with pytest.raises(ValueError, match="flagged has 2 entries for 7 frames"):
+        after_first_failure(names, [True, False])
+    with pytest.raises(ValueError, match="is not <clip>_<frame index>"):
+        clip_of("skirt/walk")
+
+
+def test_eval_leaves_out_the_rest_of_a_clip_after_its_first_crossing(tmp_path, small_body):
+    from typer.testing import CliRunner
+
+    from closet.cli.main import app
+    from closet.model.train.trainer import TrainConfig, Trainer
+
+    _leg_dataset(tmp_path / "data", small_body)
+    cfg = TrainConfig(data_root=str(tmp_path / "data"), outfits=["legs"], body="anny-10pc", out_dir=str(tmp_path / "run"),
+                      network="small", epochs=1, batch_size=2, query_points=300, scan_points=10, threads=1)
+    Trainer(cfg, body=small_body, progress=False).fit()
+    ck = tmp_path / "run" / "last.pt"
+    for history, valid in ((True, 1), (False, 2)):
+        out = tmp_path / f"eval_{history}"
+        r = CliRunner().invoke(app, ["eval", "--checkpoint", str(ck), "--data", str(tmp_path / "data"), "--out", str(out),
+                                     "--points", "300", "--renders", "0", "--clip-history" if history else "--no-clip-history"])
+        assert r.exit_code == 0, r.output
+        res = json.loads((out / "eval.json").read_text())
+        assert res["valid"]["frames"] == valid, res["valid"]
+        md = (out / "eval.md").read_text()
+        assert ("or follows such a frame in its clip" in md) == history

@@ -56,14 +56,39 @@ def limbs_through_garment(garment_vertices: np.ndarray, garment_faces: np.ndarra
     return (n > 0).numpy()
 
 
+def clip_of(name: str) -> tuple[str, int]:
+    """``("outfit/clip", frame)`` of a frame name ``outfit/clip_0012`` (or ``split/clip_0012``): the packed
+    scan names are the clip's name and the zero-padded frame index (``model/data/synth.py``)."""
+    clip, _, idx = name.rpartition("_")
+    if not clip or not idx.isdigit():
+        raise ValueError(f"frame name {name!r} is not <clip>_<frame index>")
+    return clip, int(idx)
+
+
+def after_first_failure(names: list[str], flagged: list[bool]) -> list[bool]:
+    """Per frame: flagged, or later in its clip than a flagged frame. The cloth solve keeps no memory of the
+    side a vertex came from, so fabric pushed through a limb stays on the wrong side of it, also in frames
+    where the limb's middle no longer crosses a triangle (the garment wrapped around it from inside)."""
+    if len(flagged) != len(names):
+        raise ValueError(f"flagged has {len(flagged)} entries for {len(names)} frames")
+    first: dict[str, int] = {}
+    for name, f in zip(names, flagged):
+        clip, i = clip_of(name)
+        if f:
+            first[clip] = min(first.get(clip, i), i)
+    return [clip_of(n)[0] in first and clip_of(n)[1] >= first[clip_of(n)[0]] for n in names]
+
+
 def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("train", "test"),
                  progress: bool = False) -> dict:
     """Limbs through the garment over every ``stride``-th frame of a synthetic outfit (its ``garment.npz``
     gives the faces; each frame's ``garment_verts`` the cloth). The joints come from the frame's own
     ``body_verts`` (:class:`~closet.model.ops.frames.JointRecovery`), so the check needs no pose parameters.
 
-    Returns ``{"frames": {split/scan: [bone names crossed]}, "clips": {split/clip: {"frames", "pierced"}},
-    "pierced": count, "checked": count}``; frames without ``garment_verts`` raise ValueError."""
+    Returns ``{"frames": {split/scan: [bone names crossed]}, "clips": {split/clip: {"frames", "pierced",
+    "after_first"}}, "pierced": count, "after_first": count, "checked": count}``, where ``after_first`` counts
+    the frames from a clip's first crossing on (:func:`after_first_failure`); frames without
+    ``garment_verts`` raise ValueError."""
     g = load_garment(root, outfit)
     if g is None:
         raise ValueError(f"{Path(root) / outfit} has no garment.npz: only synthetic outfits can be checked")
@@ -80,19 +105,21 @@ def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("
         from tqdm import tqdm
 
         todo = tqdm(todo, desc=f"check {outfit}", unit="frame")
-    frames, clips = {}, defaultdict(lambda: {"frames": 0, "pierced": 0})
+    frames, clips = {}, defaultdict(lambda: {"frames": 0, "pierced": 0, "after_first": 0})
     for split, scan in todo:
         path = frame_path(root, outfit, split, scan)
         hit = _frame_hits(path, faces, rec.recover(read_frame(path, ("body_verts",))["body_verts"]), rest_j, bones)
         if hit is None:
             raise ValueError(f"{path} has no garment_verts")
-        clip = clips[f"{split}/{scan.rsplit('_', 1)[0]}"]
+        clip = clips[f"{split}/{clip_of(scan)[0]}"]  # frames come in order: scan_names sorts the padded index
         clip["frames"] += 1
         clip["pierced"] += int(hit.any())
+        clip["after_first"] += int(hit.any() or clip["after_first"] > 0)
         if hit.any():
             frames[f"{split}/{scan}"] = [n for n, h in zip(names, hit) if h]
     return {"outfit": outfit, "stride": stride, "checked": sum(c["frames"] for c in clips.values()),
-            "pierced": len(frames), "clips": dict(clips), "frames": frames}
+            "pierced": len(frames), "after_first": sum(c["after_first"] for c in clips.values()),
+            "clips": dict(clips), "frames": frames}
 
 
 def flag_frames(root: str | Path, names: list[str], body, joint_transforms: np.ndarray | torch.Tensor,

@@ -146,7 +146,8 @@ def baseline_inputs(root, outfits: list[str], names: list[str], body):
 
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
              garments: dict | None = None, joint_transforms: torch.Tensor | None = None,
-             flagged: list[bool] | None = None) -> dict:
+             flagged: list[bool] | None = None, flag_rule: str = "whose ground truth has a limb through the garment",
+             ) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.
 
     Args:
@@ -156,6 +157,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
             which also needs ``joint_transforms (N,J,4,4)`` of the frames.
         flagged: optional, per frame: its ground truth has a limb through the garment
             (:func:`closet.model.data.check.flag_frames`). The result then also summarises the other frames.
+        flag_rule: what the flagged frames are, for the markdown ("Without the N frames <flag_rule>").
     Returns:
         ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "outfits": ..., "motions": ..., "n_points": M,
         "frames": names}``, with ``flagged`` given also ``"valid": {"frames", "flagged": [names], "methods",
@@ -195,6 +197,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         result["valid"] = {
             "frames": len(keep),
             "flagged": [n for n, f in zip(frames["names"], flagged) if f],
+            "rule": flag_rule,
             "methods": {m: summarize(v) for m, v in sub.items()} if keep else {},
             "outfits": by_outfit(sub, [oids[j] for j in keep], outfit_names),
         }
@@ -271,7 +274,8 @@ def markdown_table(result: dict) -> str:
         rows += per_outfit(result["outfits"])
     valid = result.get("valid")
     if valid and valid["flagged"]:
-        rows += ["", f"Without the {len(valid['flagged'])} frames whose ground truth has a limb through the garment "
+        rule = valid.get("rule", "whose ground truth has a limb through the garment")
+        rows += ["", f"Without the {len(valid['flagged'])} frames {rule} "
                      f"(`closet data check`; {valid['frames']} frames left):", ""]
         if valid["methods"]:
             rows += table(valid["methods"])
