@@ -30,22 +30,30 @@ def synth(
     friction: float = typer.Option(None, min=0.0, help="Coulomb-like friction of cloth on skin (default: "
                                                          "ClothConfig's, 0.5; 0 gives the data of the committed "
                                                          "default bundles)."),
+    friction_release: float = typer.Option(None, min=0.0, help="Edge stretch (x rest length) beyond which a "
+                                                                 "vertex slides despite friction (default: the "
+                                                                 "garment's, FRICTION_RELEASE: 1.5 for the T-shirt "
+                                                                 "and trousers, 0 = never for the skirt)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
     """Generate (or resume) a synthetic dataset: motion clips -> quasi-static cloth -> scans -> packed .npz."""
-    from closet.model.data.cloth import ClothConfig
     from closet.model.data.garments import GARMENT_NAMES
-    from closet.model.data.synth import SynthConfig, run_synth
+    from closet.model.data.synth import SynthConfig, garment_cloth, run_synth
 
     outfits = list(GARMENT_NAMES) if outfit == "all" else [o.strip() for o in outfit.split(",")]
     for o in outfits:
         if o not in GARMENT_NAMES:
             raise typer.BadParameter(f"unknown outfit {o!r}; known: {', '.join(GARMENT_NAMES)}", param_hint="--outfit")
+    if friction_release is not None and 0 < friction_release <= 1:
+        raise typer.BadParameter(f"a release at {friction_release}x the rest length frees every vertex; give "
+                                 "a stretch above 1, or 0 to never release", param_hint="--friction-release")
+    given = {"friction": friction, "friction_release": friction_release}
+    given = {k: v for k, v in given.items() if v is not None}
     for o in outfits:
         cfg = SynthConfig(outfit=o, out=str(out), body=body, clips=clips, test_clips=test_clips, fps=fps,
                           max_frames_per_clip=max_frames_per_clip, points=points, garment_verts=garment_verts, seed=seed,
                           workers=workers, compress=compress,
-                          cloth=ClothConfig() if friction is None else ClothConfig(friction=friction))
+                          cloth=garment_cloth(o, **given))
         meta = run_synth(cfg, progress=progress)
         pd = meta["pose_dependence"]
         typer.echo(json.dumps({

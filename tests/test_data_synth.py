@@ -201,15 +201,21 @@ def test_friction_keeps_a_trouser_leg_on_a_raised_leg(body, garments):
         shin = j[ankle] - j[knee]
         return float(((x[leg].double().numpy() - j[knee]) @ shin).max() / (shin @ shin))
 
-    got = {}
-    for friction in (0.0, ClothConfig().friction):
-        X, _ = ClothSolver(g, body.faces, ClothConfig(friction=friction)).solve_sequence(out.vertices,
-                                                                                         out.joint_transforms)
-        got[friction] = [reach(X[t], t) for t in range(T)]
-    slid, held = got[0.0], got[ClothConfig().friction]
+    got, stretch = {}, {}
+    for key, cfg in (("none", ClothConfig(friction=0.0)), ("held", ClothConfig(friction=0.5, friction_release=0.0)),
+                     ("released", ClothConfig(friction=0.5, friction_release=1.5))):
+        X, _ = ClothSolver(g, body.faces, cfg).solve_sequence(out.vertices, out.joint_transforms)
+        got[key] = [reach(X[t], t) for t in range(T)]
+        stretch[key] = stretch_stats(X[-1].numpy(), g)["stretch_p99"]
+    slid, held = got["none"], got["held"]
     assert held[-1] - slid[-1] > 0.08, got  # about 5 cm of shin on this small body
     assert slid[4] - slid[-1] > 0.02, got  # still sliding after the pose is reached (frame 4)
     assert abs(held[4] - held[-1]) < 0.015, got  # at rest
+    # friction holds vertices wherever they lie, also where the tube's edges are pulled to 1.7x their length
+    # (stretch p99 0.72 against 0.27 without friction); releasing the taut ones keeps the hold (the hem
+    # reaches as far down the shin) and takes the stretch back to 0.39
+    assert abs(got["released"][-1] - held[-1]) < 0.01, got
+    assert stretch["held"] > 0.6 and stretch["released"] < 0.5 and stretch["none"] < 0.35, stretch
 
 
 def test_reskin_warm_start_is_exact_for_rigid_motion(body, garments):
@@ -375,6 +381,21 @@ def test_pipeline_writes_canonical_frames_and_is_resumable(tmp_path, body):
     assert not last.exists()
 
 
+def test_each_outfit_is_solved_with_its_own_friction_release():
+    from closet.model.data.garments import FRICTION_RELEASE
+
+    assert FRICTION_RELEASE["skirt"] == 0.0 and FRICTION_RELEASE["trousers"] > 1.0
+    for outfit in ("skirt", "tshirt", "trousers"):
+        cfg = SynthConfig(outfit=outfit)
+        assert cfg.cloth.friction_release == FRICTION_RELEASE[outfit] and cfg.cloth.friction == ClothConfig().friction
+        assert SynthConfig.from_dict(cfg.to_dict()) == cfg
+    assert SynthConfig(outfit="trousers", cloth=ClothConfig()).cloth.friction_release == 0.0  # given settings rule
+    # a dataset's meta.json from before the release records none: its solve had none
+    old = SynthConfig(outfit="trousers").to_dict()
+    del old["cloth"]["friction_release"]
+    assert SynthConfig.from_dict(old).cloth.friction_release == 0.0
+
+
 def test_pipeline_with_motion_clips_and_cli(tmp_path):
     motions = pytest.importorskip("closet.model.data.motions")
     try:
@@ -388,11 +409,14 @@ def test_pipeline_with_motion_clips_and_cli(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["synth", "--outfit", "tshirt", "--out", str(tmp_path), "--body", "anny-10pc", "--clips",
                               "walk,spinkick", "--max-frames-per-clip", "2", "--points", "1200", "--garment-verts", "500",
-                              "--friction", "0", "--no-progress"])
+                              "--friction", "0", "--friction-release", "2", "--no-progress"])
     assert res.exit_code == 0, res.output
-    assert json.loads((tmp_path / "tshirt" / "meta.json").read_text())["config"]["cloth"]["friction"] == 0.0
+    cloth = json.loads((tmp_path / "tshirt" / "meta.json").read_text())["config"]["cloth"]
+    assert cloth["friction"] == 0.0 and cloth["friction_release"] == 2.0
     bad = runner.invoke(app, ["synth", "--out", str(tmp_path), "--friction", "-1"])
     assert bad.exit_code != 0 and "friction" in bad.output
+    bad = runner.invoke(app, ["synth", "--out", str(tmp_path), "--friction-release", "0.8"])
+    assert bad.exit_code != 0 and "frees every vertex" in bad.output
     summary = json.loads(res.output.strip().splitlines()[-1])
     assert summary["written"] == 4 and summary["frames"] == {"train": 2, "test": 2}  # spinkick is a test motion
     assert scan_names(tmp_path, "tshirt", "test") == ["spinkick_0000", "spinkick_0001"]

@@ -25,6 +25,10 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
    measured coefficient of the cloth, and its effect grows with ``iterations``. Without it, a trouser leg on a raised
    or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the knees
    up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
+   Tension releases the hold: a vertex with an edge longer than ``friction_release`` times its rest length
+   (measured at the round's start) slides. Friction holds a vertex wherever it lies, also one caught on the
+   wrong side of a limb, whose triangles then span the limb stretched to several times their size; the
+   release lets the cloth's own pull free it (section 8 of the same file).
 
 A frame runs ``substeps`` substeps and then, while one substep still moves the 99th percentile of the free
 vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-static step moves cloth by at
@@ -77,6 +81,9 @@ class ClothConfig:
     soft_pin_slack: float = 0.01
     #: the friction rule's coefficient (module docstring, step 6); 0 disables
     friction: float = 0.5
+    #: tension releases friction: a vertex with an edge stretched beyond this factor of its rest length slides
+    #: (module docstring, step 6); 0 disables
+    friction_release: float = 0.0
     chebyshev_rho: float = 0.99
     chebyshev_delay: int = 3
     threads: int = 1
@@ -283,6 +290,9 @@ class ClothSolver:
                 # stretch (PBD when the compliance is 0)
                 d = De @ x
                 ln = torch.mv(d * d, one).sqrt_().clamp_min_(1e-9)
+                if cfg.friction > 0 and cfg.friction_release > 0:  # the round's tension, per vertex
+                    taut = torch.zeros_like(x[:, 0]).scatter_reduce_(
+                        0, self.e_idx, (ln / self.edge_len).repeat(2), "amax") > cfg.friction_release
                 x += Se @ (d * ((ln - self.edge_len) / (ln * (we + alpha_s)))[:, None])
                 # bending (XPBD across edges)
                 d = Db @ x
@@ -327,7 +337,10 @@ class ClothSolver:
                     s = torch.mv(slide * slide, one).sqrt_()
                     bound = cfg.friction * pushed
                     take = torch.where(s <= bound, torch.ones_like(s), bound / s.clamp_min(1e-12))
-                    x -= slide * (take * (act & self.free).to(x.dtype))[:, None]
+                    held = act & self.free
+                    if cfg.friction_release > 0:
+                        held &= ~taut
+                    x -= slide * (take * held.to(x.dtype))[:, None]
             if targets is not None and self.hard_pins:
                 x[self.pins] = targets
             done += 1

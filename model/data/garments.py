@@ -36,6 +36,10 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 GARMENT_NAMES: tuple[str, ...] = ("skirt", "tshirt", "trousers")
+#: each garment's friction release in the cloth solve (``ClothConfig.friction_release``): a tube's vertex
+#: caught on the wrong side of a limb is freed by the tension of its edges; on the skirt a release lets the
+#: arms of a body lying down through the fabric (measured: docs/results/skirt_study.md section 8)
+FRICTION_RELEASE = {"skirt": 0.0, "tshirt": 1.5, "trousers": 1.5}
 
 #: garment -> label in scans (0 is skin)
 GARMENT_LABELS = {name: i + 1 for i, name in enumerate(GARMENT_NAMES)}

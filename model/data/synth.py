@@ -25,7 +25,7 @@ import json
 import os
 import time
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,7 @@ import torch
 from ..body.pose import BODY_FIELDS
 from ..ops.canonical import canonical_body, root_frame, to_canonical, to_world
 from .cloth import ClothConfig, ClothSolver, frame_stats
-from .garments import GARMENT_NAMES, Garment, build_garment
+from .garments import FRICTION_RELEASE, GARMENT_NAMES, Garment, build_garment
 from .packed import frame_path, read_frame, safe_name, write_frame
 from .scan import ScanPart, make_scan, ray_backend
 
@@ -75,7 +75,11 @@ class SynthConfig:
     transition_frames: int = 8
     inside_every: int = 4  # exact inside-body test on every n-th frame (0: never)
     compress: bool = False
-    cloth: ClothConfig = field(default_factory=ClothConfig)
+    cloth: ClothConfig | None = None  #: None: the outfit's own (:func:`garment_cloth`)
+
+    def __post_init__(self):
+        if self.cloth is None:
+            self.cloth = garment_cloth(self.outfit)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,8 +87,14 @@ class SynthConfig:
     @classmethod
     def from_dict(cls, d: dict) -> SynthConfig:
         d = dict(d)
-        cloth = ClothConfig(**d.pop("cloth", {}))
-        return cls(cloth=cloth, **d)
+        cloth = d.pop("cloth", None)
+        return cls(cloth=None if cloth is None else ClothConfig(**cloth), **d)
+
+
+def garment_cloth(outfit: str, **overrides) -> ClothConfig:
+    """The cloth settings an outfit is solved with: :class:`ClothConfig`'s, with the garment's friction
+    release (:data:`~closet.model.data.garments.FRICTION_RELEASE`), then ``overrides``."""
+    return ClothConfig(**{"friction_release": FRICTION_RELEASE.get(outfit, 0.0), **overrides})
 
 
 @dataclass
