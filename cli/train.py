@@ -27,6 +27,8 @@ def train(
     lr_codes: float = typer.Option(None, help="Garment-code learning rate (POP: 5e-4)."),
     lr_schedule: str = typer.Option(None, help="'constant' (paper) or 'cosine' (decays both rates to lr_final x)."),
     seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
+    save_every: int = typer.Option(None, min=1, help="Write epoch_NNNN.pt and last.pt every N epochs "
+                                                    "(last.pt also after the last epoch)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
     init_from: Path = typer.Option(None, "--init-from", help="Fine-tune: start from another run's checkpoint "
                                    "(weights, optimiser, epoch count; same outfits and network) on this data."),
@@ -38,7 +40,7 @@ def train(
     flags = dict(data_root=None if data is None else str(data), outfits=list(outfit) if outfit else None,
                  out_dir=None if out is None else str(out), body=body, network=network, epochs=epochs,
                  batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
-                 frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed,
+                 frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed, save_every=save_every,
                  init_from=None if init_from is None else str(init_from))
     try:
         cfg = TrainConfig.from_dict({**d, **{k: v for k, v in flags.items() if v is not None}})

@@ -209,8 +209,9 @@ def test_train_cli_fine_tunes_into_an_empty_folder(tmp_path, small_body):
     common = ["train", "--data", str(root), "--body", "anny-10pc", "--network", "small", "--batch-size", "2",
               "--query-points", "500", "--scan-points", "500"]
     runner = CliRunner()
-    r = runner.invoke(app, common + ["--out", str(tmp_path / "base"), "--epochs", "1"])
+    r = runner.invoke(app, common + ["--out", str(tmp_path / "base"), "--epochs", "1", "--save-every", "1"])
     assert r.exit_code == 0, r.output
+    assert (tmp_path / "base" / "epoch_0001.pt").is_file()
     base = tmp_path / "base" / "last.pt"
     r = runner.invoke(app, common + ["--out", str(tmp_path / "base"), "--epochs", "2", "--init-from", str(base)])
     assert r.exit_code != 0 and "already holds a run" in r.output
