@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -227,3 +229,15 @@ def test_train_cli_fine_tunes_into_an_empty_folder(tmp_path, small_body):
     assert r.exit_code == 0, r.output
     ck = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
     assert ck["epoch"] == 2 and len(ck["history"]) == 2 and ck["train_config"]["init_from"] == str(base)
+
+
+def test_the_committed_training_configs_parse():
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    cfgs = {p.name: TrainConfig.from_dict(json.loads(p.read_text())) for p in sorted(root.glob("default_*.json"))}
+    assert {"default_skirt.json", "default_outfits.json", "default_outfits_friction.json"} <= set(cfgs)
+    base, ft = cfgs["default_outfits.json"], cfgs["default_outfits_friction.json"]
+    # the fine-tune continues the default recipe: the same settings but where it starts and what it keeps
+    assert ft.init_from and dataclasses.replace(ft, init_from=None, out_dir=base.out_dir, save_every=base.save_every) == base
