@@ -44,9 +44,9 @@ def train(
                  init_from=None if init_from is None else str(init_from))
     try:
         cfg = TrainConfig.from_dict({**d, **{k: v for k, v in flags.items() if v is not None}})
-        trainer = Trainer(cfg)
-    except (ValueError, FileNotFoundError) as exc:
+    except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
+    # where the run starts, checked before the data loads
     ck = Path(cfg.out_dir) / "last.pt"
     if resume and not ck.is_file():
         raise typer.BadParameter(f"--resume: no checkpoint at {ck}")
@@ -54,9 +54,13 @@ def train(
     if start is not None and not resume and ck.is_file():
         raise typer.BadParameter(f"{cfg.out_dir} already holds a run (last.pt): --resume continues it; "
                                  "fine-tune into an empty folder", param_hint="--init-from")
+    if start is not None and not start.is_file():
+        raise typer.BadParameter(f"no checkpoint at {start}", param_hint="--init-from")
+    try:
+        trainer = Trainer(cfg)
+    except (ValueError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc)) from None
     if start is not None:
-        if not start.is_file():
-            raise typer.BadParameter(f"no checkpoint at {start}", param_hint="--init-from")
         try:
             trainer.resume(start)
         except ValueError as exc:
