@@ -91,7 +91,7 @@ def evaluate(
     renders; with baselines, and where the data has its garments, also without the frames whose ground truth
     has a limb through the garment."""
     from closet.model.data.check import after_first_failure, flag_frames
-    from closet.model.train.evaluate import baseline_inputs, markdown_table, render_predictions, write_results
+    from closet.model.train.evaluate import FLAG_RULE, baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
     from closet.model.train.trainer import load_frames
 
@@ -106,7 +106,7 @@ def evaluate(
         raise typer.BadParameter(str(exc)) from None
     garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
     flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms)
-    rule = "whose ground truth has a limb through the garment"
+    rule = FLAG_RULE
     if flagged is not None and clip_history:
         flagged = after_first_failure(frames["names"], flagged)
         rule += " or follows such a frame in its clip"

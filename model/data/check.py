@@ -71,12 +71,12 @@ def after_first_failure(names: list[str], flagged: list[bool]) -> list[bool]:
     where the limb's middle no longer crosses a triangle (the garment wrapped around it from inside)."""
     if len(flagged) != len(names):
         raise ValueError(f"flagged has {len(flagged)} entries for {len(names)} frames")
+    at = [clip_of(n) for n in names]
     first: dict[str, int] = {}
-    for name, f in zip(names, flagged):
-        clip, i = clip_of(name)
+    for (clip, i), f in zip(at, flagged):
         if f:
             first[clip] = min(first.get(clip, i), i)
-    return [clip_of(n)[0] in first and clip_of(n)[1] >= first[clip_of(n)[0]] for n in names]
+    return [clip in first and i >= first[clip] for clip, i in at]
 
 
 def check_outfit(root: str | Path, outfit: str, body, stride: int = 1, splits=("train", "test"),

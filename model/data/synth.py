@@ -312,7 +312,7 @@ def check_same_cloth(cfg: SynthConfig, outfit_dir: Path) -> None:
     if diff:
         pairs = ", ".join(f"{k} {a} (on disk) vs {b}" for k, (a, b) in diff.items())
         raise ValueError(f"{outfit_dir} was solved with other cloth settings: {pairs}; write to a new --out, or "
-                         "pass the same settings (closet data synth --friction)")
+                         "pass the same settings (closet data synth --friction, --friction-release)")
 
 
 def run_synth(cfg: SynthConfig, jobs: list[ClipJob] | None = None, progress: bool = True) -> dict:

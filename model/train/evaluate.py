@@ -144,9 +144,13 @@ def baseline_inputs(root, outfits: list[str], names: list[str], body):
     return garments, load_joint_transforms(root, names, body)
 
 
+#: what :func:`evaluate`'s ``flagged`` frames are, by default (the markdown's "Without the N frames ...")
+FLAG_RULE = "whose ground truth has a limb through the garment"
+
+
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
              garments: dict | None = None, joint_transforms: torch.Tensor | None = None,
-             flagged: list[bool] | None = None, flag_rule: str = "whose ground truth has a limb through the garment",
+             flagged: list[bool] | None = None, flag_rule: str = FLAG_RULE,
              ) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.
 
@@ -274,7 +278,7 @@ def markdown_table(result: dict) -> str:
         rows += per_outfit(result["outfits"])
     valid = result.get("valid")
     if valid and valid["flagged"]:
-        rule = valid.get("rule", "whose ground truth has a limb through the garment")
+        rule = valid.get("rule", FLAG_RULE)
         rows += ["", f"Without the {len(valid['flagged'])} frames {rule} "
                      f"(`closet data check`; {valid['frames']} frames left):", ""]
         if valid["methods"]:
