@@ -14,6 +14,7 @@ app = typer.Typer(help="CloSET: clothed humans as point clouds on a body surface
 app.add_typer(body_app, name="body")
 app.command(name="train")(train_cmd.train)
 app.command(name="eval")(train_cmd.evaluate)
+app.command(name="eval-compare")(train_cmd.eval_compare)
 app.command(name="export")(train_cmd.export)
 app.command(name="upgrade-bundle")(train_cmd.upgrade_bundle)
 app.command(name="fit-outfit")(train_cmd.fit_outfit)

@@ -1,4 +1,4 @@
-"""``closet train``, ``closet eval``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit``, ``closet ablate`` and ``closet fit-eval``."""
+"""``closet train``, ``closet eval``, ``closet eval-compare``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit``, ``closet ablate`` and ``closet fit-eval``."""
 
 from __future__ import annotations
 
@@ -117,6 +117,40 @@ def evaluate(
     if renders:
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
     typer.echo(markdown_table(res))
+    typer.echo(f"written to {out}")
+
+
+def eval_compare(
+    run: list[str] = typer.Option(..., help="LABEL=EVAL.json[,EVAL.json...]: one run's evaluation (several files for "
+                                            "`closet eval --bundle` runs scored one outfit each); repeat, in the order "
+                                            "to show them (e.g. by epoch)."),
+    out: Path = typer.Option(..., help="Output folder: compare.md, compare.png."),
+) -> None:
+    """Evaluations side by side on the test frames all of them scored: per outfit and test motion, Chamfer as a
+    fraction of the skinned template's, normals against the posed body's, outliers; a table and a PNG of the
+    three targets across the runs."""
+    from closet.model.train import compare
+
+    runs: dict[str, list[dict]] = {}
+    for spec in run:
+        label, sep, paths = spec.partition("=")
+        if not sep or not label or not paths:
+            raise typer.BadParameter(f"{spec!r}: expected LABEL=EVAL.json[,EVAL.json...]", param_hint="--run")
+        if label in runs:
+            raise typer.BadParameter(f"label {label!r} given twice", param_hint="--run")
+        try:
+            runs[label] = [json.loads(Path(p).read_text()) for p in paths.split(",")]
+        except (OSError, json.JSONDecodeError) as exc:
+            raise typer.BadParameter(f"{spec!r}: {exc}", param_hint="--run") from None
+    try:
+        cmp = compare.compare(runs)
+    except (ValueError, KeyError) as exc:
+        raise typer.BadParameter(f"cannot compare: {exc!r}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    table = compare.markdown(cmp)
+    (out / "compare.md").write_text(table)
+    compare.plot(cmp, out / "compare.png")
+    typer.echo(table)
     typer.echo(f"written to {out}")
 
 

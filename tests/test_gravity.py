@@ -148,6 +148,18 @@ def test_cosine_schedule():
         TrainConfig(lr_schedule="cosine", lr_final=0.0)
 
 
+def test_cosine_schedule_with_a_constant_head():
+    cfg = TrainConfig(epochs=30, lr_schedule="cosine", lr_final=0.05, lr_decay_start=0.8)
+    assert [cfg.lr_factor(p) for p in (0.0, 0.5, 0.8)] == [1.0, 1.0, 1.0]  # held until the decay starts
+    assert cfg.lr_factor(0.9) == pytest.approx(0.05 + 0.95 * 0.5)  # half-way through the decay
+    assert cfg.lr_factor(1.0) == pytest.approx(0.05)
+    ref = TrainConfig(lr_schedule="cosine", lr_final=0.05)  # the decay is the whole-run cosine, squeezed
+    assert cfg.lr_factor(0.85) == pytest.approx(ref.lr_factor(0.25))
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="lr_decay_start"):
+            TrainConfig(lr_schedule="cosine", lr_decay_start=bad)
+
+
 def test_cosine_schedule_resumes_exactly(tmp_path, small_body):
     from closet.model.data.synth import offset_frames
 

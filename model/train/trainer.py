@@ -50,6 +50,9 @@ class TrainConfig:
     normal_start: float = 250 / 400  #: fraction of the epochs after which L_n is on
     lr_schedule: str = "constant"  #: "constant" (the paper) | "cosine": both rates decay to lr_final x over the run
     lr_final: float = 0.05  #: the cosine schedule's last rate, as a fraction of the first
+    #: the fraction of the run that the cosine schedule holds the first rate before it decays (0: it decays over
+    #: the whole run; e.g. 26/30 with init_from an epoch-26 checkpoint of a constant-rate run: a decaying tail)
+    lr_decay_start: float = 0.0
     query_points: int = 10_000  #: fresh random surface points per step (evaluation uses 50K)
     scan_points: int = 10_000  #: scan points per step (random subset of the ~40K)
     normal_full_scan: bool = True  #: L_n looks up normals in the whole scan, not the subset (as the paper)
@@ -80,16 +83,20 @@ class TrainConfig:
 
     def lr_factor(self, progress: float) -> float:
         """The learning-rate multiplier at ``progress`` in [0, 1] (steps done / all steps of the run): 1 for
-        ``constant``; for ``cosine``, ``f + (1 - f) (1 + cos(pi progress)) / 2`` with ``f = lr_final``. A pure
-        function of the step, so a resumed run follows the same schedule."""
+        ``constant``; for ``cosine``, ``f + (1 - f) (1 + cos(pi q)) / 2`` with ``f = lr_final`` and ``q`` the
+        progress through the decay, ``(progress - s) / (1 - s)`` clipped to [0, 1] with ``s = lr_decay_start``.
+        A pure function of the step, so a resumed run follows the same schedule."""
         if self.lr_schedule == "constant":
             return 1.0
         if self.lr_schedule == "cosine":
-            p = min(max(float(progress), 0.0), 1.0)
-            return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * p))
+            s = self.lr_decay_start
+            q = min(max((float(progress) - s) / (1.0 - s), 0.0), 1.0)
+            return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * q))
         raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
 
     def __post_init__(self):
+        if not 0.0 <= self.lr_decay_start < 1.0:
+            raise ValueError(f"lr_decay_start must be in [0, 1), got {self.lr_decay_start}")
         self.lr_factor(0.0)  # an unknown schedule is refused when the settings are made, not mid-run
         if not 0.0 < self.lr_final <= 1.0:
             raise ValueError(f"lr_final must be in (0, 1], got {self.lr_final}")
