@@ -241,3 +241,10 @@ def test_the_committed_training_configs_parse():
     base, ft = cfgs["default_outfits.json"], cfgs["default_outfits_friction.json"]
     # the fine-tune continues the default recipe: the same settings but where it starts and what it keeps
     assert ft.init_from and dataclasses.replace(ft, init_from=None, out_dir=base.out_dir, save_every=base.save_every) == base
+    # the decaying tail continues the fine-tune from its epoch 26, with the rate falling over epochs 27-30
+    tail = cfgs["default_outfits_decay.json"]
+    assert tail.init_from.endswith(f"{ft.out_dir}/epoch_0026.pt")
+    assert dataclasses.replace(tail, init_from=ft.init_from, out_dir=ft.out_dir, lr_schedule="constant",
+                               lr_decay_start=0.0, lr_final=ft.lr_final) == ft
+    steps = 353
+    assert tail.lr_factor(26 * steps / (30 * steps)) == pytest.approx(1.0) and tail.lr_factor(1.0) == pytest.approx(0.05)
