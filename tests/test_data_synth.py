@@ -367,10 +367,10 @@ def test_pipeline_writes_canonical_frames_and_is_resumable(tmp_path, body):
     third = run_synth(cfg, jobs=jobs, progress=False)
     assert third["last_run"]["written"] == 1
     new = read_frame(last)
-    # the predecessor is read back from float32 (~1e-7 m off the solver's state); contact decisions (inside the
-    # 5 mm thickness band or not, friction on or off) amplify that (0.11 mm measured; 0.3 mm allowed)
-    assert np.allclose(new["garment_verts"], old["garment_verts"], atol=3e-4, rtol=0)
-    assert np.allclose(new["scan_pc"], old["scan_pc"], atol=3e-4, rtol=0)
+    # the uninterrupted solve carries each frame's garment as the file stores it (float32, canonical), so the
+    # resumed solve starts from the same state: the regenerated frame is identical, not merely close
+    for k in ("garment_verts", "scan_pc", "scan_n", "scan_labels"):
+        assert np.array_equal(new[k], old[k]), (k, np.abs(new[k].astype(float) - old[k]).max())
     assert np.array_equal(new["body_verts"], old["body_verts"])
 
     # other cloth settings would mix two solves in one clip: refused, nothing written

@@ -351,7 +351,7 @@ class ClothSolver:
 
     def solve_sequence(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor,
                        init: tuple[torch.Tensor, torch.Tensor] | None = None, callback=None,
-                       write_mask: list[bool] | None = None) -> tuple[torch.Tensor, list[dict]]:
+                       carry=None) -> tuple[torch.Tensor, list[dict]]:
         """Solve a clip frame by frame.
 
         Args:
@@ -360,6 +360,9 @@ class ClothSolver:
             init: ``(x, A)`` a previous solution and the joint transforms it was solved at, to continue a
                 clip (resuming); None starts from the skinned rest garment and settles it.
             callback: called as ``callback(t, x)`` after each frame.
+            carry: ``carry(t, x) -> x'``, the state the next frame starts from in place of frame ``t``'s solution
+                ``x``: e.g. ``x`` as a file stores it, so that a clip resumed from that file continues exactly as
+                the uninterrupted solve does. None carries ``x`` itself.
         Returns:
             ``(T,N,3)`` positions and per-frame timing dicts.
         """
@@ -370,11 +373,11 @@ class ClothSolver:
         threads = torch.get_num_threads()
         torch.set_num_threads(max(1, int(cfg.threads)))
         try:
-            return self._solve(body_vertices, joint_transforms, init, callback, out, info)
+            return self._solve(body_vertices, joint_transforms, init, callback, out, info, carry)
         finally:
             torch.set_num_threads(threads)
 
-    def _solve(self, body_vertices, joint_transforms, init, callback, out, info):
+    def _solve(self, body_vertices, joint_transforms, init, callback, out, info, carry=None):
         cfg = self.cfg
         T = body_vertices.shape[0]
         with torch.no_grad():
@@ -401,6 +404,8 @@ class ClothSolver:
                              "substeps": n_sub})
                 if callback is not None:
                     callback(t, x)
+                if carry is not None:
+                    x = carry(t, x).to(self.rest.dtype)
         return out, info
 
 

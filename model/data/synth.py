@@ -181,11 +181,25 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
         out = body.forward_pose(job.pose)
         V, A = out.vertices, out.joint_transforms
         rest_root = body.rest_joints[0]
+        # POP's canonical frame (closet.model.ops.canonical) of every frame, in float64 so that storing adds no error
+        canonical = [canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double()) for t in range(T)]
+
+        def stored_garment(t: int, x: torch.Tensor) -> np.ndarray:
+            """Frame ``t``'s garment ``x (N, 3)`` (world) as the frame file stores it: canonical, float32."""
+            _, _, R, pel = canonical[t]
+            return to_canonical(x.double()[None], R, pel)[0].numpy().astype(np.float32)
+
+        def restart_state(t: int, stored: np.ndarray) -> torch.Tensor:
+            """The state the solve of frame ``t + 1`` starts from: frame ``t``'s stored garment, back in the
+            world. A resumed clip reads it from the file; an uninterrupted one passes through the same values
+            (``carry``), so both solve every later frame from identical state and write identical files."""
+            R, pel = root_frame(A[t : t + 1], rest_root)
+            return to_world(torch.as_tensor(stored, dtype=torch.float32)[None], R, pel)[0]
+
         init = None
         if start > 0:  # resume from the last written frame's garment
             prev = read_frame(paths[start - 1], ("garment_verts",))["garment_verts"]
-            R, pel = root_frame(A[start - 1 : start], rest_root)
-            init = (to_world(torch.as_tensor(prev, dtype=torch.float32)[None], R, pel)[0], A[start - 1])
+            init = (restart_state(start - 1, prev), A[start - 1])
         elif cfg.transition_frames > 0:
             rot0 = body.smplx_to_pose(*[torch.as_tensor(getattr(job.pose, k)[:1], dtype=torch.float32) for k in (
                 "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose", "reye_pose")])[0]
@@ -210,8 +224,7 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
                              num_points=cfg.points, seed=frame_seed(cfg.seed, job.name, t))
             st["scan_seconds"] = time.perf_counter() - t0
             st["covered_fraction"] = scan.info["covered_fraction"]
-            # POP's canonical frame (closet.model.ops.canonical), in float64 so that storing adds no error
-            cv, cA, R, pel = canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double())
+            cv, cA, R, pel = canonical[t]
             vt = body.vertex_frames(cA.float())[0].numpy().astype(np.float64)
 
             def canon(x: np.ndarray, origin: torch.Tensor | None = pel) -> np.ndarray:
@@ -226,7 +239,7 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
                 scan_n=canon(scan.normals, None),
                 scan_name=names[t],
                 scan_labels=scan.labels,
-                garment_verts=canon(x.numpy()),
+                garment_verts=stored_garment(t, x),
                 body_model=cfg.body,
                 pose=pose,
                 pelvis=pel[0].numpy(),
@@ -236,7 +249,8 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
             if progress:
                 progress(1)
 
-        _, info = solver.solve_sequence(V[start:], A[start:], init=init, callback=emit)
+        _, info = solver.solve_sequence(V[start:], A[start:], init=init, callback=emit,
+                                        carry=lambda i, x: restart_state(start + i, stored_garment(start + i, x)))
     solve_s = [r["seconds"] for r in info]
     stats = {
         "clip": job.name,
