@@ -8,6 +8,7 @@ A. The step of the default-outfit recipe (``configs/default_outfits.json``: ``Cl
    backward pass, and the optimiser step. The backward pass of each encoder is measured by difference: the
    same step with that encoder's parameters frozen skips its backward pass entirely.
 B. The whole step under each speed option, side by side in this run, as a ratio to the recipe.
+C. The pose decoder alone, eager against ``torch.compile``.
 ``--profile`` prints torch.profiler's operator table of three steps instead.
 
 Frames are real training frames when ``--data`` holds a synthetic dataset (``closet data synth``), else the
@@ -113,6 +114,14 @@ def unfused_adam(tr) -> None:
     tr.optim = torch.optim.Adam([{"params": g["params"], "lr": g["lr"]} for g in tr.optim.param_groups], fused=False)
 
 
+def compiled(tr) -> None:
+    """The dense parts (both encoders and decoders) compiled in place by ``torch.compile`` (inductor): BatchNorm,
+    activation and their backward fused into generated kernels; parameter names unchanged."""
+    for part in (tr.model.pose_encoder, tr.model.garment_encoder, tr.model.garment_decoder, tr.model.pose_decoder):
+        if part is not None:
+            part.compile()
+
+
 def time_steps(tr, steps: int, use_normal: bool = True, parts: bool = False) -> tuple[float, dict]:
     """Median seconds of ``steps`` training steps (after two warm-ups) and, with ``parts``, the median
     seconds of each part's forward and of the backward and optimiser step. The steps alternate between
@@ -157,7 +166,7 @@ def time_steps(tr, steps: int, use_normal: bool = True, parts: bool = False) -> 
             torch.Tensor.backward, tr.optim.step = orig_backward, orig_step
             timer.close()
     med = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in (rows[0] if rows else {})}
-    return statistics.median(times), med
+    return (statistics.median(times) if times else float("nan")), med
 
 
 def main() -> None:
@@ -213,19 +222,59 @@ def main() -> None:
         ("batch 8 x 2,000 queries", {}, {"batch_size": 8, "query_points": 2000, "scan_points": 2000}, None),
         ("batch 2 x 8,000 queries", {}, {"batch_size": 2, "query_points": 8000, "scan_points": 8000}, None),
         ("1 thread", {}, {"threads": 1}, None),
+        ("torch.compile of the encoders and decoders", {}, {}, compiled),
     ]
     print("\nB. The whole step per option (same frames, this run)\n")
     print("| option | s/step | ratio | s per 1,000 predicted points |\n|---|---:|---:|---:|")
-    base = None
+    base, warm = None, {}
     for name, ov, train, tweak in variants:
         tr = trainer_for(cfg, body, frames, ov, train)
         if tweak is not None:
             tweak(tr)
+        t0 = time.perf_counter()
+        if tweak is compiled:  # the first two steps compile (forward and backward of each part), timed apart
+            time_steps(tr, 0)
+            warm[name] = time.perf_counter() - t0
         t, _ = time_steps(tr, a.steps)
         torch.set_num_threads(a.threads)
         base = base or t
         pts = tr.cfg.batch_size * tr.cfg.query_points
         print(f"| {name} | {t:.3f} | {t / base:.2f} | {t / pts * 1000:.4f} |")
+    for name, sec in warm.items():
+        print(f"\n{name}: the first two steps, which compile, took {sec:.0f} s")
+    decoder_alone(trainer_for(cfg, body, frames), a.steps)
+
+
+def decoder_alone(tr, steps: int) -> None:
+    """C. The pose decoder by itself on one step's points (batch x queries), forward + backward + Adam, eager
+    against ``torch.compile``: where compiling could gain most (BatchNorm and activation around every GEMM)."""
+    import copy
+
+    c = tr.cfg
+    dec = tr.model.pose_decoder
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(c.batch_size * c.query_points, dec.in_channels, generator=g)
+    print(f"\nC. The pose decoder alone ({x.shape[0]} points x {dec.in_channels} inputs, {dec.hidden} wide): "
+          "forward, backward and Adam\n")
+    print("| decoder | s/step | ratio |\n|---|---:|---:|")
+    base = None
+    for name in ("eager", "torch.compile"):
+        d = copy.deepcopy(dec).train()
+        if name != "eager":
+            d.compile()
+        opt = torch.optim.Adam(d.parameters(), lr=1e-3, fused=True)
+        times = []
+        for _ in range(steps + 2):
+            t0 = time.perf_counter()
+            r, n = d(x)
+            loss = r.square().mean() + n.square().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times[2:])
+        base = base or t
+        print(f"| {name} | {t:.3f} | {t / base:.2f} |")
 
 
 if __name__ == "__main__":

@@ -80,18 +80,20 @@ def evaluate(
     data: Path = typer.Option(Path("datasets/synth"), help="Packed dataset root."),
     out: Path = typer.Option(None, help="Output folder (default: <checkpoint folder>/eval)."),
     points: int = typer.Option(50_000, help="Predicted points per frame (paper: 50K)."),
-    max_frames: int = typer.Option(None, help="Evaluate only the first N test frames per outfit."),
-    frame_stride: int = typer.Option(1, help="Evaluate every k-th test frame."),
+    max_frames: int = typer.Option(None, help="Evaluate only the first N frames per outfit."),
+    frame_stride: int = typer.Option(1, help="Evaluate every k-th frame."),
+    split: str = typer.Option("test", help="'test' (unseen motions) or 'train' (the training motions: how well the "
+                                           "model fits what it saw; the gap to 'test' is its generalisation gap)."),
     renders: int = typer.Option(3, help="Frames rendered next to the ground truth (PNG)."),
     clip_history: bool = typer.Option(True, help="The summary without flagged frames also leaves out the "
                                                  "evaluated frames after a clip's first flagged one (the cloth "
                                                  "stays on the wrong side of the limb)."),
 ) -> None:
-    """Evaluate a checkpoint or exported bundles on the test split (unseen motions): JSON, markdown table, PNG
-    renders; with baselines, and where the data has its garments, also without the frames whose ground truth
+    """Evaluate a checkpoint or exported bundles on the test split (unseen motions; --split train: the training
+    motions): JSON, markdown table, PNG renders; with baselines, and where the data has its garments, also without the frames whose ground truth
     has a limb through the garment."""
     from closet.model.data.check import after_first_failure, flag_frames
-    from closet.model.train.evaluate import FLAG_RULE, baseline_inputs, markdown_table, render_predictions, write_results
+    from closet.model.train.evaluate import FLAG_RULE, SPLITS, baseline_inputs, markdown_table, render_predictions, write_results
     from closet.model.train.evaluate import evaluate as run_eval
     from closet.model.train.trainer import load_frames
 
@@ -99,20 +101,22 @@ def evaluate(
         raise typer.BadParameter("give either --checkpoint or --bundle (one or more)")
     if bundle and out is None:
         raise typer.BadParameter("--bundle needs --out (the bundle folders stay as they are)", param_hint="--out")
+    if split not in SPLITS:
+        raise typer.BadParameter(f"one of {' | '.join(SPLITS)}, not {split!r}", param_hint="--split")
     try:
         model, outfits, body = _eval_model(checkpoint, bundle, points)
-        frames = load_frames(data, outfits, "test", body, max_frames, frame_stride)
+        frames = load_frames(data, outfits, split, body, max_frames, frame_stride)
     except (ValueError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc)) from None
-    garments, transforms = baseline_inputs(data, outfits, frames["names"], body)
-    flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms)
+    garments, transforms = baseline_inputs(data, outfits, frames["names"], body, split)
+    flagged = None if transforms is None else flag_frames(data, frames["names"], body, transforms, split=split)
     rule = FLAG_RULE
     if flagged is not None and clip_history:
         flagged = after_first_failure(frames["names"], flagged)
         rule += " or follows such a frame in its clip"
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms,
-                   flagged=flagged, flag_rule=rule)
-    out = out or checkpoint.parent / "eval"
+                   flagged=flagged, flag_rule=rule, split=split)
+    out = out or checkpoint.parent / ("eval" if split == "test" else "eval_train")
     write_results(res, out)
     if renders:
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)

@@ -66,8 +66,17 @@ def test_without_the_template_baseline_the_chamfer_ratio_is_nan():
 
 def test_runs_without_shared_frames_are_refused():
     rng = np.random.default_rng(SEED)
-    with pytest.raises(ValueError, match="share no test frame"):
+    with pytest.raises(ValueError, match="share no frame"):
         compare({"a": [result(NAMES[:2], rng)], "b": [result(NAMES[2:], rng)]})
+
+
+def test_results_of_one_split_only():
+    rng = np.random.default_rng(SEED)
+    train = {**result(NAMES, rng), "split": "train"}
+    cmp = compare({"a": [train], "b": [{**result(NAMES, rng), "split": "train"}]})
+    assert cmp["split"] == "train" and markdown(cmp).startswith("4 training-motion frames scored by every run")
+    with pytest.raises(ValueError, match="different splits"):
+        compare({"a": [train], "b": [result(NAMES, rng)]})  # a result without "split" is of the test split
 
 
 def test_cli_writes_the_table_and_plot_and_refuses_bad_runs(tmp_path):
@@ -82,11 +91,11 @@ def test_cli_writes_the_table_and_plot_and_refuses_bad_runs(tmp_path):
                                  "--run", f"bundles={p('s')},{p('t')}", "--out", str(out)])
     assert r.exit_code == 0, r.output
     md = (out / "compare.md").read_text()
-    assert md.startswith("4 test frames scored by every run") and "| tshirt | bundles | 1 |" in md
+    assert md.startswith("4 unseen-motion frames scored by every run") and "| tshirt | bundles | 1 |" in md
     assert (out / "compare.png").stat().st_size > 10_000
     for bad, why in (([f"{p('e1')}"], "expected LABEL=EVAL.json"), ([f"a={p('e1')}", f"a={p('e2')}"], "given twice"),
                      ([f"a={tmp_path / 'missing.json'}"], "No such file"),
-                     ([f"a={p('s')}", f"b={p('t')}"], "share no test frame")):
+                     ([f"a={p('s')}", f"b={p('t')}"], "share no frame")):
         args = [x for spec in bad for x in ("--run", spec)]
         r = CliRunner().invoke(app, ["eval-compare", *args, "--out", str(tmp_path / "bad")])
         assert r.exit_code == 2 and why in r.output, r.output

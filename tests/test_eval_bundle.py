@@ -115,3 +115,22 @@ def test_eval_cli_scores_a_bundle_on_packed_frames(shared_bundle, frames, tmp_pa
     got = [f["chamfer"] for f in res["methods"]["closet"]["per_frame"]]
     assert np.allclose(got, [f["chamfer"] for f in want["methods"]["closet"]["per_frame"]], rtol=1e-5)
     assert (tmp_path / "eval" / "predictions.png").stat().st_size > 10_000
+    assert res["split"] == "test" and "unseen-motion frames" in (tmp_path / "eval" / "eval.md").read_text()
+
+    # --split train scores the training frames instead: the same frames stored there score the same
+    for i, name in enumerate(frames["names"]):
+        clip = name.split("/")[1]
+        write_frame(root / OUTFIT / "train" / f"seen_{clip}.npz", body_verts=frames["verts"][i],
+                    vtransf=frames["vtransf"][i], scan_pc=frames["scan"][i], scan_n=frames["scan_n"][i],
+                    scan_name=f"seen_{clip}")
+    r = CliRunner().invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--data", str(root), "--out",
+                                 str(tmp_path / "eval_train"), "--points", "1000", "--renders", "0", "--split", "train"])
+    assert r.exit_code == 0, r.output
+    tr = json.loads((tmp_path / "eval_train" / "eval.json").read_text())
+    assert tr["split"] == "train" and all(n.split("/")[1].startswith("seen_") for n in tr["frames"])
+    assert np.allclose([f["chamfer"] for f in tr["methods"]["closet"]["per_frame"]], got, rtol=1e-5)
+    assert "training-motion frames" in (tmp_path / "eval_train" / "eval.md").read_text()
+    r = CliRunner().invoke(app, ["eval", "--bundle", str(shared_bundle.path), "--data", str(root), "--out",
+                                 str(tmp_path / "eval_bad"), "--split", "val"])
+    assert r.exit_code == 2 and "one of test | train, not 'val'" in r.output, r.output
+    assert not (tmp_path / "eval_bad").exists()

@@ -234,8 +234,8 @@ def load_garment(root: str | Path, outfit: str):
         return z["vertices"], z["faces"], z["weights"], float(z["cover_distance"])
 
 
-def load_joint_transforms(root: str | Path, names: list[str], body) -> torch.Tensor:
-    """Joint transforms ``(N,J,4,4)`` of packed frames (``names`` as ``outfit/scan_name``, test split),
+def load_joint_transforms(root: str | Path, names: list[str], body, split: str = "test") -> torch.Tensor:
+    """Joint transforms ``(N,J,4,4)`` of packed frames (``names`` as ``outfit/scan_name`` in ``split``),
     recovered from their (canonicalised) ``body_verts`` with :func:`closet.model.ops.frames.recover_joint_transforms`."""
     from ..ops.frames import recover_joint_transforms
 
@@ -243,6 +243,6 @@ def load_joint_transforms(root: str | Path, names: list[str], body) -> torch.Ten
     rest, w = body.rest_vertices.detach().double().numpy(), body.weights.detach().double().numpy()
     for name in names:
         outfit, scan = name.split("/", 1)
-        verts = read_frame(frame_path(root, outfit, "test", scan), ("body_verts",))["body_verts"]
+        verts = read_frame(frame_path(root, outfit, split, scan), ("body_verts",))["body_verts"]
         out.append(recover_joint_transforms(verts, rest, w, body.parents))
     return torch.as_tensor(np.stack(out), dtype=torch.float32)

@@ -1,5 +1,5 @@
 """Several evaluations side by side: checkpoints of one run (where is the curve heading?), or a checkpoint
-against exported bundles, on the test frames that all of them scored.
+against exported bundles, on the frames that all of them scored (of one split: the test motions, or the training ones).
 
 Each evaluation is the result of :func:`closet.model.train.evaluate.evaluate` (``eval.json``); one run may
 be spread over several results (``closet eval --bundle`` writes one per outfit). Per outfit and run the
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import motion_of
+from .evaluate import SPLITS, motion_of
 from .metrics import summarize
 
 #: the targets the comparison plots: Chamfer / skinned template, normal error / the posed body's, outliers
@@ -49,17 +49,21 @@ def compare(runs: dict[str, list[dict]]) -> dict:
     Args:
         runs: ``{label: [eval result, ...]}`` in the order to show them (e.g. by epoch).
     Returns:
-        ``{"frames": [shared names], "outfits": {outfit: {label: row}}, "motions": {motion: {label: row}}}``,
+        ``{"frames": [shared names], "split": "test" | "train", "outfits": {outfit: {label: row}}, "motions":
+        {motion: {label: row}}}``,
         a row holding ``frames``, ``chamfer`` (1e-4 m^2), ``chamfer_ratio`` (CloSET / skinned template; NaN
         without that baseline), ``normal``, ``body_normal`` (1e-1), ``normal_ratio`` and ``outliers`` (fraction).
     """
     if len(runs) < 1:
         raise ValueError("nothing to compare: give at least one run")
+    splits = {r.get("split", "test") for rs in runs.values() for r in rs}
+    if len(splits) > 1:
+        raise ValueError(f"the results are of different splits ({', '.join(sorted(splits))}): compare one at a time")
     tables = {label: per_frame(rs) for label, rs in runs.items()}
     shared = sorted(set.intersection(*(set(t) for t in tables.values())))
     if not shared:
-        raise ValueError("the runs share no test frame (other data, or other --frame-stride)")
-    out = {"frames": shared, "outfits": {}, "motions": {}}
+        raise ValueError("the runs share no frame (other data, or other --frame-stride)")
+    out = {"frames": shared, "split": splits.pop() if splits else "test", "outfits": {}, "motions": {}}
     for key, group in (("outfits", lambda n: n.split("/", 1)[0]), ("motions", motion_of)):
         for g in dict.fromkeys(group(n) for n in shared):
             names = [n for n in shared if group(n) == g]
@@ -78,7 +82,7 @@ def markdown(cmp: dict) -> str:
             for label, r in per.items():
                 rows.append(f"| {g} | {label} | {r['frames']} | {r['chamfer']:.3f} | {r['chamfer_ratio']:.3f}x "
                             f"| {r['normal']:.3f} | {r['normal_ratio']:.3f}x | {100 * r['outliers']:.2f} |")
-    return (f"{len(cmp['frames'])} test frames scored by every run. Targets: Chamfer at most "
+    return (f"{len(cmp['frames'])} {SPLITS[cmp.get('split', 'test')]} frames scored by every run. Targets: Chamfer at most "
             f"{TARGETS['chamfer_ratio']}x the skinned template's, normals below the posed body's, outliers at most "
             f"{100 * TARGETS['outliers']:.0f}%.\n" + "\n".join(rows) + "\n")
 
@@ -103,7 +107,7 @@ def plot(cmp: dict, path: str | Path) -> Path:
         ax.set_xticks(x, labels, rotation=20, ha="right")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{len(cmp['frames'])} shared unseen-motion frames", fontsize=10)
+    fig.suptitle(f"{len(cmp['frames'])} shared {SPLITS[cmp.get('split', 'test')]} frames", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -129,10 +129,10 @@ def skinned_template(garment, body_verts: torch.Tensor, body_faces, joint_transf
     return np.stack(pts), np.stack(nrm)
 
 
-def baseline_inputs(root, outfits: list[str], names: list[str], body):
+def baseline_inputs(root, outfits: list[str], names: list[str], body, split: str = "test"):
     """Rest garments ``{outfit: (rest, faces, weights, cover_distance)}`` and joint transforms ``(N,J,4,4)`` of
-    the test frames ``names`` for the skinned-template baseline; ``(None, None)`` when the dataset has no rest
-    garments (real ReSynth/CAPE folders)."""
+    the frames ``names`` of ``split`` for the skinned-template baseline; ``(None, None)`` when the dataset has no
+    rest garments (real ReSynth/CAPE folders)."""
     from ..data.packed import load_garment, load_joint_transforms
 
     garments = {}
@@ -141,8 +141,11 @@ def baseline_inputs(root, outfits: list[str], names: list[str], body):
         if g is None:
             return None, None
         garments[o] = g
-    return garments, load_joint_transforms(root, names, body)
+    return garments, load_joint_transforms(root, names, body, split)
 
+
+#: the splits an evaluation runs on, and how the markdown names their frames (results without "split" are "test")
+SPLITS = {"test": "unseen-motion", "train": "training-motion"}
 
 #: what :func:`evaluate`'s ``flagged`` frames are, by default (the markdown's "Without the N frames ...")
 FLAG_RULE = "whose ground truth has a limb through the garment"
@@ -150,23 +153,27 @@ FLAG_RULE = "whose ground truth has a limb through the garment"
 
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
              garments: dict | None = None, joint_transforms: torch.Tensor | None = None,
-             flagged: list[bool] | None = None, flag_rule: str = FLAG_RULE,
+             flagged: list[bool] | None = None, flag_rule: str = FLAG_RULE, split: str = "test",
              ) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.
 
     Args:
         model: a trained network or a :class:`BundlePoints`.
-        frames: from :func:`closet.model.train.trainer.load_frames` (test split).
+        frames: from :func:`closet.model.train.trainer.load_frames`: the test split (unseen motions), or the
+            training split to measure how well the model fits the motions it was trained on (``split``).
         garments: optional ``{outfit: (rest_verts, faces, weights, cover_distance)}`` for the skinned-template baseline,
             which also needs ``joint_transforms (N,J,4,4)`` of the frames.
         flagged: optional, per frame: its ground truth has a limb through the garment
             (:func:`closet.model.data.check.flag_frames`). The result then also summarises the other frames.
         flag_rule: what the flagged frames are, for the markdown ("Without the N frames <flag_rule>").
+        split: the frames' split, ``"test"`` or ``"train"``, recorded in the result and named by the markdown.
     Returns:
         ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "outfits": ..., "motions": ..., "n_points": M,
-        "frames": names}``, with ``flagged`` given also ``"valid": {"frames", "flagged": [names], "methods",
+        "frames": names, "split": split}``, with ``flagged`` given also ``"valid": {"frames", "flagged": [names], "methods",
         "outfits"}`` over the unflagged frames.
     """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {' | '.join(SPLITS)}, got {split!r}")
     if flagged is not None and len(flagged) != len(frames["outfit"]):
         raise ValueError(f"flagged has {len(flagged)} entries for {len(frames['outfit'])} frames")
     points = as_points(model, n_points)
@@ -194,6 +201,7 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         "motions": by_motion(methods, list(frames["names"])),
         "n_points": n_points,
         "frames": list(frames["names"]),
+        "split": split,
     }
     if flagged is not None:
         keep = [j for j, f in enumerate(flagged) if not f]
@@ -225,7 +233,7 @@ def motion_of(name: str) -> str:
 
 
 def by_motion(methods: dict[str, list], names: list[str]) -> dict:
-    """Summaries per test motion (``outfit/clip``): ``{motion: {"frames": n, "methods": {name: summary}}}``. One
+    """Summaries per motion (``outfit/clip``): ``{motion: {"frames": n, "methods": {name: summary}}}``. One
     motion can dominate a mean (a body lying on the floor), so the tables show them apart."""
     clips = [motion_of(n) for n in names]
     out = {}
@@ -236,7 +244,7 @@ def by_motion(methods: dict[str, list], names: list[str]) -> dict:
 
 
 def motion_table(result: dict) -> list[str]:
-    """Markdown rows: Chamfer, normal and outlier means of every method per test motion."""
+    """Markdown rows: Chamfer, normal and outlier means of every method per motion."""
     motions = result.get("motions") or {}
     if not motions:
         return []
@@ -255,7 +263,7 @@ def motion_table(result: dict) -> list[str]:
 
 def markdown_table(result: dict) -> str:
     """The summary as markdown (paper units; outliers in percent): one table over all frames, one per
-    outfit when there are several, and the means per test motion."""
+    outfit when there are several, and the means per motion."""
 
     def table(summaries: dict) -> list[str]:
         rows = ["| method | Chamfer mean (1e-4 m^2) | Chamfer max | normal mean (1e-1) | normal max | outliers > 3 cm (%) "
@@ -287,8 +295,11 @@ def markdown_table(result: dict) -> str:
             rows += per_outfit(valid["outfits"])
     per_motion = motion_table(result)
     if per_motion:
-        rows += ["", "Per test motion (means; Chamfer 1e-4 m^2, normals 1e-1, outliers > 3 cm in %):", "", *per_motion]
-    return "\n".join(rows) + f"\n\n{len(result['frames'])} unseen-motion frames, {result['n_points']} predicted points.\n"
+        split = result.get("split", "test")
+        rows += ["", f"Per {'test' if split == 'test' else 'training'} motion (means; Chamfer 1e-4 m^2, normals 1e-1, "
+                     "outliers > 3 cm in %):", "", *per_motion]
+    kind = SPLITS[result.get("split", "test")]
+    return "\n".join(rows) + f"\n\n{len(result['frames'])} {kind} frames, {result['n_points']} predicted points.\n"
 
 
 def write_results(result: dict, out_dir: str | Path) -> tuple[Path, Path]:
