@@ -223,6 +223,7 @@ def main() -> None:
         ("batch 2 x 8,000 queries", {}, {"batch_size": 2, "query_points": 8000, "scan_points": 8000}, None),
         ("1 thread", {}, {"threads": 1}, None),
         ("torch.compile of the encoders and decoders", {}, {}, compiled),
+        ("the paper's network sizes (11.8M parameters; network: paper)", {}, {"network": "paper"}, None),
     ]
     print("\nB. The whole step per option (same frames, this run)\n")
     print("| option | s/step | ratio | s per 1,000 predicted points |\n|---|---:|---:|---:|")

@@ -33,7 +33,8 @@ def per_frame(results: list[dict]) -> dict[str, dict[str, dict]]:
     return out
 
 
-def _row(frames: dict[str, dict[str, dict]], names: list[str]) -> dict:
+def target_row(frames: dict[str, dict[str, dict]], names: list[str]) -> dict:
+    """The targets over the frames ``names`` of one run's :func:`per_frame` table (a row of :func:`compare`)."""
     s = {m: summarize([frames[n][m] for n in names])["mean"] for m in frames[names[0]]}
     c = s["closet"]
     row = {"frames": len(names), "chamfer": c["chamfer"], "normal": c["normal_l1"], "outliers": c.get("outliers", np.nan),
@@ -67,7 +68,7 @@ def compare(runs: dict[str, list[dict]]) -> dict:
     for key, group in (("outfits", lambda n: n.split("/", 1)[0]), ("motions", motion_of)):
         for g in dict.fromkeys(group(n) for n in shared):
             names = [n for n in shared if group(n) == g]
-            out[key][g] = {label: _row(t, names) for label, t in tables.items()}
+            out[key][g] = {label: target_row(t, names) for label, t in tables.items()}
     return out
 
 
