@@ -181,7 +181,7 @@ def main() -> None:
     from closet.model.body import load_body_model
 
     torch.set_num_threads(a.threads)
-    cfg = recipe()
+    cfg = {**recipe(), "threads": a.threads}  # every variant runs at --threads unless it sets its own
     body = load_body_model(cfg["body"])
     frames = make_frames(body, a.data, cfg["outfits"], a.frames, cfg["scan_points"])
     src = "real frames" if "scan_labels" in frames else "posed body + noise"
@@ -273,7 +273,7 @@ def decoder_alone(tr, steps: int) -> None:
             loss.backward()
             opt.step()
             times.append(time.perf_counter() - t0)
-        t = statistics.median(times[2:])
+        t = statistics.median(times[2:]) if steps > 0 else float("nan")
         base = base or t
         print(f"| {name} | {t:.3f} | {t / base:.2f} |")
 

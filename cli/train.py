@@ -130,7 +130,7 @@ def eval_compare(
                                             "to show them (e.g. by epoch)."),
     out: Path = typer.Option(..., help="Output folder: compare.md, compare.png."),
 ) -> None:
-    """Evaluations side by side on the test frames all of them scored: per outfit and test motion, Chamfer as a
+    """Evaluations (of one split) side by side on the frames all of them scored: per outfit and motion, Chamfer as a
     fraction of the skinned template's, normals against the posed body's, outliers; a table and a PNG of the
     three targets across the runs."""
     from closet.model.train import compare

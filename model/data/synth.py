@@ -181,12 +181,14 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
         out = body.forward_pose(job.pose)
         V, A = out.vertices, out.joint_transforms
         rest_root = body.rest_joints[0]
-        # POP's canonical frame (closet.model.ops.canonical) of every frame, in float64 so that storing adds no error
-        canonical = [canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double()) for t in range(T)]
+        def canonical(t: int):
+            """POP's canonical frame of frame ``t`` (closet.model.ops.canonical), in float64 so that storing adds
+            no error: ``(body vertices, joint transforms, R, pelvis)``."""
+            return canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double())
 
         def stored_garment(t: int, x: torch.Tensor) -> np.ndarray:
             """Frame ``t``'s garment ``x (N, 3)`` (world) as the frame file stores it: canonical, float32."""
-            _, _, R, pel = canonical[t]
+            _, _, R, pel = canonical(t)
             return to_canonical(x.double()[None], R, pel)[0].numpy().astype(np.float32)
 
         def restart_state(t: int, stored: np.ndarray) -> torch.Tensor:
@@ -224,7 +226,7 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
                              num_points=cfg.points, seed=frame_seed(cfg.seed, job.name, t))
             st["scan_seconds"] = time.perf_counter() - t0
             st["covered_fraction"] = scan.info["covered_fraction"]
-            cv, cA, R, pel = canonical[t]
+            cv, cA, R, pel = canonical(t)
             vt = body.vertex_frames(cA.float())[0].numpy().astype(np.float64)
 
             def canon(x: np.ndarray, origin: torch.Tensor | None = pel) -> np.ndarray:

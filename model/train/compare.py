@@ -5,7 +5,7 @@ Each evaluation is the result of :func:`closet.model.train.evaluate.evaluate` (`
 be spread over several results (``closet eval --bundle`` writes one per outfit). Per outfit and run the
 comparison gives the project's targets (README, "The default outfits"): Chamfer as a fraction of the skinned
 template's, CloSET's normal error against the posed body's, and the outlier fraction, over all shared frames
-and per test motion.
+and per motion.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Evaluation on unseen motions: the model and two trivial baselines, in the paper's units.
+"""Evaluation on unseen motions (or, to measure the fit, the training ones): the model and two trivial
+baselines, in the paper's units.
 
 * **CloSET** - the trained model at a fixed set of 50K query points (``ClosetModel.fixed_queries``: stratified
   surface samples; for the POP baseline its valid UV pixels);
@@ -11,7 +12,7 @@ The CloSET rows come from a trained network (:class:`NetworkPoints`) or from exp
 onnxruntime, driven the way the service drives them from posed vertices (:class:`BundlePoints`).
 
 Metrics are :mod:`closet.model.train.metrics` (POP's Chamfer and normal discrepancy), reported as
-mean and max over the test frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
+mean and max over the evaluated frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
 """
 
 from __future__ import annotations
