@@ -232,8 +232,8 @@ def main() -> None:
         tr = trainer_for(cfg, body, frames, ov, train)
         if tweak is not None:
             tweak(tr)
-        t0 = time.perf_counter()
         if tweak is compiled:  # the first two steps compile (forward and backward of each part), timed apart
+            t0 = time.perf_counter()
             time_steps(tr, 0)
             warm[name] = time.perf_counter() - t0
         t, _ = time_steps(tr, a.steps)

@@ -85,7 +85,7 @@ PAIRS = (("dance_a", "dance_b"), ("walker-turn_left1", "walker-turn_right1"), ("
 def gap(train: Path, test: Path, pairs, out: Path | None) -> None:
     import json
 
-    from closet.model.train.compare import TARGETS, per_frame, target_row
+    from closet.model.train.compare import PANELS, TARGETS, per_frame, target_row
     from closet.model.train.evaluate import motion_of
 
     runs = {}
@@ -121,13 +121,11 @@ def gap(train: Path, test: Path, pairs, out: Path | None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = (("chamfer_ratio", "Chamfer / skinned template", 1.0), ("normal_ratio", "normals / posed body's", 1.0),
-              ("outliers", "outliers > 3 cm (%)", 100.0))
     fig, axes = plt.subplots(len(outfits), 3, figsize=(14, 3.2 * len(outfits)), squeeze=False)
     for i, outfit in enumerate(outfits):
         labels = [lb for lb, _ in groups if (outfit, lb) in table]
         x = np.arange(len(labels))
-        for ax, (key, title, scale) in zip(axes[i], panels):
+        for ax, (key, title, scale) in zip(axes[i], PANELS):
             for k, (split, colour) in enumerate((("train", "tab:blue"), ("test", "tab:red"))):
                 ax.bar(x + (k - 0.5) * 0.38, [scale * table[outfit, lb][split][key] for lb in labels], 0.38,
                        color=colour, label="training motions" if split == "train" else "unseen motions")

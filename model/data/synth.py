@@ -21,6 +21,7 @@ stretch, fraction of garment vertices inside the body) per clip and overall.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -181,15 +182,21 @@ def run_clip(job: ClipJob, body, garment: Garment, cfg: SynthConfig, outfit_dir:
         out = body.forward_pose(job.pose)
         V, A = out.vertices, out.joint_transforms
         rest_root = body.rest_joints[0]
+        @functools.lru_cache(maxsize=1)  # frame t's file and its carry both need it
         def canonical(t: int):
             """POP's canonical frame of frame ``t`` (closet.model.ops.canonical), in float64 so that storing adds
             no error: ``(body vertices, joint transforms, R, pelvis)``."""
             return canonical_body(V[t : t + 1].double(), A[t : t + 1].double(), rest_root.double())
 
+        last_stored: dict[int, np.ndarray] = {}  # the latest frame's stored garment: written, then carried
+
         def stored_garment(t: int, x: torch.Tensor) -> np.ndarray:
             """Frame ``t``'s garment ``x (N, 3)`` (world) as the frame file stores it: canonical, float32."""
-            _, _, R, pel = canonical(t)
-            return to_canonical(x.double()[None], R, pel)[0].numpy().astype(np.float32)
+            if t not in last_stored:
+                _, _, R, pel = canonical(t)
+                last_stored.clear()
+                last_stored[t] = to_canonical(x.double()[None], R, pel)[0].numpy().astype(np.float32)
+            return last_stored[t]
 
         def restart_state(t: int, stored: np.ndarray) -> torch.Tensor:
             """The state the solve of frame ``t + 1`` starts from: frame ``t``'s stored garment, back in the

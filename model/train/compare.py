@@ -19,6 +19,9 @@ from .metrics import summarize
 
 #: the targets the comparison plots: Chamfer / skinned template, normal error / the posed body's, outliers
 TARGETS = {"chamfer_ratio": 0.3, "normal_ratio": 1.0, "outliers": 0.02}
+#: one plot panel per target: (row key, title, scale to the plotted unit)
+PANELS = (("chamfer_ratio", "Chamfer / skinned template", 1.0), ("normal_ratio", "normal error / posed body's", 1.0),
+          ("outliers", "outliers > 3 cm (%)", 100.0))
 
 
 def per_frame(results: list[dict]) -> dict[str, dict[str, dict]]:
@@ -98,9 +101,7 @@ def plot(cmp: dict, path: str | Path) -> Path:
     labels = list(next(iter(cmp["outfits"].values())))
     x = np.arange(len(labels))
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    panels = (("chamfer_ratio", "Chamfer / skinned template", 1.0), ("normal_ratio", "normal error / posed body's", 1.0),
-              ("outliers", "outliers > 3 cm (%)", 100.0))
-    for ax, (key, title, scale) in zip(axes, panels):
+    for ax, (key, title, scale) in zip(axes, PANELS):
         for outfit, per in cmp["outfits"].items():
             ax.plot(x, [scale * per[lb][key] for lb in labels], marker="o", label=outfit)
         ax.axhline(scale * TARGETS[key], color="k", ls="--", lw=1, label="target")

@@ -294,12 +294,12 @@ def markdown_table(result: dict) -> str:
             rows += table(valid["methods"])
         if several:
             rows += per_outfit(valid["outfits"])
+    split = result.get("split", "test")
     per_motion = motion_table(result)
     if per_motion:
-        split = result.get("split", "test")
         rows += ["", f"Per {'test' if split == 'test' else 'training'} motion (means; Chamfer 1e-4 m^2, normals 1e-1, "
                      "outliers > 3 cm in %):", "", *per_motion]
-    kind = SPLITS[result.get("split", "test")]
+    kind = SPLITS[split]
     return "\n".join(rows) + f"\n\n{len(result['frames'])} {kind} frames, {result['n_points']} predicted points.\n"
 
 
