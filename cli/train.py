@@ -29,6 +29,11 @@ def train(
     seed: int = typer.Option(None, help="Random seed (training is deterministic for a seed)."),
     save_every: int = typer.Option(None, min=1, help="Write epoch_NNNN.pt and last.pt every N epochs "
                                                     "(last.pt also after the last epoch)."),
+    template_steps: int = typer.Option(None, min=0, help="Template stage: steps fitting the garment template to the "
+                                                        "rest garment before the first epoch (needs the data's "
+                                                        "garment.npz; paper: 0)."),
+    template_weight: float = typer.Option(None, min=0.0, help="Weight of the template's rest-garment term in every "
+                                                              "training step (paper: 0)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from <out>/last.pt."),
     init_from: Path = typer.Option(None, "--init-from", help="Fine-tune: start from another run's checkpoint "
                                    "(weights, optimiser, epoch count; same outfits and network) on this data."),
@@ -41,6 +46,7 @@ def train(
                  out_dir=None if out is None else str(out), body=body, network=network, epochs=epochs,
                  batch_size=batch_size, lr=lr, query_points=query_points, scan_points=scan_points, max_frames=max_frames,
                  frame_stride=frame_stride, lr_codes=lr_codes, lr_schedule=lr_schedule, seed=seed, save_every=save_every,
+                 template_steps=template_steps, template_weight=template_weight,
                  init_from=None if init_from is None else str(init_from))
     try:
         cfg = TrainConfig.from_dict({**d, **{k: v for k, v in flags.items() if v is not None}})
@@ -88,12 +94,23 @@ def evaluate(
     clip_history: bool = typer.Option(True, help="The summary without flagged frames also leaves out the "
                                                  "evaluated frames after a clip's first flagged one (the cloth "
                                                  "stays on the wrong side of the limb)."),
+    poisson: bool = typer.Option(True, help="Also measure Poisson meshes of the predictions against the scan's own "
+                                            "(output=mesh's reconstruction; needs the mesh extra, pip install -e '.[mesh]')."),
 ) -> None:
     """Evaluate a checkpoint or exported bundles on the test split (unseen motions; --split train: the training
     motions): JSON, markdown table, PNG renders; with baselines, and where the data has its garments, also without the frames whose ground truth
     has a limb through the garment."""
     from closet.model.data.check import after_first_failure, flag_frames
-    from closet.model.train.evaluate import FLAG_RULE, SPLITS, baseline_inputs, markdown_table, render_predictions, write_results
+    from closet.model.train.evaluate import (
+        FLAG_RULE,
+        SPLITS,
+        baseline_inputs,
+        garment_meshes,
+        markdown_table,
+        render_predictions,
+        render_templates,
+        write_results,
+    )
     from closet.model.train.evaluate import evaluate as run_eval
     from closet.model.train.trainer import load_frames
 
@@ -103,6 +120,12 @@ def evaluate(
         raise typer.BadParameter("--bundle needs --out (the bundle folders stay as they are)", param_hint="--out")
     if split not in SPLITS:
         raise typer.BadParameter(f"one of {' | '.join(SPLITS)}, not {split!r}", param_hint="--split")
+    if poisson:
+        from closet.service import meshing
+
+        if not meshing.available():
+            raise typer.BadParameter(f"the Poisson measure needs the mesh extra ({meshing.unavailable_reason()}); "
+                                     "or pass --no-poisson", param_hint="--poisson")
     try:
         model, outfits, body = _eval_model(checkpoint, bundle, points)
         frames = load_frames(data, outfits, split, body, max_frames, frame_stride)
@@ -114,12 +137,15 @@ def evaluate(
     if flagged is not None and clip_history:
         flagged = after_first_failure(frames["names"], flagged)
         rule += " or follows such a frame in its clip"
+    meshes = None if garments is None else garment_meshes(data, frames["names"], split, garments)
     res = run_eval(model, body, frames, outfits, n_points=points, garments=garments, joint_transforms=transforms,
-                   flagged=flagged, flag_rule=rule, split=split)
+                   flagged=flagged, flag_rule=rule, split=split, meshes=meshes, poisson=poisson)
     out = out or checkpoint.parent / ("eval" if split == "test" else "eval_train")
     write_results(res, out)
     if renders:
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
+        if garments:
+            render_templates(model, body, outfits, garments, out / "templates.png", n_points=points)
     typer.echo(markdown_table(res))
     typer.echo(f"written to {out}")
 
@@ -186,6 +212,9 @@ def export(
     outfit: str = typer.Option(None, help="Which outfit of a multi-outfit model (default: the first)."),
     points: int = typer.Option(50_000, help="Baked maximum point count."),
     metrics: Path = typer.Option(None, help="eval.json to record in the manifest."),
+    data: Path = typer.Option(None, help="Dataset root whose rest garment (<data>/<outfit>/garment.npz) scores the "
+                                         "baked template in the manifest (default: the checkpoint's data_root; skipped "
+                                         "where it has none)."),
     onnx_only: bool = typer.Option(False, "--onnx-only", help="Write only the ONNX graphs (no torch twins)."),
     torchscript: bool = typer.Option(False, "--torchscript",
                                      help="Also write TorchScript twins (*.pt) for libtorch; torch.jit is deprecated "
@@ -210,8 +239,18 @@ def export(
     training = {k: tc[k] for k in ("data_root", "epochs", "batch_size", "lr", "query_points", "scan_points", "max_frames",
                                     "seed", "network") if k in tc}
     training["epochs_done"] = int(ck["epoch"])
+    from closet.model.data.packed import load_garment
+    from closet.model.data.scan import rest_scan
+
+    garment = load_garment(data or tc.get("data_root", ""), name)
+    ref = None
+    if garment is not None:
+        sc = rest_scan(body, garment, 50_000, 0)
+        ref = (sc.points, sc.labels)
+    elif data is not None:
+        raise typer.BadParameter(f"{data / name / 'garment.npz'} does not exist", param_hint="--data")
     path = export_bundle(model, body, out, outfit=name, outfit_idx=outfits.index(name), num_points=points, metrics=m,
-                         training=training, program=not onnx_only, torchscript=torchscript)
+                         training=training, program=not onnx_only, torchscript=torchscript, rest_reference=ref)
     typer.echo(str(path))
 
 

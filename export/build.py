@@ -524,9 +524,20 @@ def write_decode_onnx(decode: DecodeGraph, example: tuple, path) -> None:
                fold_constants=False)
 
 
+def template_record(template_pts: np.ndarray, rest_reference) -> dict:
+    """The manifest's ``template``: the baked template's coverage of the rest garment, or why there is none."""
+    if rest_reference is None:
+        return {"reference": None, "note": "no rest garment given at export (real scans have none)"}
+    from closet.model.train.metrics import template_coverage
+
+    pts, labels = rest_reference
+    return {"reference": f"rest garment scanned with the exposed rest body, {len(pts)} points",
+            **template_coverage(template_pts, pts, labels)}
+
+
 def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int = 0, num_points: int = 50_000,
                   seed: int = 0, metrics: dict | None = None, training: dict | None = None,
-                  program: bool = True, torchscript: bool = False) -> Path:
+                  program: bool = True, torchscript: bool = False, rest_reference=None) -> Path:
     """Write a bundle folder for one outfit of a trained :class:`ClosetModel` on ``body``.
 
     Args:
@@ -537,6 +548,9 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         num_points: the baked maximum query count M.
         program: also write the ``torch.export`` twins ``*.pt2``.
         torchscript: also write TorchScript twins ``*.pt`` (for libtorch).
+        rest_reference: optional ``(points (K,3), labels (K,))``, the outfit's rest garment scanned with the
+            exposed rest body (:func:`closet.model.data.scan.rest_scan`): the manifest's ``template`` then records
+            the baked template's :func:`closet.model.train.metrics.template_coverage` against it.
     """
     if model.num_vertices != body.num_vertices:
         raise ValueError(f"model template has {model.num_vertices} vertices, body {body.name} has {body.num_vertices}")
@@ -605,6 +619,7 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         },
         "training": training or {},
         "metrics": metrics or {},
+        "template": template_record(template_pts.numpy(), rest_reference),
         "versions": {"closet": package_version(), "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
                      "numpy": np.__version__, "python": platform.python_version()},
     }

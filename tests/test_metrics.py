@@ -17,7 +17,17 @@ from closet.model.train.losses import (
     regularization,
     subsample_scan,
 )
-from closet.model.train.metrics import CHAMFER_SCALE, NORMAL_SCALE, chamfer_pop, evaluate_frames, nearest, summarize
+from closet.model.train.metrics import (
+    CHAMFER_SCALE,
+    NORMAL_SCALE,
+    chamfer_pop,
+    evaluate_frames,
+    garment_thickness,
+    mesh_distance,
+    nearest,
+    summarize,
+    template_coverage,
+)
 
 
 def _unit(x):
@@ -280,3 +290,59 @@ def test_outlier_fractions_split_by_the_nearest_scan_points_label():
     assert s["mean"]["outliers_garment"] == pytest.approx(30 / len(garment))
     with pytest.raises(ValueError, match="one label per scan point"):
         chamfer_pop(pred, gtn, gt, gtn, labels[:-1])
+
+
+def _grid(n: int = 41, z: float = 0.0) -> np.ndarray:
+    g = np.stack(np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n)), -1).reshape(-1, 2)
+    return np.c_[g, np.full(len(g), z)]
+
+
+def test_template_coverage_counts_the_garment_the_template_misses():
+    """A reference whose garment is the x > 0.5 half of a grid; a template that holds the garment only where
+    y < 0.3 (and all the skin): the shares farther than 1 and 2 cm, and the Chamfer, from brute-force distances."""
+    ref = _grid(51)
+    labels = (ref[:, 0] > 0.5).astype(np.int16)
+    held = (labels == 0) | (ref[:, 1] < 0.3)
+    template = ref[held] + np.array([0.0, 0.0, 0.015])  # 1.5 cm above what it holds
+    m = template_coverage(template, ref, labels)
+    d_r2t = np.sqrt(((ref[:, None] - template[None]) ** 2).sum(-1)).min(1)
+    d_t2r = np.sqrt(((template[:, None] - ref[None]) ** 2).sum(-1)).min(1)
+    g = labels > 0
+    assert m["far_1cm"] == pytest.approx((d_r2t[g] > 0.01).mean())
+    assert m["far_2cm"] == pytest.approx((d_r2t[g] > 0.02).mean())
+    assert m["chamfer"] == pytest.approx((d_r2t**2).mean() + (d_t2r**2).mean())
+    assert m["far_1cm"] == pytest.approx(1.0)  # every garment point is at least 1.5 cm from the template
+    assert 0.5 < m["far_2cm"] < 0.8  # the garment beyond y = 0.3, less the first row within 2 cm
+    assert m["far_2cm_skin"] == 0.0
+    with pytest.raises(ValueError, match="no garment points"):
+        template_coverage(template, ref, np.zeros(len(ref)))
+
+
+def test_garment_thickness_is_the_distance_to_the_true_surface_not_to_its_samples():
+    """The true garment is the unit square (two triangles) sampled coarsely; predicted points at known heights
+    above it (garment) and elsewhere (nearest to skin): p50/p90 of |z| over the garment ones, exactly, although
+    the nearest samples are up to 5 cm away."""
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    gt = np.r_[_grid(11), _grid(11) + [2.0, 0, 0]]  # 10 cm spacing; the second grid is skin far away
+    labels = np.r_[np.ones(121), np.zeros(121)].astype(np.int16)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0.05, 0.95, (400, 2))
+    z = rng.uniform(-0.02, 0.02, 400)
+    pred = np.r_[np.c_[xy, z], np.c_[xy + [2.0, 0], z]]
+    m = garment_thickness(pred, gt, labels, verts, faces)
+    assert m["thickness_p50"] == pytest.approx(np.percentile(np.abs(z), 50), abs=1e-9)
+    assert m["thickness_p90"] == pytest.approx(np.percentile(np.abs(z), 90), abs=1e-9)
+    skin_only = garment_thickness(pred[400:], gt, labels, verts, faces)
+    assert math.isnan(skin_only["thickness_p90"])
+
+
+def test_mesh_distance_of_a_square_to_points_above_it():
+    verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    h, spacing = 0.004, 0.01
+    ref = _grid(101, z=h)  # 1 cm grid, 4 mm above the square
+    d = mesh_distance(verts, faces, ref, samples=20_000, seed=1)
+    assert h <= d <= np.hypot(h, spacing / np.sqrt(2)) + 1e-9
+    assert mesh_distance(verts, faces, ref, samples=20_000, seed=1) == d  # seeded
+    assert math.isnan(mesh_distance(verts, np.zeros((0, 3), int), ref))

@@ -248,3 +248,98 @@ def test_the_committed_training_configs_parse():
                                lr_decay_start=0.0, lr_final=ft.lr_final) == ft
     steps = 353
     assert tail.lr_factor(26 * steps / (30 * steps)) == pytest.approx(1.0) and tail.lr_factor(1.0) == pytest.approx(0.05)
+
+
+def _rest_garment(root, body, outfit: str = "test"):
+    from closet.model.data.garments import build_garment
+
+    g = build_garment("skirt", body, 500)
+    g.save(root / outfit / "garment.npz")
+    return g
+
+
+def test_template_stage_fits_the_rest_garment_and_resumes_exactly(tmp_path, small_body):
+    """The template stage moves the garment template from the bare body towards the rest skirt (scored by
+    template_coverage on its own rest scan, another seed than the stage's); a run stopped after the stage
+    continues exactly as one that is not."""
+    from closet.model.data.packed import load_garment
+    from closet.model.data.scan import rest_scan
+    from closet.model.train.evaluate import NetworkPoints
+    from closet.model.train.metrics import template_coverage
+
+    root = tmp_path / "data"
+    _rest_garment(root, small_body)
+    frames = tiny_frames(small_body)
+    kw = dict(data_root=str(root), outfits=["test"], epochs=2, save_every=1, threads=1, template_weight=1.0,
+              template_reference_points=4000)
+    a = Trainer(_cfg(tmp_path / "a", template_steps=120, lr=1e-3, lr_codes=1e-3, **kw), frames=frames, body=small_body,
+                progress=False)
+    ref = rest_scan(small_body, load_garment(root, "test"), 4000, 1)
+
+    def coverage():
+        with torch.no_grad():
+            return template_coverage(NetworkPoints(a.model.eval(), 2000).garment_template(0, "test")[0], ref.points,
+                                     ref.labels)
+
+    before = coverage()
+    a.fit(epochs=0)  # the stage alone
+    after = coverage()
+    assert before["far_2cm"] > 0.8 and after["far_2cm"] < 0.7 * before["far_2cm"], (before, after)
+    assert after["chamfer"] < before["chamfer"] / 3, (before, after)
+    run = tmp_path / "a" / "run"
+    assert (run / "template.pt").is_file() and (run / "template_log.csv").is_file()
+
+    kw["template_steps"] = 10
+    hist = Trainer(_cfg(tmp_path / "b", **kw), frames=frames, body=small_body, progress=False).fit()
+    assert all("template" in h for h in hist)  # the term is in every training step
+    Trainer(_cfg(tmp_path / "c", **kw), frames=frames, body=small_body, progress=False).fit(epochs=0)
+    d = Trainer(_cfg(tmp_path / "c", **kw), frames=frames, body=small_body, progress=False)
+    d.resume(tmp_path / "c" / "run" / "last.pt")
+    assert d.epoch == 0 and d.template_step == 10
+    np.testing.assert_allclose([h["total"] for h in d.fit()], [h["total"] for h in hist], rtol=1e-5)
+
+
+def test_template_stage_needs_the_rest_garment(tmp_path, small_body):
+    with pytest.raises(ValueError, match="needs the rest garment .*garment.npz"):
+        Trainer(_cfg(tmp_path, data_root=str(tmp_path / "none"), outfits=["test"], template_steps=5),
+                frames=tiny_frames(small_body), body=small_body, progress=False)
+    with pytest.raises(ValueError, match="template_steps and template_weight must be >= 0"):
+        TrainConfig(template_weight=-1.0)
+
+
+def test_evaluate_reports_the_garment_measures(tmp_path, small_body):
+    """A network whose decoders are zero puts its points on the posed body; against 'scans' and a true garment
+    3 cm out along the normals, its garment layer is 3 cm thick, its Poisson mesh about 3 cm from the scan while
+    the scan's own is within a few mm, and its template is the bare rest body."""
+    from closet.model.data.packed import load_garment
+    from closet.model.data.scan import rest_scan
+    from closet.model.ops.mesh import vertex_normals
+    from closet.model.train.evaluate import garment_table
+    from closet.model.train.metrics import template_coverage
+    from closet.model.train.trainer import build_network
+
+    root = tmp_path / "data"
+    _rest_garment(root, small_body)
+    frames = tiny_frames(small_body, n_frames=2, points=30_000)  # dense enough for a Poisson mesh of the scan
+    frames["scan_labels"] = torch.ones(frames["scan"].shape[:2], dtype=torch.int16)  # all garment
+    cfg = _cfg(tmp_path, network_overrides={"normal_prior": True, "normal_prior_space": "posed"})
+    model = build_network(cfg, small_body, 1).zero_decoders_().eval()
+    faces = small_body.faces
+    meshes = []
+    for v in frames["verts"]:
+        n = vertex_normals(v, faces)
+        meshes.append(((v + 0.03 * n / n.norm(dim=-1, keepdim=True)).numpy(), faces.numpy()))
+    garments = {"test": load_garment(root, "test")}
+    res = evaluate(model, small_body, frames, ["test"], n_points=3000, garments=garments, meshes=meshes, poisson=True)
+    c = res["methods"]["closet"]["summary"]["mean"]
+    assert 25 < c["thickness_p50"] < 35 and c["thickness_p50"] <= c["thickness_p90"] < 40, c  # mm
+    assert 20 < c["poisson_p90"] < 40, c
+    own = res["methods"]["scan_poisson"]["summary"]["mean"]["poisson_p90"]
+    assert own < 12 and c["poisson_p90"] > 2 * own, (own, c)
+    fi, b = model.fixed_queries(3000)
+    ref = rest_scan(small_body, garments["test"], 50_000, 0)
+    want = template_coverage(model.rest_points(fi, b).numpy(), ref.points, ref.labels)
+    assert res["template"]["test"] == pytest.approx(want)
+    rows = garment_table(res)
+    assert any(r.startswith("| test |") for r in rows) and "Garment measures" in markdown_table(res)
+    assert "scan_poisson" not in markdown_table(res)  # the mesh-only method is not a row of the Chamfer tables

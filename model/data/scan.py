@@ -156,3 +156,16 @@ def make_scan(body_vertices: np.ndarray, body_faces: np.ndarray, parts: list[Sca
     nrm = N[keep].astype(np.float64)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     return Scan(points=P[keep].astype(np.float32), normals=nrm.astype(np.float32), labels=L[keep], info=info)
+
+
+def rest_scan(body, garment, num_points: int = 50_000, seed: int = 0) -> Scan:
+    """The rest garment on the rest body, scanned like a frame (exposed skin plus garment, labelled): the reference
+    a learned garment template is scored against and, with ``TrainConfig.template_steps``, fitted to.
+
+    ``garment`` is ``(rest vertices (G,3), faces, weights, cover_distance)``
+    (:func:`closet.model.data.packed.load_garment`); ``body`` a body model, whose rest mesh (the network's
+    template) wears it."""
+    rest, faces, _, cover = garment
+    return make_scan(body.rest_vertices.detach().numpy().astype(np.float32), body.faces.numpy(),
+                     [ScanPart(np.asarray(rest, np.float32), np.asarray(faces), 1, float(cover))],
+                     num_points=num_points, seed=seed)

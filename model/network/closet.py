@@ -452,7 +452,8 @@ class ClosetModel(nn.Module):
             ``points (B, M, 3)``, ``normals (B, M, 3)`` unit, ``r_g``, ``r_p``, ``r = r_g + r_p`` (local
             units), ``n_local``, ``offset = x - p^u`` and ``offset_p = T s r_p`` (metres, world axes; the
             regulariser's ``r`` and ``r^p``), ``template_points (B, M, 3) = p^t + s r_g`` (rest space:
-            the learned garment template), ``body_points = p^u``.
+            the learned garment template) and its branch's ``n_g`` (:meth:`garment_template_normals` makes its
+            unit normals), ``body_points = p^u``.
         """
         B = posed_verts.shape[0]
         s = self.config.frame_scale
@@ -481,6 +482,7 @@ class ClosetModel(nn.Module):
             "offset": offset,
             "offset_p": offset_p,
             "template_points": p_t + s * r_g,
+            "n_g": n_g,
             "body_points": p_u,
         }
 

@@ -44,6 +44,10 @@ def target_row(frames: dict[str, dict[str, dict]], names: list[str]) -> dict:
            "body_normal": s["body"]["normal_l1"], "normal_ratio": c["normal_l1"] / s["body"]["normal_l1"]}
     tpl = s.get("skinned_template")
     row["chamfer_ratio"] = c["chamfer"] / tpl["chamfer"] if tpl else np.nan
+    # the garment measures, where the evaluations have them (mm; the Poisson mesh against the scan's own)
+    row["thickness_p90"] = c.get("thickness_p90", np.nan)
+    scan = s.get("scan_poisson", {})
+    row["poisson_ratio"] = c["poisson_p90"] / scan["poisson_p90"] if "poisson_p90" in c and "poisson_p90" in scan else np.nan
     return row
 
 
@@ -56,7 +60,9 @@ def compare(runs: dict[str, list[dict]]) -> dict:
         ``{"frames": [shared names], "split": "test" | "train", "outfits": {outfit: {label: row}}, "motions":
         {motion: {label: row}}}``,
         a row holding ``frames``, ``chamfer`` (1e-4 m^2), ``chamfer_ratio`` (CloSET / skinned template; NaN
-        without that baseline), ``normal``, ``body_normal`` (1e-1), ``normal_ratio`` and ``outliers`` (fraction).
+        without that baseline), ``normal``, ``body_normal`` (1e-1), ``normal_ratio``, ``outliers`` (fraction),
+        ``thickness_p90`` (mm) and ``poisson_ratio`` (the Poisson mesh's p90 / the scan's own; both NaN where
+        the evaluations lack the garment measures).
     """
     if len(runs) < 1:
         raise ValueError("nothing to compare: give at least one run")
@@ -78,14 +84,16 @@ def compare(runs: dict[str, list[dict]]) -> dict:
 def markdown(cmp: dict) -> str:
     """Per outfit, then per motion: a row per run."""
     head = ("| {} | run | frames | Chamfer (1e-4 m^2) | / skinned template | normals (1e-1) | / posed body "
-            "| outliers > 3 cm (%) |")
+            "| outliers > 3 cm (%) | garment p90 (mm) | Poisson p90 / scan's |")
     rows = []
     for key in ("outfits", "motions"):
-        rows += ["", head.format(key[:-1]), "|---|---|---|---|---|---|---|---|"]
+        rows += ["", head.format(key[:-1]), "|---|---|---|---|---|---|---|---|---|---|"]
         for g, per in cmp[key].items():
             for label, r in per.items():
+                thick = "" if np.isnan(r.get("thickness_p90", np.nan)) else f"{r['thickness_p90']:.1f}"
+                pois = "" if np.isnan(r.get("poisson_ratio", np.nan)) else f"{r['poisson_ratio']:.2f}x"
                 rows.append(f"| {g} | {label} | {r['frames']} | {r['chamfer']:.3f} | {r['chamfer_ratio']:.3f}x "
-                            f"| {r['normal']:.3f} | {r['normal_ratio']:.3f}x | {100 * r['outliers']:.2f} |")
+                            f"| {r['normal']:.3f} | {r['normal_ratio']:.3f}x | {100 * r['outliers']:.2f} | {thick} | {pois} |")
     return (f"{len(cmp['frames'])} {SPLITS[cmp.get('split', 'test')]} frames scored by every run. Targets: Chamfer at most "
             f"{TARGETS['chamfer_ratio']}x the skinned template's, normals below the posed body's, outliers at most "
             f"{100 * TARGETS['outliers']:.0f}%.\n" + "\n".join(rows) + "\n")

@@ -13,6 +13,12 @@ onnxruntime, driven the way the service drives them from posed vertices (:class:
 
 Metrics are :mod:`closet.model.train.metrics` (POP's Chamfer and normal discrepancy), reported as
 mean and max over the evaluated frames, Chamfer in 1e-4 m^2 and normals in 1e-1.
+
+Where the data has its garments (synthetic data), the garment measures come too (:func:`garment_measures`):
+the learned template against the rest garment (:func:`closet.model.train.metrics.template_coverage`), the
+predicted garment layer's thickness against each frame's true garment mesh, and, with ``poisson``, the p90
+distance of a Poisson mesh of the prediction to the scan beside that of the scan's own Poisson mesh (the
+service's ``output=mesh`` at :data:`POISSON_DEPTH` and :data:`POISSON_TRIM`; the ``scan_poisson`` method).
 """
 
 from __future__ import annotations
@@ -25,8 +31,12 @@ import torch
 
 from ..ops.lbs import skin
 from ..ops.sampling import sample_fixed, surface_points
-from .metrics import chamfer_pop, summarize
+from .metrics import chamfer_pop, garment_thickness, mesh_distance, summarize, template_coverage
 from .trainer import gravity_of
+
+#: the Poisson settings the mesh measure uses: the service's default depth and the issue's trim quantile
+POISSON_DEPTH = 8
+POISSON_TRIM = 0.02
 
 
 @torch.no_grad()
@@ -58,6 +68,14 @@ class NetworkPoints:
         p, n = predict(self.model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), self.face_idx,
                        self.bary, gravity=gravity_of(self.model, frames, sl))
         return p[0], n[0]
+
+    @torch.no_grad()
+    def garment_template(self, outfit_idx: int, outfit: str) -> tuple[np.ndarray, np.ndarray]:
+        """The learned garment template of an outfit at the fixed queries, rest space: points, unit normals ``(M,3)``."""
+        m = self.model
+        g = m.garment_branch(torch.tensor([outfit_idx]), self.face_idx, self.bary)
+        pts = m.rest_points(self.face_idx, self.bary) + m.config.frame_scale * g["r_g"][0]
+        return pts.numpy(), m.garment_template_normals(g["n_g"], self.face_idx, self.bary)[0].numpy()
 
 
 class BundlePoints:
@@ -97,6 +115,11 @@ class BundlePoints:
         A, _ = b.transforms_from_vertices(v)
         p, n = b.clothe(v, A, self.n_points)
         return p[0], n[0]
+
+    def garment_template(self, outfit_idx: int, outfit: str) -> tuple[np.ndarray, np.ndarray]:
+        """The bundle's baked garment template (``template.ply``), its first ``n_points`` points and normals."""
+        p, n = self.bundles[outfit].template()
+        return p[: self.n_points], n[: self.n_points]
 
 
 def as_points(model, n_points: int):
@@ -152,9 +175,74 @@ SPLITS = {"test": "unseen-motion", "train": "training-motion"}
 FLAG_RULE = "whose ground truth has a limb through the garment"
 
 
+def garment_meshes(root, names: list[str], split: str, garments: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each frame's true garment mesh ``(vertices (G,3), faces)``: the frame file's ``garment_verts`` (canonical,
+    as its scan) with the rest garment's faces; ``names`` as ``outfit/scan_name``."""
+    from ..data.packed import frame_path, read_frame
+
+    out = []
+    for name in names:
+        outfit, scan = name.split("/", 1)
+        z = read_frame(frame_path(root, outfit, split, scan), ("garment_verts",))
+        if z.get("garment_verts") is None:
+            raise ValueError(f"frame {name} has no garment_verts: its garment measures cannot be computed")
+        out.append((np.asarray(z["garment_verts"], np.float64), np.asarray(garments[outfit][1])))
+    return out
+
+
+def garment_measures(points, body, outfit_names: list[str], garments: dict, reference_points: int = 50_000,
+                     seed: int = 0) -> dict:
+    """``{outfit: template_coverage}`` of the model's (or bundle's) garment template against each outfit's
+    rest garment scanned with the exposed rest body (:func:`closet.model.data.scan.rest_scan`)."""
+    from ..data.scan import rest_scan
+
+    out = {}
+    for k, name in enumerate(outfit_names):
+        if name in garments:
+            ref = rest_scan(body, garments[name], reference_points, seed)
+            out[name] = template_coverage(points.garment_template(k, name)[0], ref.points, ref.labels)
+    return out
+
+
+def render_templates(model, body, outfit_names: list[str], garments: dict, path: str | Path, n_points: int = 50_000
+                     ) -> Path:
+    """PNG, one row per outfit with a rest garment: the learned garment template (red) front and side, each beside
+    the rest reference it is scored against (green)."""
+    from ..data.scan import rest_scan
+    from ..viz.render import frame_bounds, render_points, save_png
+
+    points = as_points(model, n_points)
+    grid, titles = [], []
+    for k, name in enumerate(outfit_names):
+        if name not in garments:
+            continue
+        tp, tn = points.garment_template(k, name)
+        ref = rest_scan(body, garments[name])
+        row, row_titles = [], []
+        for view in ("front", "side"):
+            bounds = frame_bounds(tp, ref.points, view=view)
+            row += [render_points(tp, "pred", tn, view=view, size=(300, 400), bounds=bounds),
+                    render_points(ref.points, "gt", ref.normals, view=view, size=(300, 400), bounds=bounds)]
+            row_titles += [f"{name} template {view}", f"rest garment {view}"]
+        grid.append(row)
+        titles.append(row_titles)
+    if not grid:
+        raise ValueError("no outfit has a rest garment to render the template against")
+    return save_png(grid, path, titles)
+
+
+def poisson_p90(points: np.ndarray, normals: np.ndarray, ref: np.ndarray) -> float:
+    """The p90 distance (m) of the Poisson mesh of oriented points (the service's ``output=mesh``) to ``ref``."""
+    from closet.service.meshing import reconstruct
+
+    v, f, _ = reconstruct(points, normals, POISSON_DEPTH, POISSON_TRIM)
+    return mesh_distance(v, f, ref)
+
+
 def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int = 50_000,
              garments: dict | None = None, joint_transforms: torch.Tensor | None = None,
              flagged: list[bool] | None = None, flag_rule: str = FLAG_RULE, split: str = "test",
+             meshes: list | None = None, poisson: bool = False,
              ) -> dict:
     """Per-frame metrics and summaries for the model and the baselines.
 
@@ -168,6 +256,11 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
             (:func:`closet.model.data.check.flag_frames`). The result then also summarises the other frames.
         flag_rule: what the flagged frames are, for the markdown ("Without the N frames <flag_rule>").
         split: the frames' split, ``"test"`` or ``"train"``, recorded in the result and named by the markdown.
+        meshes: optional, per frame, its true garment mesh (:func:`garment_meshes`): the CloSET rows then carry
+            ``thickness_p50`` / ``thickness_p90``. With ``garments`` the result has ``"template"``
+            (:func:`garment_measures`).
+        poisson: also the Poisson mesh measure (needs the ``[mesh]`` extra): ``poisson_p90`` in the CloSET rows
+            and a ``scan_poisson`` method, the scan's own Poisson mesh against the scan.
     Returns:
         ``{"methods": {name: {"summary": ..., "per_frame": [...]}}, "outfits": ..., "motions": ..., "n_points": M,
         "frames": names, "split": split}``, with ``flagged`` given also ``"valid": {"frames", "flagged": [names], "methods",
@@ -179,16 +272,26 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         raise ValueError(f"flagged has {len(flagged)} entries for {len(frames['outfit'])} frames")
     points = as_points(model, n_points)
     body_fi, body_b = sample_fixed(points.template, points.faces, n_points)
+    if meshes is not None and len(meshes) != len(frames["outfit"]):
+        raise ValueError(f"meshes has {len(meshes)} entries for {len(frames['outfit'])} frames")
     methods: dict[str, list] = {"closet": [], "body": []}
     if garments and joint_transforms is not None:
         methods["skinned_template"] = []
+    if poisson:
+        methods["scan_poisson"] = []
     for i in range(len(frames["outfit"])):
         sl = slice(i, i + 1)
         oid = int(frames["outfit"][i])
         gt, gtn = frames["scan"][i].numpy(), frames["scan_n"][i].numpy()
         lab = frames["scan_labels"][i].numpy() if "scan_labels" in frames else None
         p, n = points(frames, i)
-        methods["closet"].append(chamfer_pop(p, n, gt, gtn, lab))
+        row = chamfer_pop(p, n, gt, gtn, lab)
+        if meshes is not None and lab is not None:
+            row.update(garment_thickness(p, gt, lab, *meshes[i]))
+        if poisson:
+            row["poisson_p90"] = poisson_p90(p, n, gt)
+            methods["scan_poisson"].append({"poisson_p90": poisson_p90(gt, gtn, gt)})
+        methods["closet"].append(row)
         p, n = body_surface(body, frames["verts"][sl], body_fi, body_b)
         methods["body"].append(chamfer_pop(p[0], n[0], gt, gtn, lab))
         if "skinned_template" in methods:
@@ -204,6 +307,8 @@ def evaluate(model, body, frames: dict, outfit_names: list[str], n_points: int =
         "frames": list(frames["names"]),
         "split": split,
     }
+    if garments:
+        result["template"] = garment_measures(points, body, outfit_names, garments)
     if flagged is not None:
         keep = [j for j, f in enumerate(flagged) if not f]
         sub = {m: [v[j] for j in keep] for m, v in methods.items()}
@@ -249,7 +354,7 @@ def motion_table(result: dict) -> list[str]:
     motions = result.get("motions") or {}
     if not motions:
         return []
-    names = list(result["methods"])
+    names = [m for m, r in result["methods"].items() if "chamfer" in r["summary"]["mean"]]
     rows = ["| motion | frames | " + " | ".join(f"{m}: Chamfer / normal / outliers %" for m in names) + " |",
             "|---|---|" + "---|" * len(names)]
     for clip, o in motions.items():
@@ -262,6 +367,33 @@ def motion_table(result: dict) -> list[str]:
     return rows
 
 
+def garment_table(result: dict) -> list[str]:
+    """Markdown rows of the garment measures per outfit (empty where the evaluation has none): the template against
+    the rest garment, the predicted garment's thickness, and the Poisson mesh against the scan's own."""
+    templates = result.get("template") or {}
+    outfits = result.get("outfits") or {}
+    if not templates and not any("thickness_p90" in o["methods"]["closet"]["mean"] for o in outfits.values()):
+        return []
+    rows = ["", "Garment measures (template: rest garment farther than 1 / 2 cm from the learned template, and their "
+                "Chamfer in 1e-4 m^2; thickness: predicted garment points to the true garment surface, p50 / p90 mm; "
+                f"Poisson mesh (depth {POISSON_DEPTH}, trim {POISSON_TRIM}) to the scan, p90 mm, CloSET / the scan's own):",
+            "", "| outfit | template far 1 cm (%) | far 2 cm (%) | template Chamfer | thickness p50 / p90 (mm) "
+                "| Poisson p90 (mm) | x the scan's own |", "|---|---|---|---|---|---|---|"]
+    for name in dict.fromkeys([*templates, *outfits]):
+        t = templates.get(name)
+        cells = [f"{100 * t['far_1cm']:.1f}", f"{100 * t['far_2cm']:.1f}", f"{1e4 * t['chamfer']:.3f}"] if t else ["", "", ""]
+        o = outfits.get(name, {}).get("methods", {})
+        c = o.get("closet", {}).get("mean", {})
+        cells.append(f"{c['thickness_p50']:.1f} / {c['thickness_p90']:.1f}" if "thickness_p90" in c else "")
+        sc = o.get("scan_poisson", {}).get("mean", {})
+        if "poisson_p90" in c and "poisson_p90" in sc:
+            cells += [f"{c['poisson_p90']:.1f} / {sc['poisson_p90']:.1f}", f"{c['poisson_p90'] / sc['poisson_p90']:.2f}x"]
+        else:
+            cells += ["", ""]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def markdown_table(result: dict) -> str:
     """The summary as markdown (paper units; outliers in percent): one table over all frames, one per
     outfit when there are several, and the means per motion."""
@@ -271,6 +403,8 @@ def markdown_table(result: dict) -> str:
                 "| garment / skin (%) |", "|---|---|---|---|---|---|---|"]
         for name, s in summaries.items():
             m, x = s["mean"], s["max"]
+            if "chamfer" not in m:  # scan_poisson: only the mesh measure
+                continue
             split = (f"{100 * m['outliers_garment']:.2f} / {100 * m['outliers_skin']:.2f}"
                      if "outliers_garment" in m else "")
             out = f"{100 * m['outliers']:.2f}" if "outliers" in m else ""
@@ -294,6 +428,7 @@ def markdown_table(result: dict) -> str:
             rows += table(valid["methods"])
         if several:
             rows += per_outfit(valid["outfits"])
+    rows += garment_table(result)
     split = result.get("split", "test")
     per_motion = motion_table(result)
     if per_motion:

@@ -50,6 +50,7 @@ __all__ = [
     "regularization",
     "closet_loss",
     "subsample_scan",
+    "template_loss",
 ]
 
 
@@ -101,16 +102,18 @@ def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(x, 1, idx[..., None].expand(-1, -1, x.shape[-1]))
 
 
-def chamfer_loss(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def chamfer_loss(pred: torch.Tensor, gt: torch.Tensor, gt_trees: Sequence[cKDTree] | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``L_p`` (Eq. 4): mean squared distance pred -> nearest gt plus gt -> nearest pred, averaged over
     the batch.
 
     Args:
         pred: ``(B, M, 3)`` predicted points (differentiable); gt: ``(B, K, 3)`` scan points.
+        gt_trees: optional prebuilt :func:`point_tree` of each ``gt[i]``.
     Returns:
         ``(loss, idx_p2g (B, M), idx_g2p (B, K))``; ``idx_p2g`` is what :func:`normal_loss` needs.
     """
-    idx_p2g = nn_indices(pred, gt)
+    idx_p2g = nn_indices(pred, gt, gt_trees)
     idx_g2p = nn_indices(gt, pred)
     d_p2g = ((pred - _gather(gt, idx_p2g)) ** 2).sum(-1).mean(-1)
     d_g2p = ((gt - _gather(pred, idx_g2p)) ** 2).sum(-1).mean(-1)
@@ -203,3 +206,13 @@ def subsample_scan(
         return points, normals
     sel = torch.randperm(n, generator=generator)[:k].to(points.device)
     return points.index_select(-2, sel), (None if normals is None else normals.index_select(-2, sel))
+
+
+def template_loss(template_pts: torch.Tensor, template_n: torch.Tensor, ref_pts: torch.Tensor, ref_n: torch.Tensor,
+                  ref_trees: Sequence[cKDTree] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The garment template's data term on a rest reference (the rest garment scanned with the exposed rest body,
+    :func:`closet.model.data.scan.rest_scan`): ``(L_p, L_n)`` of the template points ``(B, M, 3)`` and their unit
+    normals against reference points and normals ``(B, K, 3)``, the same Chamfer (Eq. 4) and normal L1 (Eq. 5)
+    as a frame's, in rest space. ``ref_trees``: prebuilt :func:`point_tree` of each ``ref_pts[i]``."""
+    lp, idx_p2g, _ = chamfer_loss(template_pts, ref_pts, ref_trees)
+    return lp, normal_loss(template_n, ref_n, idx_p2g)

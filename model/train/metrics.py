@@ -17,7 +17,19 @@ Definitions (POP's ``test_seen_clo``; paper Sec. 4 "evaluation"; docs/method.md)
   scan point is garment, or skin (NaN where a frame has none).
 
 The paper reports Chamfer in units of 1e-4 m^2 and the normal metric in units of 1e-1; :func:`summarize`
-applies those scales. "Max" is the largest per-frame value over the test frames.
+applies those scales (and shows the garment measures' distances in mm). "Max" is the largest per-frame value over the test frames.
+
+Garment measures (extras, where the data knows its garment meshes; issue "the skirt is a garment"):
+
+* :func:`template_coverage` - a learned garment template (rest space) against the rest garment scanned with
+  the exposed rest body (:func:`closet.model.data.scan.rest_scan`): the point-to-point Chamfer both ways and
+  the share of the rest garment's points farther than 1 cm and 2 cm from every template point (how much of
+  the garment the template does not hold, so that the pose decoder must rebuild it in every pose);
+* :func:`garment_thickness` - for the predicted points whose nearest scan point is garment, the p50 and p90
+  of their distance to the true garment **surface** (point to triangle, trimesh): how thick the predicted
+  garment layer is, which a nearest-sample distance understates by the scan's spacing;
+* :func:`mesh_distance` - the p90 distance from a mesh's surface (seeded area-uniform samples) to a point
+  set: a Poisson mesh of the prediction against the truth scan, beside the truth scan's own Poisson mesh.
 
 Nearest neighbours come from ``scipy.spatial.cKDTree`` with ``workers=-1``: exact, and fast on CPU, where a
 chunked ``torch.cdist`` is far slower and its fp32 matmul trick returns wrong neighbours.
@@ -31,13 +43,16 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["CHAMFER_SCALE", "NORMAL_SCALE", "OUTLIER_DISTANCE", "nearest", "chamfer_pop", "summarize", "evaluate_frames"]
+__all__ = ["CHAMFER_SCALE", "NORMAL_SCALE", "OUTLIER_DISTANCE", "nearest", "chamfer_pop", "summarize", "evaluate_frames",
+           "template_coverage", "surface_distance", "garment_thickness", "mesh_distance", "COVERAGE_DISTANCES"]
 
 #: paper display scales: Chamfer in 1e-4 m^2, normal discrepancy in 1e-1
 CHAMFER_SCALE = 1e4
 NORMAL_SCALE = 10.0
 #: metres from the nearest scan point beyond which a predicted point counts as an outlier
 OUTLIER_DISTANCE = 0.03
+#: metres from the template beyond which a rest-garment point counts as not held by it (:func:`template_coverage`)
+COVERAGE_DISTANCES = (0.01, 0.02)
 
 _SCALES = {
     "chamfer": CHAMFER_SCALE,
@@ -45,7 +60,12 @@ _SCALES = {
     "m2s": CHAMFER_SCALE,
     "m2s_p2p": CHAMFER_SCALE,
     "normal_l1": NORMAL_SCALE,
+    "thickness_p50": 1e3,
+    "thickness_p90": 1e3,
+    "poisson_p90": 1e3,
 }
+#: the display unit of each scale, and of the same value unscaled
+_UNITS = {CHAMFER_SCALE: ("1e-4 m^2", "m^2"), NORMAL_SCALE: ("1e-1", "1"), 1e3: ("mm", "m")}
 
 
 def _as_points(x, name: str) -> np.ndarray:
@@ -135,16 +155,13 @@ def summarize(per_frame: Iterable[dict[str, float]], scaled: bool = True) -> dic
     for k in keys:
         v = np.array([float(f[k]) for f in frames], dtype=np.float64)
         s = _SCALES.get(k, 1.0) if scaled else 1.0
-        if k.startswith("outliers_") and not np.isnan(v).all():  # frames without that label do not count
+        if (k.startswith("outliers_") or k.startswith("thickness_")) and not np.isnan(v).all():
+            # frames without that label (or without predicted garment points) do not count
             v = v[~np.isnan(v)]
         mean[k] = float(v.mean() * s)
         mx[k] = float(v.max() * s)
         if k in _SCALES:
-            units[k] = (
-                ("1e-4 m^2" if _SCALES[k] == CHAMFER_SCALE else "1e-1")
-                if scaled
-                else ("m^2" if _SCALES[k] == CHAMFER_SCALE else "1")
-            )
+            units[k] = _UNITS[_SCALES[k]][0 if scaled else 1]
         elif k.startswith("outliers"):
             units[k] = "fraction of predicted points"
     return {"mean": mean, "max": mx, "n_frames": len(frames), "units": units}
@@ -157,3 +174,63 @@ def evaluate_frames(pred_pts, pred_n, gt_pts, gt_n) -> list[dict[str, float]]:
     if len(gt_pts) != T or len(gt_n) != T or (pred_n is not None and len(pred_n) != T):
         raise ValueError("every input needs the same number of frames")
     return [chamfer_pop(pred_pts[t], None if pred_n is None else pred_n[t], gt_pts[t], gt_n[t]) for t in range(T)]
+
+
+def template_coverage(template_pts: np.ndarray, ref_pts: np.ndarray, ref_labels: np.ndarray) -> dict[str, float]:
+    """A garment template ``(M,3)`` against a labelled rest reference ``(K,3)``, ``(K,)`` (0 skin, > 0 garment):
+    ``chamfer`` (mean squared point-to-point distance both ways, m^2), ``far_1cm`` / ``far_2cm`` (the share of the
+    reference's garment points farther than 1 / 2 cm from every template point) and ``far_2cm_skin`` (the same
+    for its exposed skin, for context)."""
+    T = _as_points(template_pts, "template_pts")
+    R = _as_points(ref_pts, "ref_pts")
+    lab = np.asarray(ref_labels).reshape(-1)
+    if lab.shape[0] != R.shape[0]:
+        raise ValueError(f"ref_labels must have one label per reference point ({R.shape[0]}), got {lab.shape[0]}")
+    d_r2t, _ = nearest(R, T)
+    d_t2r, _ = nearest(T, R)
+    garment = lab > 0
+    if not garment.any():
+        raise ValueError("the reference has no garment points")
+    out = {"chamfer": float((d_r2t**2).mean() + (d_t2r**2).mean())}
+    for dist in COVERAGE_DISTANCES:
+        out[f"far_{round(dist * 100)}cm"] = float((d_r2t[garment] > dist).mean())
+    out["far_2cm_skin"] = float((d_r2t[~garment] > 0.02).mean()) if (~garment).any() else float("nan")
+    return out
+
+
+def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Distance ``(N,)`` of each point to a triangle mesh's surface (closest point on any triangle; trimesh)."""
+    import trimesh
+
+    P = _as_points(points, "points")
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, P)
+    return np.asarray(dist, np.float64)
+
+
+def garment_thickness(pred_pts: np.ndarray, gt_pts: np.ndarray, gt_labels: np.ndarray, garment_vertices: np.ndarray,
+                      garment_faces: np.ndarray) -> dict[str, float]:
+    """``thickness_p50`` / ``thickness_p90`` (m): over the predicted points whose nearest scan point is garment, the
+    median and 90th percentile of their distance to the true garment mesh; NaN when no predicted point is
+    nearest to garment."""
+    P = _as_points(pred_pts, "pred_pts")
+    _, idx = nearest(P, _as_points(gt_pts, "gt_pts"))
+    on_garment = np.asarray(gt_labels).reshape(-1)[idx] > 0
+    if not on_garment.any():
+        return {"thickness_p50": float("nan"), "thickness_p90": float("nan")}
+    d = surface_distance(P[on_garment], garment_vertices, garment_faces)
+    p50, p90 = np.percentile(d, [50, 90])
+    return {"thickness_p50": float(p50), "thickness_p90": float(p90)}
+
+
+def mesh_distance(vertices: np.ndarray, faces: np.ndarray, ref_pts: np.ndarray, samples: int = 50_000, seed: int = 0,
+                  quantile: float = 90.0) -> float:
+    """The ``quantile``-th percentile (m) of the distance from ``samples`` seeded area-uniform points of a mesh's
+    surface to their nearest point of ``ref_pts (K,3)``; NaN for an empty mesh."""
+    if len(faces) == 0:
+        return float("nan")
+    from ..ops.sampling import sample_surface_np
+
+    pts, _ = sample_surface_np(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), samples, seed)
+    d, _ = nearest(np.asarray(pts, np.float64), _as_points(ref_pts, "ref_pts"))
+    return float(np.percentile(d, quantile))

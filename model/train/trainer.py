@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..config import check_fields
-from .losses import LossWeights, closet_loss, point_tree, subsample_scan
+from .losses import LossWeights, closet_loss, point_tree, subsample_scan, template_loss
 
 
 @dataclass
@@ -64,6 +64,14 @@ class TrainConfig:
     init_from: str | None = None
     save_every: int = 50
     threads: int = 2
+    #: steps of the template stage before the first epoch: the garment branch alone (codes, garment encoder and
+    #: decoder) fitted to each outfit's rest garment scanned with the exposed rest body (needs the dataset's
+    #: ``garment.npz``); 0: the paper (no template stage). docs/method.md, "The template stage"
+    template_steps: int = 0
+    #: weight of the same template term in every training step, relative to the frame's own terms (``lambda_p`` and
+    #: ``lambda_n`` x this); 0: the paper (no data term on the template)
+    template_weight: float = 0.0
+    template_reference_points: int = 50_000  #: points of each outfit's rest reference scan
     loss: LossWeights = field(default_factory=LossWeights)
 
     def to_dict(self) -> dict:
@@ -94,7 +102,15 @@ class TrainConfig:
             return self.lr_final + (1.0 - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * q))
         raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
 
+    @property
+    def uses_template(self) -> bool:
+        """Whether this run fits the garment template to the rest garment (stage or term)."""
+        return self.template_steps > 0 or self.template_weight > 0
+
     def __post_init__(self):
+        if self.template_steps < 0 or self.template_weight < 0:
+            raise ValueError(f"template_steps and template_weight must be >= 0, got {self.template_steps}, "
+                             f"{self.template_weight}")
         if not 0.0 <= self.lr_decay_start < 1.0:
             raise ValueError(f"lr_decay_start must be in [0, 1), got {self.lr_decay_start}")
         self.lr_factor(0.0)  # an unknown schedule is refused when the settings are made, not mid-run
@@ -176,6 +192,27 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     return out
 
 
+def rest_references(root, outfits: list[str], body, num_points: int = 50_000, seed: int = 0) -> dict:
+    """Each outfit's rest reference for the template term: ``{"points": (O, K, 3), "normals": (O, K, 3),
+    "labels": (O, K)}``, the rest garment of ``<root>/<outfit>/garment.npz`` scanned with the exposed rest body
+    (:func:`closet.model.data.scan.rest_scan`, seeded). A clear error where an outfit has no rest garment."""
+    from ..data.packed import load_garment
+    from ..data.scan import rest_scan
+
+    pts, nrm, lab = [], [], []
+    for outfit in outfits:
+        g = load_garment(root, outfit)
+        if g is None:
+            raise ValueError(f"the template stage needs the rest garment {Path(root) / outfit / 'garment.npz'}, which "
+                             "this dataset lacks (set template_steps and template_weight to 0)")
+        sc = rest_scan(body, g, num_points, seed)
+        pts.append(sc.points)
+        nrm.append(sc.normals)
+        lab.append(sc.labels)
+    return {"points": torch.as_tensor(np.stack(pts)), "normals": torch.as_tensor(np.stack(nrm)),
+            "labels": torch.as_tensor(np.stack(lab))}
+
+
 def frame_gravity(body, global_orient: torch.Tensor) -> torch.Tensor:
     """The down direction ``(N, 3)`` in the canonical frame of frames posed with ``global_orient (N, 3)``."""
     from ..ops.canonical import gravity_direction
@@ -205,8 +242,12 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.body = body if body is not None else load_body_model(cfg.body)
+        # the rest references first: a dataset without rest garments is refused before its frames load
+        self.references = (rest_references(cfg.data_root, cfg.outfits, self.body, cfg.template_reference_points, cfg.seed)
+                           if cfg.uses_template else None)
         self.frames = frames if frames is not None else load_frames(cfg.data_root, cfg.outfits, "train", self.body,
                                                                     cfg.max_frames, cfg.frame_stride, cfg.seed)
+        self._ref_trees = None if self.references is None else [point_tree(p) for p in self.references["points"]]
         self.model = build_network(cfg, self.body, len(cfg.outfits))
         # the fused kernel updates all parameters in one pass, not one by one (bench/bench_train_step.py)
         self.optim = torch.optim.Adam([
@@ -215,7 +256,9 @@ class Trainer:
         ], fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)  # data order, query points, scan subsets
         self.epoch = 0
+        self.template_step = 0  # steps of the template stage done
         self.history: list[dict] = []
+        self.template_history: list[dict] = []
         self.progress = progress
         self.out = Path(cfg.out_dir)
         self._scan_trees: dict[int, object] = {}  # frame -> KD-tree of its whole scan (constant; built once)
@@ -223,6 +266,7 @@ class Trainer:
     # ---- checkpoints ---------------------------------------------------------------------------
     def state(self) -> dict:
         return {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "epoch": self.epoch,
+                "template_step": self.template_step, "template_history": self.template_history,
                 "generator": self.gen.get_state(), "torch_rng": torch.get_rng_state(), "history": self.history,
                 "train_config": self.cfg.to_dict(), "network_config": self.model.config.to_dict(),
                 "outfits": list(self.cfg.outfits), "body": self.body.name, "topology": self.body.topology_hash()}
@@ -250,6 +294,11 @@ class Trainer:
         self.model.load_state_dict(ck["model"])
         self.optim.load_state_dict(ck["optim"])
         self.epoch = int(ck["epoch"])
+        # checkpoints from before the template stage had none; one that is past epoch 0 is past its stage
+        self.template_step = int(ck.get("template_step", 0))
+        self.template_history = list(ck.get("template_history", []))
+        if self.epoch > 0:
+            self.template_step = max(self.template_step, self.cfg.template_steps)
         self.gen.set_state(ck["generator"])
         torch.set_rng_state(ck["torch_rng"])
         self.history = list(ck["history"])
@@ -273,10 +322,71 @@ class Trainer:
         trees = None if ref is None else [self.scan_tree(int(i)) for i in idx]
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
                                   pose_reg=self.model.config.etd, normal_ref=ref, normal_ref_trees=trees)
+        if c.template_weight > 0:
+            # the template is the same for every item of an outfit: score each distinct outfit's once
+            first = {int(o): j for j, o in reversed(list(enumerate(oid.tolist())))}
+            rows = torch.as_tensor(list(first.values()))
+            lt, ln_t = self._template_terms(out["template_points"][rows],
+                                            self.model.garment_template_normals(out["n_g"][rows], fi, b), list(first))
+            loss = loss + c.template_weight * (c.loss.lambda_p * lt + (c.loss.lambda_n * ln_t if use_normal else 0.0))
+            terms["template"] = lt.detach()
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
         return {k: float(v) for k, v in terms.items()}
+
+    def _template_terms(self, template_pts: torch.Tensor, template_n: torch.Tensor, outfits: list[int]):
+        """The template's ``(L_p, L_n)`` on the rest references of ``outfits`` (one row of ``template_pts`` each)."""
+        ref = self.references
+        sel = torch.as_tensor(outfits, dtype=torch.long)
+        return template_loss(template_pts, template_n, ref["points"][sel], ref["normals"][sel],
+                             [self._ref_trees[o] for o in outfits])
+
+    def template_stage_step(self) -> dict[str, float]:
+        """One step of the template stage: every outfit's garment branch at fresh query points, fitted to its rest
+        reference (Chamfer and normals, the garment codes' regulariser; the pose branch is not run)."""
+        c, w = self.cfg, self.cfg.loss
+        fi, b = self.model.sample_queries(c.query_points, self.gen)
+        oid = torch.arange(len(c.outfits))
+        g = self.model.garment_branch(oid, fi, b)
+        pts = self.model.rest_points(fi, b)[None] + self.model.config.frame_scale * g["r_g"]
+        lt, ln_t = self._template_terms(pts, self.model.garment_template_normals(g["n_g"], fi, b), oid.tolist())
+        code = self.model.garment_code(oid)
+        rgl = ((self.model.config.frame_scale * g["r_g"]) ** 2).mean() + w.lambda_gc * (code**2).mean()
+        loss = w.lambda_p * lt + w.lambda_n * ln_t + w.lambda_rgl * rgl
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        return {"template": float(lt.detach()), "template_normal": float(ln_t.detach()), "rgl": float(rgl.detach()), "total": float(loss.detach())}
+
+    def fit_template(self) -> None:
+        """Run the template stage up to ``template_steps`` (from where a resumed run left it); its history goes to
+        ``template_log.csv`` and the stage's end is saved as ``template.pt`` and ``last.pt`` (epoch 0)."""
+        from tqdm.auto import tqdm
+
+        c = self.cfg
+        if self.template_step >= c.template_steps:
+            return
+        self.model.train()
+        for group, lr in zip(self.optim.param_groups, (c.lr, c.lr_codes)):
+            group["lr"] = lr
+        bar = tqdm(total=c.template_steps, initial=self.template_step, desc="template", unit="step",
+                   disable=not self.progress)
+        while self.template_step < c.template_steps:
+            terms = self.template_stage_step()
+            self.template_step += 1
+            if self.template_step % 10 == 0 or self.template_step == c.template_steps:
+                self.template_history.append({"step": self.template_step, **terms})
+            bar.update(1)
+            bar.set_postfix(chamfer=f"{terms['template'] * 1e4:.2f}e-4")
+        bar.close()
+        keys = list(self.template_history[-1])
+        with open(self.out / "template_log.csv", "w", newline="") as fh:
+            wr = csv.DictWriter(fh, fieldnames=keys)
+            wr.writeheader()
+            wr.writerows(self.template_history)
+        self.save(self.out / "template.pt")
+        self.save(self.out / "last.pt")
 
     def fit(self, epochs: int | None = None) -> list[dict]:
         from tqdm.auto import tqdm
@@ -285,6 +395,8 @@ class Trainer:
         total = c.epochs if epochs is None else epochs
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(c.to_dict(), indent=2))
+        if self.epoch == 0:
+            self.fit_template()
         N = len(self.frames["outfit"])
         # batches of one frame are skipped (BatchNorm), so a last partial batch of >= 2 frames counts
         steps_per_epoch = max(1, N // c.batch_size + (1 if N % c.batch_size >= 2 else 0))
