@@ -250,6 +250,25 @@ def test_the_committed_training_configs_parse():
     assert tail.lr_factor(26 * steps / (30 * steps)) == pytest.approx(1.0) and tail.lr_factor(1.0) == pytest.approx(0.05)
 
 
+def test_the_template_study_configs_differ_only_in_the_lever():
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "skirt_template"
+    cfgs = {p.stem: TrainConfig.from_dict(json.loads(p.read_text())) for p in sorted(root.glob("*.json"))}
+    paper, stage, term = cfgs["paper"], cfgs["stage"], cfgs["stage_term"]
+    assert paper.template_steps == 0 and paper.template_weight == 0  # the paper: no template data term
+    assert dataclasses.replace(stage, template_steps=0, out_dir=paper.out_dir) == paper
+    assert dataclasses.replace(term, template_weight=0.0, out_dir=stage.out_dir) == stage
+    pd = cfgs["pd10"]  # the regulariser's balance alone: the pose residual penalised 10x
+    assert pd.loss.lambda_pd == 10.0 and dataclasses.replace(pd, loss=paper.loss, out_dir=paper.out_dir) == paper
+    # the product run continues the stage+term variant from its last epoch, every 2nd frame, a decaying tail
+    prod = cfgs["product"]
+    assert prod.init_from.endswith(f"{term.out_dir}/epoch_{term.epochs:04d}.pt")
+    assert dataclasses.replace(prod, init_from=None, out_dir=term.out_dir, epochs=term.epochs, frame_stride=term.frame_stride,
+                               save_every=term.save_every, lr_schedule="constant", lr_decay_start=0.0) == term
+
+
 def _rest_garment(root, body, outfit: str = "test"):
     from closet.model.data.garments import build_garment
 
