@@ -80,6 +80,17 @@ def _run_root(tmp_path_factory) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
+def rest_reference(body):
+    """The rest skirt of the small body scanned with the exposed rest body (4,000 points, seeded): what the
+    shared bundle's manifest scores its template against."""
+    from closet.model.data.garments import build_garment
+    from closet.model.data.scan import rest_scan
+
+    g = build_garment("skirt", body, 500)
+    sc = rest_scan(body, (g.vertices, g.faces, g.weights, g.cover_distance), 4000, 0)
+    return sc.points, sc.labels
+
+
 def shared_bundle(tmp_path_factory) -> SharedBundle:
     """The session's bundle (see the module docstring), exported on first use: once per run, by whichever
     worker process asks first; the others wait on a file lock and load its trained weights instead of training."""
@@ -105,7 +116,7 @@ def shared_bundle(tmp_path_factory) -> SharedBundle:
             else:
                 train_pose_dependent(model, body, TRAIN_STEPS, np.random.default_rng(SEED))
                 export_bundle(model, body, path, outfit=OUTFIT, num_points=NUM_POINTS, seed=QUERY_SEED, program=True,
-                              torchscript=True,
+                              torchscript=True, rest_reference=rest_reference(body),
                               training={"note": "test bundle: the small network, 30 steps towards pose-dependent targets"})
                 torch.save(model.state_dict(), weights)  # last: its presence means the bundle is complete
         fi, b = query_points(model.template, model.faces, NUM_POINTS, seed=QUERY_SEED)

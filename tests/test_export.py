@@ -119,6 +119,15 @@ def test_template_and_manifest(exported):
         assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) == OPSET
     assert m["format"] == "closet-bundle/3" and bundle.graphs == ("encode", "decode")
     assert m["versions"]["torch"] == torch.__version__
+    # the baked template's coverage of the rest garment, recomputed from template.ply as a reader sees it
+    from bundle_fixtures import rest_reference
+
+    from closet.model.train.metrics import template_coverage
+
+    ref_pts, ref_labels = rest_reference(body)
+    want = template_coverage(pts, ref_pts, ref_labels)
+    assert {k: m["template"][k] for k in want} == pytest.approx(want)
+    assert m["template"]["reference"].endswith("4000 points") and 0 <= m["template"]["far_2cm"] <= 1
 
 
 def test_corrupt_or_mismatched_bundles_are_refused(exported, tmp_path):
