@@ -4,7 +4,9 @@ their garment templates beside the rest garment.
 Each ``--run LABEL=PATH`` is a training checkpoint (``.pt``) or an exported bundle folder of one outfit. Writes
 ``OUT/renders.png`` (a row per model: every ``--frame`` front and side, then the scans) and
 ``OUT/templates.png`` (a row per model: its template front and side beside the rest garment it is scored
-against).
+against). ``--skinned-template`` adds, for each checkpoint, a row of its garment template placed by the body's
+local frames alone (the pose residual ``r_p`` set to zero), and prints the Chamfer, outliers and garment
+thickness of both over every ``--stride``-th test frame: how much of the posed garment the template carries.
 
     python bench/template_study.py --data datasets/synth --outfit skirt \\
         --run "paper=runs/skirt_template/paper/last.pt" --run "stage+term=runs/skirt_template/stage_term/last.pt" \\
@@ -40,6 +42,56 @@ def load_model(path: Path, outfit: str):
     return NetworkPoints(model, 50_000), body
 
 
+class TemplateOnly:
+    """A checkpoint's garment template placed by the body's local frames, ``x = p^u + T s r_g``: its prediction
+    with the pose residual ``r_p`` set to zero (normals from ``n_g`` and the normal prior alone)."""
+
+    def __init__(self, points):
+        self.inner = points
+        self.model = points.model
+        self.face_idx, self.bary = points.face_idx, points.bary
+
+    @torch.no_grad()
+    def __call__(self, frames: dict, i: int):
+        from closet.model.ops.sampling import interpolate, interpolate_matrices
+
+        m, fi, b = self.model, self.face_idx, self.bary
+        g = m.garment_branch(frames["outfit"][i : i + 1], fi, b)
+        v, vt = frames["verts"][i : i + 1], frames["vtransf"][i : i + 1]
+        prior_v = m.posed_prior_vertices(v)
+        prior = None if prior_v is None else interpolate(prior_v, m.faces, fi, b)
+        x, n = m.place(interpolate_matrices(vt, m.faces, fi, b), interpolate(v, m.faces, fi, b), g["r_g"], g["n_g"], prior)
+        return x[0].numpy(), n[0].numpy()
+
+    def garment_template(self, outfit_idx: int, outfit: str):
+        return self.inner.garment_template(outfit_idx, outfit)
+
+
+def template_scores(runs: dict, data: Path, outfit: str, stride: int) -> None:
+    """Chamfer (1e-4 m^2), outliers (%) and garment thickness p50 / p90 (mm) of each run over every ``stride``-th
+    test frame, as a markdown table."""
+    from closet.model.data.packed import load_garment
+    from closet.model.train.evaluate import garment_meshes
+    from closet.model.train.metrics import chamfer_pop, garment_thickness, summarize
+    from closet.model.train.trainer import load_frames
+
+    body = next(iter(runs.values()))[1]
+    frames = load_frames(data, [outfit], "test", body, stride=stride)
+    meshes = garment_meshes(data, frames["names"], "test", {outfit: load_garment(data, outfit)})
+    print("| model | Chamfer (1e-4 m^2) | outliers > 3 cm (%) | garment p50 / p90 (mm) |\n|---|---|---|---|")
+    for label, (pts, _) in runs.items():
+        rows = []
+        for i in range(len(frames["names"])):
+            p, n = pts(frames, i)
+            gt, lab = frames["scan"][i].numpy(), frames["scan_labels"][i].numpy()
+            r = chamfer_pop(p, n, gt, frames["scan_n"][i].numpy(), lab)
+            r.update(garment_thickness(p, gt, lab, *meshes[i]))
+            rows.append(r)
+        m = summarize(rows)["mean"]
+        print(f"| {label} | {m['chamfer']:.3f} | {100 * m['outliers']:.2f} | {m['thickness_p50']:.1f} / {m['thickness_p90']:.1f} |")
+    print(f"\n{len(frames['names'])} test frames (every {stride}th), 50,000 points")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True, help="packed dataset root (with OUTFIT/garment.npz)")
@@ -47,6 +99,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run", action="append", required=True, help="LABEL=CHECKPOINT.pt or LABEL=BUNDLE_DIR; repeat")
     ap.add_argument("--frame", action="append", required=True, help="a test frame's scan name; repeat")
     ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--skinned-template", action="store_true",
+                    help="also each checkpoint's template placed by the body's frames alone (r_p = 0), with scores")
+    ap.add_argument("--stride", type=int, default=16, help="--skinned-template scores every k-th test frame")
     args = ap.parse_args(argv)
 
     from closet.model.data.packed import frame_path, load_garment, read_frame
@@ -60,7 +115,11 @@ def main(argv: list[str] | None = None) -> None:
         if not sep:
             raise SystemExit(f"--run {spec!r}: expected LABEL=PATH")
         runs[label] = load_model(Path(path), args.outfit)
+        if args.skinned_template and not Path(path).is_dir():
+            runs[f"{label}, r_p = 0"] = (TemplateOnly(runs[label][0]), runs[label][1])
     body = next(iter(runs.values()))[1]
+    if args.skinned_template:
+        template_scores(runs, args.data, args.outfit, args.stride)
     garment = load_garment(args.data, args.outfit)
     if garment is None:
         raise SystemExit(f"{args.data / args.outfit / 'garment.npz'} does not exist")
@@ -100,6 +159,8 @@ def main(argv: list[str] | None = None) -> None:
     ref = rest_scan(body, garment)
     grid, titles = [], []
     for label, (pts, _) in runs.items():
+        if isinstance(pts, TemplateOnly):  # the same template as its own model's row
+            continue
         tp, tn = pts.garment_template(0, args.outfit)
         row, row_titles = [], []
         for view in ("front", "side"):

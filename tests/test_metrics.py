@@ -15,7 +15,9 @@ from closet.model.train.losses import (
     nn_indices,
     normal_loss,
     regularization,
+    smoothness_loss,
     subsample_scan,
+    template_loss,
 )
 from closet.model.train.metrics import (
     CHAMFER_SCALE,
@@ -346,3 +348,28 @@ def test_mesh_distance_of_a_square_to_points_above_it():
     assert h <= d <= np.hypot(h, spacing / np.sqrt(2)) + 1e-9
     assert mesh_distance(verts, faces, ref, samples=20_000, seed=1) == d  # seeded
     assert math.isnan(mesh_distance(verts, np.zeros((0, 3), int), ref))
+
+
+def test_smoothness_loss_against_brute_force_neighbours():
+    """Zero for an offset every query shares; otherwise the mean squared difference to the nearest other query's
+    offset on the rest body, found here by a full distance matrix."""
+    g = torch.Generator().manual_seed(3)
+    rest = torch.rand(300, 3, generator=g, dtype=torch.float64)
+    const = torch.tensor([0.01, -0.02, 0.03], dtype=torch.float64).expand(2, 300, 3)
+    assert float(smoothness_loss(const, rest)) == 0.0
+    off = torch.randn(2, 300, 3, generator=g, dtype=torch.float64) * 0.01
+    d = torch.cdist(rest, rest)
+    d.fill_diagonal_(float("inf"))
+    nn = d.argmin(1)
+    want = ((off - off[:, nn]) ** 2).sum(-1).mean()
+    assert float(smoothness_loss(off, rest)) == pytest.approx(float(want), rel=1e-12)
+
+
+def test_template_loss_is_the_frame_chamfer_in_rest_space():
+    g = torch.Generator().manual_seed(4)
+    tpl, ref = torch.rand(1, 200, 3, generator=g), torch.rand(1, 300, 3, generator=g)
+    tn = torch.nn.functional.normalize(torch.randn(1, 200, 3, generator=g), dim=-1)
+    rn = torch.nn.functional.normalize(torch.randn(1, 300, 3, generator=g), dim=-1)
+    lp, ln = template_loss(tpl, tn, ref, rn)
+    want_lp, idx, _ = chamfer_loss(tpl, ref)
+    assert float(lp) == pytest.approx(float(want_lp)) and float(ln) == pytest.approx(float(normal_loss(tn, rn, idx)))

@@ -31,7 +31,7 @@ area-weighted) normal in the network's (canonical) axes, ``n = normalize(n_body^
 rest normal is only approximate (bent joints; ``T`` is a blend of rotations), computed per pose with
 gathers (:func:`closet.model.ops.mesh.vertex_normals` with an incidence table) so that it exports. Why a
 prior: the normal term is on only for the last part of a schedule, and a short CPU schedule leaves the heads
-too little of it to learn normals from scratch (measured in the README, "The default outfit"). The rest
+too little of it to learn normals from scratch. The rest
 prior is pose independent and is baked with the garment branch at export; the posed prior is computed in
 the exported graph for every pose.
 

@@ -3,7 +3,7 @@ against exported bundles, on the frames that all of them scored (of one split: t
 
 Each evaluation is the result of :func:`closet.model.train.evaluate.evaluate` (``eval.json``); one run may
 be spread over several results (``closet eval --bundle`` writes one per outfit). Per outfit and run the
-comparison gives the project's targets (README, "The default outfits"): Chamfer as a fraction of the skinned
+comparison gives the project's targets (docs/results/default_outfits.md): Chamfer as a fraction of the skinned
 template's, CloSET's normal error against the posed body's, and the outlier fraction, over all shared frames
 and per motion.
 """

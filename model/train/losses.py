@@ -51,6 +51,7 @@ __all__ = [
     "closet_loss",
     "subsample_scan",
     "template_loss",
+    "smoothness_loss",
 ]
 
 
@@ -65,6 +66,8 @@ class LossWeights:
     lambda_rgl: float = 2e3
     lambda_pd: float = 1.0
     lambda_gc: float = 5e-4
+    #: weight of :func:`smoothness_loss` (ours; 0 in the paper): neighbouring query points move alike
+    lambda_smooth: float = 0.0
 
 
 def _np64(x: torch.Tensor) -> np.ndarray:
@@ -216,3 +219,14 @@ def template_loss(template_pts: torch.Tensor, template_n: torch.Tensor, ref_pts:
     as a frame's, in rest space. ``ref_trees``: prebuilt :func:`point_tree` of each ``ref_pts[i]``."""
     lp, idx_p2g, _ = chamfer_loss(template_pts, ref_pts, ref_trees)
     return lp, normal_loss(template_n, ref_n, idx_p2g)
+
+
+def smoothness_loss(offset: torch.Tensor, rest_points: torch.Tensor) -> torch.Tensor:
+    """Neighbouring query points move alike: the mean over queries of ``||o_i - o_nn(i)||^2`` (m^2), ``o = x - p^u``
+    the predicted offset ``(B, M, 3)`` (metres, world axes) and ``nn(i)`` the query nearest to ``i`` on the rest
+    body ``rest_points (M, 3)`` (other than itself). A cloud of flakes, where neighbours land centimetres apart,
+    pays for it; a garment surface, whose offset varies slowly over the body, hardly does."""
+    with torch.no_grad():
+        _, idx = point_tree(rest_points).query(_np64(rest_points), k=2, workers=-1)
+    nn = torch.from_numpy(idx[:, 1]).to(offset.device)
+    return ((offset - offset.index_select(1, nn)) ** 2).sum(-1).mean()

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..config import check_fields
-from .losses import LossWeights, closet_loss, point_tree, subsample_scan, template_loss
+from .losses import LossWeights, closet_loss, point_tree, smoothness_loss, subsample_scan, template_loss
 
 
 @dataclass
@@ -322,6 +322,10 @@ class Trainer:
         trees = None if ref is None else [self.scan_tree(int(i)) for i in idx]
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
                                   pose_reg=self.model.config.etd, normal_ref=ref, normal_ref_trees=trees)
+        if c.loss.lambda_smooth > 0:
+            ls = smoothness_loss(out["offset"], self.model.rest_points(fi, b))
+            loss = loss + c.loss.lambda_smooth * ls
+            terms["smooth"] = ls.detach()
         if c.template_weight > 0:
             # the template is the same for every item of an outfit: score each distinct outfit's once
             first = {int(o): j for j, o in reversed(list(enumerate(oid.tolist())))}
