@@ -361,7 +361,7 @@ class Trainer:
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         self.optim.step()
-        return {"template": float(lt.detach()), "template_normal": float(ln_t.detach()), "rgl": float(rgl.detach()), "total": float(loss.detach())}
+        return {k: float(v.detach()) for k, v in (("template", lt), ("template_normal", ln_t), ("rgl", rgl), ("total", loss))}
 
     def fit_template(self) -> None:
         """Run the template stage up to ``template_steps`` (from where a resumed run left it); its history goes to
