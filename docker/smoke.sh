@@ -16,12 +16,25 @@ BASE=${BASE:-localhost/debian-min:bookworm}
 NAME=closet-smoke-$$
 PODMAN=(podman --runtime "${PODMAN_RUNTIME:-runc}")
 LIMITS=(--ulimit nofile=1000:1000 --ulimit nproc=1000:1000)
+# the Debian mirror this machine's apt uses (DEBIAN_MIRROR overrides): the first URI whose suites include bookworm,
+# from deb822 *.sources files or one-line sources.list entries; none is written into this repository
+apt_mirror() {
+  [[ -n "${DEBIAN_MIRROR:-}" ]] && { echo "$DEBIAN_MIRROR"; return; }
+  local f
+  for f in /etc/apt/sources.list.d/*.sources; do
+    [[ -f "$f" ]] || continue
+    awk 'BEGIN{RS=""} /(^|\n)Suites:[^\n]*bookworm([ \n]|$)/ && /(^|\n)Types:[^\n]*deb([ \n]|$)/ {
+           if (match($0, /URIs:[ \t]*[^ \t\n]+/)) { u = substr($0, RSTART, RLENGTH); sub(/URIs:[ \t]*/, "", u); print u; exit } }' "$f"
+  done | head -1 | grep . && return
+  cat /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null | awk '$1 == "deb" && $3 == "bookworm" {print $2; exit}' | grep .
+}
 fail() { echo "FAIL: $*" >&2; "${PODMAN[@]}" logs "$NAME" 2>&1 | tail -20 >&2 || true; "${PODMAN[@]}" rm -f "$NAME" >/dev/null 2>&1 || true; exit 1; }
 
 if [[ "$BASE" == localhost/debian-min:bookworm ]] && ! "${PODMAN[@]}" image exists "$BASE"; then
   ROOT=${DEBIAN_ROOT:-/tmp/closet-debian-root}
   if [[ ! -x "$ROOT/usr/bin/python3" ]]; then
-    debootstrap --variant=minbase --include=python3,python3-pip,python3-venv bookworm "$ROOT" http://deb.debian.org/debian
+    MIRROR=$(apt_mirror) || { echo "FAIL: no bookworm mirror in /etc/apt (set DEBIAN_MIRROR)" >&2; exit 1; }
+    debootstrap --variant=minbase --include=python3,python3-pip,python3-venv bookworm "$ROOT" "$MIRROR"
   fi
   # behind a TLS-intercepting proxy pip inside the build needs the host's CA bundle
   cp /etc/ssl/certs/ca-certificates.crt "$ROOT/etc/ssl/certs/" 2>/dev/null || true
