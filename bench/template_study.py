@@ -23,23 +23,14 @@ import torch
 
 
 def load_model(path: Path, outfit: str):
-    """``(points callable, body)`` for a checkpoint or a bundle folder, as ``closet eval`` scores it."""
-    from closet.model.train.evaluate import BundlePoints, NetworkPoints
+    """``(points callable, body)`` for a checkpoint or a bundle folder, loaded as ``closet eval`` loads it."""
+    from closet.cli.train import _eval_model
+    from closet.model.train.evaluate import as_points
 
-    if path.is_dir():
-        from closet.export.bundle import load_bundle
-        from closet.model.body import load_body_model
-
-        b = load_bundle(path)
-        if b.name != outfit:
-            raise SystemExit(f"{path} is a bundle of {b.name!r}, not {outfit!r}")
-        return BundlePoints({outfit: b}, [outfit], 50_000), load_body_model(path / "body.npz")
-    from closet.model.train.trainer import load_checkpoint_model
-
-    model, ck, body = load_checkpoint_model(path)
-    if list(ck["outfits"])[:1] != [outfit]:
-        raise SystemExit(f"{path} has outfits {ck['outfits']}: this script takes models whose first outfit is {outfit!r}")
-    return NetworkPoints(model, 50_000), body
+    model, outfits, body = _eval_model(None, [path], 50_000) if path.is_dir() else _eval_model(path, None, 50_000)
+    if outfits[:1] != [outfit]:
+        raise SystemExit(f"{path} has outfits {outfits}: this script takes models whose first outfit is {outfit!r}")
+    return as_points(model, 50_000), body
 
 
 class TemplateOnly:

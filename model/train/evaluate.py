@@ -34,7 +34,8 @@ from ..ops.sampling import sample_fixed, surface_points
 from .metrics import chamfer_pop, garment_thickness, mesh_distance, summarize, template_coverage
 from .trainer import gravity_of
 
-#: the Poisson settings the mesh measure uses: the service's default depth and the issue's trim quantile
+#: the Poisson settings the mesh measure uses: the service's default depth, and the density trim that removes the caps
+#: Poisson invents over holes (docs/api.md, "Output")
 POISSON_DEPTH = 8
 POISSON_TRIM = 0.02
 

@@ -19,7 +19,7 @@ Definitions (POP's ``test_seen_clo``; paper Sec. 4 "evaluation"; docs/method.md)
 The paper reports Chamfer in units of 1e-4 m^2 and the normal metric in units of 1e-1; :func:`summarize`
 applies those scales (and shows the garment measures' distances in mm). "Max" is the largest per-frame value over the test frames.
 
-Garment measures (extras, where the data knows its garment meshes; issue "the skirt is a garment"):
+Garment measures (extras, where the data knows its garment meshes; docs/results/skirt_template.md uses them):
 
 * :func:`template_coverage` - a learned garment template (rest space) against the rest garment scanned with
   the exposed rest body (:func:`closet.model.data.scan.rest_scan`): the point-to-point Chamfer both ways and

@@ -193,13 +193,13 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
 
 
 def rest_references(root, outfits: list[str], body, num_points: int = 50_000, seed: int = 0) -> dict:
-    """Each outfit's rest reference for the template term: ``{"points": (O, K, 3), "normals": (O, K, 3),
-    "labels": (O, K)}``, the rest garment of ``<root>/<outfit>/garment.npz`` scanned with the exposed rest body
+    """Each outfit's rest reference for the template term: ``{"points": (O, K, 3), "normals": (O, K, 3)}``, the
+    rest garment of ``<root>/<outfit>/garment.npz`` scanned with the exposed rest body
     (:func:`closet.model.data.scan.rest_scan`, seeded). A clear error where an outfit has no rest garment."""
     from ..data.packed import load_garment
     from ..data.scan import rest_scan
 
-    pts, nrm, lab = [], [], []
+    pts, nrm = [], []
     for outfit in outfits:
         g = load_garment(root, outfit)
         if g is None:
@@ -208,9 +208,7 @@ def rest_references(root, outfits: list[str], body, num_points: int = 50_000, se
         sc = rest_scan(body, g, num_points, seed)
         pts.append(sc.points)
         nrm.append(sc.normals)
-        lab.append(sc.labels)
-    return {"points": torch.as_tensor(np.stack(pts)), "normals": torch.as_tensor(np.stack(nrm)),
-            "labels": torch.as_tensor(np.stack(lab))}
+    return {"points": torch.as_tensor(np.stack(pts)), "normals": torch.as_tensor(np.stack(nrm))}
 
 
 def frame_gravity(body, global_orient: torch.Tensor) -> torch.Tensor:
