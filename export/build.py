@@ -105,11 +105,30 @@ def _gravity(model, rotation: torch.Tensor) -> torch.Tensor | None:
     return gravity_direction(rotation) if model.config.gravity_input else None
 
 
+def skinning_weights(model, weights: torch.Tensor) -> torch.Tensor:
+    """The skinning weights ``(V, J)`` a graph of ``model`` holds: the learned query-skinning table, frozen, for a
+    ``query_skinning="learned"`` network, else ``weights`` (the body's)."""
+    if getattr(model, "learned_skinning", False):
+        with torch.no_grad():
+            return model.vertex_skin_weights().detach()
+    return weights
+
+
+def _placement(model, weights, v, A):
+    """Per-vertex frames and origins (:meth:`ClosetModel.vertex_placement`) of a canonical body ``v``, ``A``
+    with the graph's ``weights`` (:func:`skinning_weights`)."""
+    if getattr(model, "learned_skinning", False):
+        return model.vertex_placement(v, None, A, weights)
+    return vertex_rotations(weights, A), v
+
+
 def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, phi_g, r_g, n_g, face_idx, bary):
     """The network on a posed world-space body: canonicalise (:mod:`closet.model.ops.canonical`), run the
     pose branch, and move the canonical points and normals back to the body's world frame."""
     v, A, R, o = canonical_body(body_vertices, joint_transforms, rest_root)
-    out = model.pose_branch(v, vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary, _gravity(model, R))
+    learned = getattr(model, "learned_skinning", False)
+    out = model.pose_branch(v, None if learned else vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary,
+                            _gravity(model, R), A, weights if learned else None)
     return points_to_world(out["points"], out["normals"], R, o)
 
 
@@ -121,7 +140,7 @@ class ClotheGraph(nn.Module):
                  baked: dict):
         super().__init__()
         self.model = model
-        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("weights", skinning_weights(model, weights).float().clone())
         self.register_buffer("rest_root", rest_root.float().clone())
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
@@ -146,18 +165,20 @@ class EncodeGraph(nn.Module):
     ``body_vertices (B,V,3)``, ``joint_transforms (B,J,4,4)`` -> ``vertex_features (B,V,F)`` and
     ``root (B,3,4) = [R | o]`` (``x_world = R x_can + o``). The feature channels are
     :func:`vertex_feature_layout`: the pose features ``phi_p``, the vertex frames ``T`` (9), the canonical
-    posed vertices (3) and, with the posed normal prior, the posed vertex normals (3); every one of them is
-    blended barycentrically at the points, so one gather serves them all."""
+    posed vertices (3; with learned query skinning, the origins of :meth:`ClosetModel.vertex_placement`) and,
+    with the posed normal prior, the posed vertex normals (3); every one of them is blended barycentrically at
+    the points, so one gather serves them all."""
 
     def __init__(self, model, weights: torch.Tensor, rest_root: torch.Tensor):
         super().__init__()
         self.model = model
-        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("weights", skinning_weights(model, weights).float().clone())
         self.register_buffer("rest_root", rest_root.float().clone())
 
     def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor):
         v, A, R, o = canonical_body(body_vertices, joint_transforms, self.rest_root)
-        parts = [self.model.encode_pose(v, _gravity(self.model, R)), vertex_rotations(self.weights, A).flatten(-2), v]
+        frames, origins = _placement(self.model, self.weights, v, A)
+        parts = [self.model.encode_pose(v, _gravity(self.model, R)), frames.flatten(-2), origins]
         prior = self.model.posed_prior_vertices(v)
         if prior is not None:
             parts.append(prior)
@@ -224,8 +245,8 @@ class DecodeGraph(nn.Module):
 
     def forward(self, vertex_features: torch.Tensor, root: torch.Tensor, point_index: torch.Tensor):
         m, lay = self.model, self.layout
-        f = interpolate(vertex_features, m.faces, self.face_idx.index_select(0, point_index),
-                        self.bary.index_select(0, point_index))  # (B, n, F): the one gather
+        fi, b = self.face_idx.index_select(0, point_index), self.bary.index_select(0, point_index)
+        f = interpolate(vertex_features, m.faces, fi, b)  # (B, n, F): the one gather
         B, n = f.shape[0], f.shape[1]
         if self.fold_at_load:
             r_g, n_g, c1, cs = self.garment_constants()
@@ -238,7 +259,9 @@ class DecodeGraph(nn.Module):
         r = r_g.index_select(0, point_index) + r_p.reshape(B, n, 3)
         n_local = n_g.index_select(0, point_index) + n_p.reshape(B, n, 3)
         prior = f[..., lay["normals"]] if "normals" in lay else None
-        x, nrm = m.place(f[..., lay["frames"]].unflatten(-1, (3, 3)), f[..., lay["vertices"]], r, n_local, prior)
+        frames, origins = f[..., lay["frames"]].unflatten(-1, (3, 3)), f[..., lay["vertices"]]
+        anchor = m.anchor(frames, origins, m.rest_points(fi, b)) if m.learned_skinning else origins
+        x, nrm = m.place(frames, anchor, r, n_local, prior)
         return points_to_world(x, nrm, root[..., :3], root[..., 3])
 
 
@@ -248,7 +271,7 @@ class UnbakedGraph(nn.Module):
     def __init__(self, model, weights, rest_root, face_idx, bary, outfit_idx: int):
         super().__init__()
         self.model = model
-        self.register_buffer("weights", weights.float().clone())
+        self.register_buffer("weights", skinning_weights(model, weights).float().clone())
         self.register_buffer("rest_root", rest_root.float().clone())
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())

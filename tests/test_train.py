@@ -262,6 +262,10 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     assert dataclasses.replace(term, template_weight=0.0, out_dir=stage.out_dir) == stage
     pd = cfgs["pd10"]  # the regulariser's balance alone: the pose residual penalised 10x
     assert pd.loss.lambda_pd == 10.0 and dataclasses.replace(pd, loss=paper.loss, out_dir=paper.out_dir) == paper
+    skin = cfgs["stage_term_skin"]  # learned query skinning on top of the stage and the term
+    assert skin.network_overrides["query_skinning"] == "learned"
+    assert dataclasses.replace(skin, network_overrides={k: v for k, v in skin.network_overrides.items() if k != "query_skinning"},
+                               lr_skin=term.lr_skin, out_dir=term.out_dir) == term
     # the product run continues the stage+term variant from its last epoch, every 2nd frame, a decaying tail
     prod = cfgs["product"]
     assert prod.init_from.endswith(f"{term.out_dir}/epoch_{term.epochs:04d}.pt")

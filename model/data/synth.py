@@ -44,7 +44,7 @@ def offset_frames(body, n_frames: int = 4, seed: int = 0, offset: float = 0.03, 
     """Trainer-ready frames without a cloth solve: random poses of ``body`` and 'scans' that are its surface
     pushed out by ``offset`` metres along the normals (a loose, pose-following garment: a learnable target
     with a known answer). The dict of ``trainer.load_frames``: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
-    ``scan``, ``scan_n (N,points,3)``, ``outfit (N,)``, ``names``. For tests and the training-step bench."""
+    ``joint_transforms (N,J,4,4)``, ``scan``, ``scan_n (N,points,3)``, ``outfit (N,)``, ``names``. For tests and the training-step bench."""
     from ..ops.sampling import sample_random, surface_points
 
     g = torch.Generator().manual_seed(seed)
@@ -54,7 +54,8 @@ def offset_frames(body, n_frames: int = 4, seed: int = 0, offset: float = 0.03, 
         out = body(pose)
         fi, b = sample_random(body.rest_vertices, body.faces, points, g)
         p, n = surface_points(out.vertices, body.faces, fi, b)
-    return {"verts": out.vertices, "vtransf": body.vertex_frames(out.joint_transforms), "scan": p + offset * n,
+    return {"verts": out.vertices, "vtransf": body.vertex_frames(out.joint_transforms),
+            "joint_transforms": out.joint_transforms, "scan": p + offset * n,
             "scan_n": n, "outfit": torch.zeros(n_frames, dtype=torch.long), "names": [f"f{i}" for i in range(n_frames)]}
 
 

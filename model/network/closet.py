@@ -15,6 +15,12 @@ Data flow for one frame (paper Sec. 3; symbols as in docs/method.md, whose canon
    ``sum_j w_vj R_j``, not re-orthonormalised), ``p^u`` the point on the posed body and ``s = 0.02``
    (POP's ``transf_scaling``: the decoders predict displacements in units of about 2 cm).
 
+Learned query skinning (``query_skinning="learned"``, ours; the paper: ``"body"``): step 5's ``T`` and ``p^u``
+come from a per-vertex skinning weight table that starts at the body's weights and is learned with the rest
+(:meth:`ClosetModel.query_frames`), so that a point whose garment does not follow its body part (a skirt between
+the thighs) need not be carried there by the pose residual. Pose independent: an exported graph holds the
+final table in place of the body's weights. docs/method.md, "Learned query skinning".
+
 Normals: the paper predicts a normal "together with r_i from D" (Sec. 3.2). With ETD we predict one
 unnormalised local normal per decoder and use ``n_local = n_g + n_p``, ``n = normalize(T n_local)``:
 the same additive decomposition as the displacement, so the garment branch (which is baked for a fixed
@@ -71,6 +77,7 @@ import torch
 from torch import nn
 
 from ..config import check_fields
+from ..ops.lbs import blend_transforms, relaxed_weights
 from ..ops.mesh import vertex_face_incidence, vertex_normals
 from ..ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random
 from ..ops.uv import points_uv, position_map, rasterize_uv, sample_uv_map
@@ -125,6 +132,9 @@ class ClosetConfig:
     normal_prior: bool = False  #: normals as a residual on the body normal (see module docstring)
     normal_prior_space: str = "rest"  #: "rest": skinned rest normal (baked); "posed": the posed mesh's normal
     pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
+    #: the query points' skinning: "body" (the paper: the body's frames at the point and the posed body point)
+    #: or "learned" (a per-vertex weight table started at the body's weights; see the module docstring)
+    query_skinning: str = "body"
     encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation) | "uv" (the POP baseline)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
     gravity_input: bool = False  #: also feed F_p the world's down direction in the canonical frame (ours; paper: off)
@@ -206,7 +216,8 @@ class ClosetModel(nn.Module):
     decode_chunk: int = 16384
 
     def __init__(self, config: ClosetConfig, template_vertices: torch.Tensor, faces: torch.Tensor,
-                 uv: torch.Tensor | None = None, uv_faces: torch.Tensor | None = None):
+                 uv: torch.Tensor | None = None, uv_faces: torch.Tensor | None = None,
+                 skin_weights: torch.Tensor | None = None):
         super().__init__()
         self.config = c = config
         tv = torch.as_tensor(template_vertices).detach().float()
@@ -242,6 +253,13 @@ class ClosetModel(nn.Module):
             self.garment_decoder = None
         pose_dec_in = c.pose_dim + 3 + (c.garment_dim if (c.pose_decoder_garment or not c.etd) else 0)
         self.pose_decoder = PopDecoder(pose_dec_in, c.decoder_hidden, norm=c.decoder_norm, act=c.decoder_activation)
+        if c.query_skinning not in ("body", "learned"):
+            raise ValueError(f"query_skinning must be 'body' or 'learned', got {c.query_skinning!r}")
+        if c.query_skinning == "learned":
+            if skin_weights is None or tuple(skin_weights.shape)[:1] != (V,):
+                raise ValueError("query_skinning='learned' needs the body's skinning weights (V, J) as skin_weights")
+            self.register_buffer("body_weights", torch.as_tensor(skin_weights).detach().float().clone())
+            self.skin_logits = nn.Parameter(torch.zeros_like(self.body_weights))
         if c.normal_prior_space not in ("rest", "posed"):
             raise ValueError(f"normal_prior_space must be 'rest' or 'posed', got {c.normal_prior_space!r}")
         if c.normal_prior:
@@ -439,15 +457,22 @@ class ClosetModel(nn.Module):
         face_idx: torch.Tensor,
         bary: torch.Tensor,
         gravity: torch.Tensor | None = None,
+        joint_transforms: torch.Tensor | None = None,
+        vertex_weights: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-pose part, given the garment branch's outputs at the same query points.
 
         Args:
             posed_verts: ``(B, V, 3)`` posed body vertices ``V^u``.
-            vtransf: ``(B, V, 3, 3)`` per-vertex local frames (``body.vertex_frames``).
+            vtransf: ``(B, V, 3, 3)`` per-vertex local frames (``body.vertex_frames``); unused (may be None)
+                with learned query skinning.
             phi_g, r_g, n_g: from :meth:`garment_branch` (``(B, M, .)``; batch 1 broadcasts).
             face_idx ``(M,)``, bary ``(M, 3)``: the query points.
             gravity: ``(B, 3)`` the down direction in the canonical frame, for a ``gravity_input`` network.
+            joint_transforms: ``(B, J, 4, 4)`` the body's rest-to-posed transforms in the canonical frame,
+                required with learned query skinning (:meth:`query_frames`).
+            vertex_weights: ``(V, J)`` a frozen copy of :meth:`vertex_skin_weights` (an exported graph's
+                constant); None computes them from the learned table.
         Returns:
             ``points (B, M, 3)``, ``normals (B, M, 3)`` unit, ``r_g``, ``r_p``, ``r = r_g + r_p`` (local
             units), ``n_local``, ``offset = x - p^u`` and ``offset_p = T s r_p`` (metres, world axes; the
@@ -465,8 +490,7 @@ class ClosetModel(nn.Module):
         r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
         r = r_g + r_p
         n_local = n_g + n_p
-        T = interpolate_matrices(vtransf, self.faces, face_idx, bary)  # (B, M, 3, 3), not re-orthonormalised
-        p_u = interpolate(posed_verts, self.faces, face_idx, bary)
+        T, p_u = self.query_frames(posed_verts, vtransf, joint_transforms, p_t, face_idx, bary, vertex_weights)
         prior_v = self.posed_prior_vertices(posed_verts)
         prior = None if prior_v is None else interpolate(prior_v, self.faces, face_idx, bary)
         points, n = self.place(T, p_u, r, n_local, prior)
@@ -489,17 +513,77 @@ class ClosetModel(nn.Module):
     def forward(
         self,
         posed_verts: torch.Tensor,
-        vtransf: torch.Tensor,
+        vtransf: torch.Tensor | None,
         outfit_idx: torch.Tensor,
         face_idx: torch.Tensor,
         bary: torch.Tensor,
         gravity: torch.Tensor | None = None,
+        joint_transforms: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Full model: ``posed_verts (B,V,3)``, ``vtransf (B,V,3,3)``, ``outfit_idx (B,)``, query points
-        ``face_idx (M,)``, ``bary (M,3)`` (and ``gravity (B,3)`` for a ``gravity_input`` network) -> the
-        dict of :meth:`pose_branch`."""
+        ``face_idx (M,)``, ``bary (M,3)`` (and ``gravity (B,3)`` for a ``gravity_input`` network,
+        ``joint_transforms (B,J,4,4)`` with learned query skinning) -> the dict of :meth:`pose_branch`."""
         g = self.garment_branch(outfit_idx, face_idx, bary)
-        return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary, gravity)
+        return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary, gravity,
+                                joint_transforms)
+
+    # ---- the query points' skinning --------------------------------------------------------------------
+    @property
+    def learned_skinning(self) -> bool:
+        """Whether the query points are skinned by a learned weight table (``query_skinning="learned"``)."""
+        return self.config.query_skinning == "learned"
+
+    def vertex_skin_weights(self) -> torch.Tensor:
+        """The learned per-vertex skinning weights ``(V, J)``: the body's, moved by ``skin_logits``
+        (:func:`closet.model.ops.lbs.relaxed_weights`)."""
+        return relaxed_weights(self.body_weights, self.skin_logits)
+
+    def skin_regulariser(self) -> torch.Tensor:
+        """How far the learned weights are from the body's: the mean over vertices of ``sum_j (w'_vj - w_vj)^2``
+        (0 without learned skinning)."""
+        if not self.learned_skinning:
+            return self.template.new_zeros(())
+        return ((self.vertex_skin_weights() - self.body_weights) ** 2).sum(-1).mean()
+
+    def vertex_placement(self, posed_verts: torch.Tensor, vtransf: torch.Tensor | None,
+                         joint_transforms: torch.Tensor | None, vertex_weights: torch.Tensor | None = None
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-vertex frames ``(B, V, 3, 3)`` and origins ``(B, V, 3)``, both blended barycentrically at the
+        query points (by :meth:`query_frames`, or by an exported graph's one gather) and turned into anchors
+        by :meth:`anchor`.
+
+        ``query_skinning="body"`` (the paper): the body's frames ``vtransf`` and the posed vertices.
+        ``"learned"``: the blended transforms ``G_v = sum_j w'_vj A_j`` of the learned weights ``w'``
+        (``vertex_weights``, else :meth:`vertex_skin_weights`), split into rotation part and translation part;
+        ``G`` is linear in the weights, so its blend at a point is the transform of the point's blended weights."""
+        if not self.learned_skinning:
+            if vtransf is None:
+                raise ValueError("this network's query points are placed by the body's frames: pass vtransf")
+            return vtransf, posed_verts
+        if joint_transforms is None:
+            raise ValueError("this network skins its query points with learned weights: pass joint_transforms")
+        G = blend_transforms(self.vertex_skin_weights() if vertex_weights is None else vertex_weights, joint_transforms)
+        return G[..., :3], G[..., 3]
+
+    def anchor(self, frames: torch.Tensor, origins: torch.Tensor, p_t: torch.Tensor) -> torch.Tensor:
+        """The query points' anchors ``p^u (B, M, 3)`` from their blended frames and origins and their rest
+        positions ``p_t (M, 3)`` or ``(B, M, 3)``: the posed body point (``"body"``), or the rest point skinned
+        with the learned weights, ``G [p^t; 1]`` (``"learned"``; with the table at its start, the body's
+        weights, this is the posed body point to within the barycentric blend's second-order term)."""
+        if not self.learned_skinning:
+            return origins
+        return apply_frames(frames, p_t.expand(frames.shape[0], -1, -1)) + origins
+
+    def query_frames(self, posed_verts: torch.Tensor, vtransf: torch.Tensor | None, joint_transforms: torch.Tensor | None,
+                     p_t: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor,
+                     vertex_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The query points' frames ``T (B, M, 3, 3)`` (not re-orthonormalised) and anchors ``p^u (B, M, 3)``
+        (step 5): :meth:`vertex_placement` blended at the points, then :meth:`anchor`. A garment point with
+        learned weights may follow other joints than its body point (a skirt between the thighs follows
+        neither thigh alone)."""
+        Fv, Ov = self.vertex_placement(posed_verts, vtransf, joint_transforms, vertex_weights)
+        T = interpolate_matrices(Fv, self.faces, face_idx, bary)
+        return T, self.anchor(T, interpolate(Ov, self.faces, face_idx, bary), p_t)
 
     # ---- utilities -------------------------------------------------------------------------------------
     def garment_template_normals(self, n_g: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
@@ -516,8 +600,9 @@ class ClosetModel(nn.Module):
         return self.garment_codes.index_select(0, outfit_idx.reshape(-1).long())
 
     def network_parameters(self):
-        """All parameters except the garment codes (POP trains codes with their own learning rate)."""
-        return [p for n, p in self.named_parameters() if n != "garment_codes"]
+        """All parameters except the garment codes (POP trains codes with their own learning rate) and the
+        learned skinning table (its own rate too)."""
+        return [p for n, p in self.named_parameters() if n not in ("garment_codes", "skin_logits")]
 
     def parameter_summary(self) -> dict[str, int]:
         """Parameter counts per part; ``network`` excludes the garment codes (the paper's 11.76M is a
@@ -530,7 +615,8 @@ class ClosetModel(nn.Module):
         }
         parts["network"] = sum(parts.values())
         parts["garment_codes"] = self.garment_codes.numel()
-        parts["total"] = parts["network"] + parts["garment_codes"]
+        parts["skin_logits"] = self.skin_logits.numel() if self.learned_skinning else 0
+        parts["total"] = parts["network"] + parts["garment_codes"] + parts["skin_logits"]
         return parts
 
     def fuse_batchnorm_(self) -> ClosetModel:

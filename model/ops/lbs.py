@@ -105,3 +105,20 @@ def vertex_rotations(weights: torch.Tensor, joint_transforms: torch.Tensor) -> t
     else:
         T = torch.bmm(weights, R)
     return T.unflatten(-1, (3, 3))
+
+
+def relaxed_weights(weights: torch.Tensor, logits: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """Skinning weights that start at ``weights`` and move by learned ``logits``: ``softmax(log(w + eps) + l)``
+    over the joints.
+
+    With ``logits = 0`` the result is ``(w + eps) / (1 + J eps)``, the given weights to within ``J eps`` (so a
+    zero-initialised table starts at the body's skinning); every row sums to 1 and stays positive, and a
+    joint with no weight at the start can gain one (SkiRT's learned weights for loose garments).
+
+    Args:
+        weights: ``(..., V, J)`` non-negative weights (rows sum to 1).
+        logits: ``(..., V, J)`` learned offsets in log space.
+    Returns:
+        ``(..., V, J)`` weights.
+    """
+    return torch.softmax(torch.log(weights + eps) + logits, -1)

@@ -32,7 +32,7 @@ import torch
 from ..ops.lbs import skin
 from ..ops.sampling import sample_fixed, surface_points
 from .metrics import chamfer_pop, garment_thickness, mesh_distance, summarize, template_coverage
-from .trainer import gravity_of
+from .trainer import gravity_of, transforms_of
 
 #: the Poisson settings the mesh measure uses: the service's default depth, and the density trim that removes the caps
 #: Poisson invents over holes (docs/api.md, "Output")
@@ -42,14 +42,15 @@ POISSON_TRIM = 0.02
 
 @torch.no_grad()
 def predict(model, verts: torch.Tensor, vtransf: torch.Tensor, outfit_idx: int, face_idx, bary, chunk: int = 2,
-            gravity: torch.Tensor | None = None):
+            gravity: torch.Tensor | None = None, joint_transforms: torch.Tensor | None = None):
     """Model points/normals for frames ``(N,V,3)`` at fixed query points, in small batches: ``(N,M,3)`` x2.
-    ``gravity (N,3)`` for a ``gravity_input`` network."""
+    ``gravity (N,3)`` for a ``gravity_input`` network, ``joint_transforms (N,J,4,4)`` for learned query skinning."""
     pts, nrm = [], []
     for s in range(0, len(verts), chunk):
         v = verts[s: s + chunk]
         g = None if gravity is None else gravity[s: s + chunk]
-        out = model(v, vtransf[s: s + chunk], torch.full((len(v),), outfit_idx, dtype=torch.long), face_idx, bary, g)
+        A = None if joint_transforms is None else joint_transforms[s: s + chunk]
+        out = model(v, vtransf[s: s + chunk], torch.full((len(v),), outfit_idx, dtype=torch.long), face_idx, bary, g, A)
         pts.append(out["points"])
         nrm.append(out["normals"])
     return torch.cat(pts).numpy(), torch.cat(nrm).numpy()
@@ -67,7 +68,7 @@ class NetworkPoints:
     def __call__(self, frames: dict, i: int) -> tuple[np.ndarray, np.ndarray]:
         sl = slice(i, i + 1)
         p, n = predict(self.model, frames["verts"][sl], frames["vtransf"][sl], int(frames["outfit"][i]), self.face_idx,
-                       self.bary, gravity=gravity_of(self.model, frames, sl))
+                       self.bary, gravity=gravity_of(self.model, frames, sl), joint_transforms=transforms_of(frames, sl))
         return p[0], n[0]
 
     @torch.no_grad()

@@ -21,7 +21,7 @@ import torch
 from ..config import check_fields
 from ..ops.canonical import canonical_body, gravity_direction, to_canonical
 from .losses import LossWeights, closet_loss, subsample_scan
-from .trainer import common_scan_subset, frame_gravity, gravity_of, plot_curves
+from .trainer import common_scan_subset, frame_gravity, frame_joint_transforms, gravity_of, plot_curves, transforms_of
 
 __all__ = ["FitConfig", "fit_garment_code", "load_scans", "with_garment_code"]
 
@@ -86,7 +86,7 @@ def fit_garment_code(model, frames: dict, cfg: FitConfig | None = None, progress
             scan, scan_n = subsample_scan(full, full_n, cfg.scan_points, g)
             gb = model.garment_branch(None, fi, b, code=code)
             out = model.pose_branch(frames["verts"][sl], frames["vtransf"][sl], gb["phi_g"], gb["r_g"], gb["n_g"], fi, b,
-                                    gravity_of(model, frames, sl))
+                                    gravity_of(model, frames, sl), transforms_of(frames, sl))
             use_normal = s >= int(cfg.normal_start * cfg.steps)
             loss, terms = closet_loss(out, scan, scan_n, code, cfg.loss, use_normal=use_normal, pose_reg=c.etd,
                                       normal_ref=(full, full_n) if use_normal else None)
@@ -167,6 +167,7 @@ def load_scans(paths: list[str | Path], body, pose: dict | None = None) -> dict:
            "names": [Path(p).stem for p in paths]}
     if all(g is not None for g in grav):  # the down direction, for a gravity_input network
         out["gravity"] = torch.stack(grav).float()
+    out["joint_transforms"] = frame_joint_transforms(body, out["verts"])
     return out
 
 

@@ -68,6 +68,9 @@ class LossWeights:
     lambda_gc: float = 5e-4
     #: weight of :func:`smoothness_loss` (ours; 0 in the paper): neighbouring query points move alike
     lambda_smooth: float = 0.0
+    #: weight of the learned query skinning's pull towards the body's weights
+    #: (:meth:`closet.model.network.closet.ClosetModel.skin_regulariser`; learned-skinning networks only)
+    lambda_skin: float = 1.0
 
 
 def _np64(x: torch.Tensor) -> np.ndarray:

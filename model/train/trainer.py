@@ -47,6 +47,7 @@ class TrainConfig:
     batch_size: int = 4
     lr: float = 3e-4
     lr_codes: float = 5e-4  #: POP's garment-code learning rate
+    lr_skin: float = 1e-2  #: the learned query-skinning table's rate (``query_skinning="learned"`` networks only)
     normal_start: float = 250 / 400  #: fraction of the epochs after which L_n is on
     lr_schedule: str = "constant"  #: "constant" (the paper) | "cosine": both rates decay to lr_final x over the run
     lr_final: float = 0.05  #: the cosine schedule's last rate, as a fraction of the first
@@ -119,13 +120,21 @@ class TrainConfig:
 
 
 def build_network(cfg: TrainConfig, body, num_outfits: int):
-    from ..network.closet import ClosetConfig, ClosetModel
+    from ..network.closet import ClosetConfig
 
     base = ClosetConfig.small if cfg.network == "small" else ClosetConfig
     if cfg.network not in ("small", "paper"):
         raise ValueError(f"network must be 'paper' or 'small', got {cfg.network!r}")
-    ncfg = base(num_outfits=num_outfits, **cfg.network_overrides)
-    return ClosetModel(ncfg, body.rest_vertices, body.faces, getattr(body, "uv", None), getattr(body, "uv_faces", None))
+    return network_for(base(num_outfits=num_outfits, **cfg.network_overrides), body)
+
+
+def network_for(ncfg, body):
+    """The :class:`~closet.model.network.closet.ClosetModel` of network settings ``ncfg`` on ``body`` (the one
+    place a network meets its body: template, faces, UV layout, skinning weights)."""
+    from ..network.closet import ClosetModel
+
+    return ClosetModel(ncfg, body.rest_vertices, body.faces, getattr(body, "uv", None), getattr(body, "uv_faces", None),
+                       body.weights if ncfg.query_skinning == "learned" else None)
 
 
 def _frame_rng(seed: int, name: str) -> np.random.Generator:
@@ -150,6 +159,7 @@ def common_scan_subset(points: list, normals: list, labels: list, names: list[st
 
 def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, seed: int = 0):
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
+    ``joint_transforms (N,J,4,4)`` (:func:`frame_joint_transforms`),
     ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and, where every frame has what they
     need, ``scan_labels (N,K)`` and ``gravity (N,3)`` (the down direction in the canonical frame, from the
     frames' ``global_orient``). ``stride`` keeps every k-th frame;
@@ -189,7 +199,21 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
         out["scan_labels"] = torch.as_tensor(np.stack(labels))
     if all(o is not None for o in orient):  # the world's down direction in each canonical frame
         out["gravity"] = frame_gravity(body, torch.as_tensor(np.stack(orient)))
+    out["joint_transforms"] = frame_joint_transforms(body, out["verts"])
     return out
+
+
+def frame_joint_transforms(body, verts: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+    """The canonical rest-to-posed joint transforms ``(N, J, 4, 4)`` float32 of posed bodies ``verts (N, V, 3)``,
+    recovered from the vertices (:class:`closet.model.ops.frames.JointRecovery`, exact for LBS posings): the
+    packed format stores per-vertex frames, and learned query skinning needs the joints'. In chunks of
+    ``chunk`` frames (the recovery's moments grow with the batch)."""
+    from ..ops.frames import JointRecovery
+
+    rec = JointRecovery(body.rest_vertices.numpy(), body.weights.numpy(), body.parents)
+    v = verts.numpy()
+    return torch.as_tensor(np.concatenate([rec.recover(v[i:i + chunk]) for i in range(0, len(v), chunk)])
+                           .astype(np.float32).reshape(len(v), body.num_joints, 4, 4))
 
 
 def rest_references(root, outfits: list[str], body, num_points: int = 50_000, seed: int = 0) -> dict:
@@ -216,6 +240,13 @@ def frame_gravity(body, global_orient: torch.Tensor) -> torch.Tensor:
     from ..ops.canonical import gravity_direction
 
     return gravity_direction(body.root_rotation(global_orient.float())).float()
+
+
+def transforms_of(frames: dict, idx) -> torch.Tensor | None:
+    """The ``joint_transforms (B, J, 4, 4)`` of ``frames[idx]`` where the frames carry them (:func:`load_frames`
+    does), else None (a network that needs them says so)."""
+    A = frames.get("joint_transforms")
+    return None if A is None else A[idx]
 
 
 def gravity_of(model, frames: dict, idx) -> torch.Tensor | None:
@@ -251,7 +282,8 @@ class Trainer:
         self.optim = torch.optim.Adam([
             {"params": self.model.network_parameters(), "lr": cfg.lr},
             {"params": [self.model.garment_codes], "lr": cfg.lr_codes},
-        ], fused=True)
+        ] + ([{"params": [self.model.skin_logits], "lr": cfg.lr_skin}] if self.model.learned_skinning else []),
+            fused=True)
         self.gen = torch.Generator().manual_seed(cfg.seed + 1)  # data order, query points, scan subsets
         self.epoch = 0
         self.template_step = 0  # steps of the template stage done
@@ -315,11 +347,16 @@ class Trainer:
         full, full_n = f["scan"][idx], f["scan_n"][idx]
         scan, scan_n = subsample_scan(full, full_n, c.scan_points, self.gen)
         oid = f["outfit"][idx]
-        out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b, gravity_of(self.model, f, idx))
+        out = self.model(f["verts"][idx], f["vtransf"][idx], oid, fi, b, gravity_of(self.model, f, idx),
+                         transforms_of(f, idx))
         ref = (full, full_n) if (use_normal and c.normal_full_scan) else None
         trees = None if ref is None else [self.scan_tree(int(i)) for i in idx]
         loss, terms = closet_loss(out, scan, scan_n, self.model.garment_code(oid), c.loss, use_normal=use_normal,
                                   pose_reg=self.model.config.etd, normal_ref=ref, normal_ref_trees=trees)
+        if self.model.learned_skinning and c.loss.lambda_skin > 0:
+            lw = self.model.skin_regulariser()
+            loss = loss + c.loss.lambda_skin * lw
+            terms["skin"] = lw.detach()
         if c.loss.lambda_smooth > 0:
             ls = smoothness_loss(out["offset"], self.model.rest_points(fi, b))
             loss = loss + c.loss.lambda_smooth * ls
@@ -370,7 +407,7 @@ class Trainer:
         if self.template_step >= c.template_steps:
             return
         self.model.train()
-        for group, lr in zip(self.optim.param_groups, (c.lr, c.lr_codes)):
+        for group, lr in zip(self.optim.param_groups, self.base_lrs()):
             group["lr"] = lr
         bar = tqdm(total=c.template_steps, initial=self.template_step, desc="template", unit="step",
                    disable=not self.progress)
@@ -390,6 +427,11 @@ class Trainer:
         self.save(self.out / "template.pt")
         self.save(self.out / "last.pt")
 
+    def base_lrs(self) -> tuple[float, ...]:
+        """The first learning rate of each optimiser group: network, garment codes (and the skinning table)."""
+        c = self.cfg
+        return (c.lr, c.lr_codes) + ((c.lr_skin,) if self.model.learned_skinning else ())
+
     def fit(self, epochs: int | None = None) -> list[dict]:
         from tqdm.auto import tqdm
 
@@ -405,7 +447,7 @@ class Trainer:
         bar = tqdm(total=total * steps_per_epoch, initial=self.epoch * steps_per_epoch, desc="train", unit="step",
                    disable=not self.progress)
         self.model.train()
-        base_lrs = (c.lr, c.lr_codes)
+        base_lrs = self.base_lrs()
         while self.epoch < total:
             t0 = time.perf_counter()
             use_normal = self.epoch >= c.normal_start_epoch()
@@ -488,13 +530,12 @@ def train_resumable(cfg: TrainConfig, body=None, frames: dict | None = None, pro
 def load_checkpoint_model(path: str | Path, body=None):
     """A trained model (eval mode) and its checkpoint dict from ``last.pt``-style checkpoints."""
     from ..body import load_body_model
-    from ..network.closet import ClosetConfig, ClosetModel
+    from ..network.closet import ClosetConfig
 
     ck = torch.load(path, weights_only=True)
     body = body if body is not None else load_body_model(ck["train_config"]["body"])
     if ck["topology"] != body.topology_hash():
         raise ValueError(f"{path}: trained on body {ck['body']}, which is not {body.name}")
-    model = ClosetModel(ClosetConfig.from_dict(ck["network_config"]), body.rest_vertices, body.faces,
-                        getattr(body, "uv", None), getattr(body, "uv_faces", None))
+    model = network_for(ClosetConfig.from_dict(ck["network_config"]), body)
     model.load_state_dict(ck["model"])
     return model.eval(), ck, body
