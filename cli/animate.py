@@ -18,7 +18,13 @@ def animate(
     fps: float = typer.Option(30.0, help="Frame rate of the output (the motion is resampled); 0 keeps the file's."),
     num_points: int = typer.Option(10_000, help="Points per frame (at most the bundle's maximum)."),
     format: list[str] = typer.Option(["npz"], "--format", "-f", help="Sequence outputs, repeatable: npz (T,M,3), pc2 "
-                                                                    "(point cache), glb (animated glTF), ply (per frame)."),
+                                                                    "(point cache + its base PLY), glb (animated glTF), "
+                                                                    "usd (time-sampled UsdGeomPoints; the usd extra), "
+                                                                    "ply (per frame)."),
+    up: str = typer.Option(None, "--up", help="Up axis of the outputs, y or z (default: the input's own: z for AMASS "
+                                              "files, y for --y-up files, vertex sequences and DeepMimic clips)."),
+    floor: bool = typer.Option(False, "--floor", help="Move the outputs along the up axis so that the first frame's "
+                                                      "lowest body vertex is on the ground plane (height 0)."),
     mesh: bool = typer.Option(False, "--mesh", help="Also a Poisson mesh per frame (needs open3d)."),
     workers: int = typer.Option(1, help="Worker processes (each loads the bundle once)."),
     executor: str = typer.Option("local", help="local (processes on this machine) or ray."),
@@ -48,6 +54,8 @@ def animate(
             raise typer.BadParameter(f"unknown format {f!r}; choose from {', '.join(FORMATS)}", param_hint="--format")
     if preview_view not in ("front", "side", "back", "left", "right"):
         raise typer.BadParameter(f"unknown view {preview_view!r}", param_hint="--preview-view")
+    if up is not None and up.lower() not in ("y", "z"):
+        raise typer.BadParameter(f"up must be y or z, got {up!r}", param_hint="--up")
     if executor not in ("local", "ray"):
         raise typer.BadParameter(f"executor must be local or ray, got {executor!r}", param_hint="--executor")
     try:
@@ -68,7 +76,8 @@ def animate(
         raise typer.BadParameter(str(exc), param_hint="MOTION") from None
     opts = AnimateOptions(num_points=num_points, formats=tuple(dict.fromkeys(format)), mesh=mesh, workers=workers,
                           executor=executor, address=address, max_abs_coordinate=max_extent_m,
-                          max_fit_residual_m=max_fit_residual_m, threads=threads)
+                          max_fit_residual_m=max_fit_residual_m, threads=threads,
+                          up=up.lower() if up else None, floor=floor)
     bar = None
     if progress:  # tqdm only when a bar is shown (the serving image runs jobs without it)
         from tqdm.auto import tqdm
@@ -90,7 +99,7 @@ def animate(
     if bar is not None:
         bar.close()
     summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "outputs": st.outputs,
-               "stats": st.stats}
+               "placement": st.placement, "stats": st.stats}
     if preview is not None:
         try:
             summary["preview"] = str(render_preview(out, preview, view=preview_view))

@@ -219,7 +219,10 @@ def motion(
     y_up: bool = typer.Option(False, "--y-up", help="Write in the body's Y-up world (default: AMASS's Z-up)."),
 ) -> None:
     """Write a motion as an AMASS-style SMPL-X .npz (poses (T,165), trans, mocap_framerate), e.g. a 10 s walk
-    with root travel for `closet animate`."""
+    with root travel for `closet animate`: in AMASS's Z-up world with real root heights (the first frame's
+    lowest body vertex on the floor, z = 0)."""
+    import numpy as np
+
     from closet.model.body.sequence import loop_motion, save_amass
     from closet.model.data.motions import DEEPMIMIC_CLIPS, load_deepmimic
 
@@ -232,7 +235,15 @@ def motion(
         m = loop_motion(m, seconds)
     from closet.model.body import load_body_model
 
-    pelvis = load_body_model("anny").rest_joints[0].tolist()  # AMASS turns Z-up about the body's rest pelvis
+    body = load_body_model("anny")
+    # real root heights, as in AMASS: the DeepMimic retarget puts the standing root at height 0; lift the
+    # clip so that the first frame's lowest body vertex stands on the floor (height 0 in either world)
+    lowest = float(body.forward_pose(m.pose[0]).vertices[0, :, 1].min())
+    m.pose.transl[:, 1] -= np.float32(lowest)
+    pelvis = body.rest_joints[0].tolist()  # AMASS turns Z-up about the body's rest pelvis
     path = save_amass(m, out, z_up=not y_up, pelvis=pelvis)
+    with np.load(path) as z:
+        root_height = float(np.median(z["trans"][:, 1 if y_up else 2]))
     typer.echo(json.dumps({"out": str(path), "frames": m.num_frames, "fps": m.fps,
-                           "root_travel_m": round(float(((m.pose.transl[-1] - m.pose.transl[0]) ** 2).sum() ** 0.5), 3)}))
+                           "root_travel_m": round(float(((m.pose.transl[-1] - m.pose.transl[0]) ** 2).sum() ** 0.5), 3),
+                           "root_height_m": round(root_height, 3), "up": "y" if y_up else "z"}))

@@ -4,7 +4,8 @@ unless a DeepMimic clip is named).
 Inputs (:func:`load_motion`):
 
 * AMASS-style SMPL-X ``.npz``: ``poses (T,165)`` or ``(T,156)`` + ``trans`` (+ ``betas``,
-  ``mocap_framerate``), or named SMPL-X fields; Z-up worlds are turned Y-up (``z_up``);
+  ``mocap_framerate``), or named SMPL-X fields; a Z-up file (``z_up``, AMASS's world) is read into the
+  body's Y-up world and its outputs are turned back (the caller's world, :class:`Placement`);
 * posed-vertex sequences ``(T,V,3)`` in the bundle's body topology: a ``.npy``, or an ``.npz`` with a
   ``vertices`` array (and optionally ``fps``);
 * a DeepMimic clip by name (``walk``, ``walker/turn_left0``, ...; needs the ``synth`` extra).
@@ -17,14 +18,21 @@ then a rename), so a run that is killed continues where it stopped and never los
 Each frame is computed on its own (batch 1, fixed point set), so the result does not depend on how frames
 were spread over workers or interrupted: the same input and options give the same bytes. ``state.json``
 records the run's fingerprint (input digest, options, bundle), and a different run into the same folder
-is refused. When every frame is there the sequence outputs are assembled from the frame files:
+is refused. The frame files hold the body's Y-up world; when every frame is there the sequence outputs
+are assembled from them in the output world (:class:`Placement`: the caller's up axis, ``--up`` to choose,
+and with ``floor`` the first frame's lowest body vertex on the ground plane). Frame ``t`` is at ``t / fps``
+seconds, scene frame ``t`` and USD time code ``t`` in every output (docs/animation.md):
 
-* ``sequence.npz``: ``points``/``normals (T,M,3)``, ``fps``, ``times (T,)``; point ``i`` is the same
-  surface sample in every frame (the bundle's fixed query points), so per-point tracks are meaningful;
-* ``sequence.pc2``: a PC2 point cache (Blender, Maya, Houdini, 3ds Max read it);
-* ``sequence.glb``: an animated glTF 2.0 point cloud (one node per frame, shown in turn by a stepped
-  scale animation, which every glTF viewer plays);
-* ``ply/`` per-frame PLY point clouds, and with ``mesh`` per-frame Poisson meshes in ``mesh/``.
+* ``sequence.npz``: ``points``/``normals (T,M,3)``, ``fps``, ``times (T,)``, ``up``, ``offset``; point
+  ``i`` is the same surface sample in every frame (the bundle's fixed query points);
+* ``sequence.pc2``: a PC2 point cache, and ``sequence_base.ply``, frame 0 with the same point order (the
+  mesh a point cache drives);
+* ``sequence.glb``: an animated glTF 2.0 point cloud: one node whose mesh has a morph target per frame,
+  stepped through by one sparse weights animation (size linear in frames), in glTF's Y-up axes;
+* ``sequence.usd``: one time-sampled ``UsdGeomPoints`` (points, normals, widths, ids), with the stage's
+  up axis, metres per unit and time codes per second (needs ``usd-core``, the ``usd`` extra);
+* ``ply/`` per-frame PLY point clouds, and with ``mesh`` per-frame Poisson meshes in ``mesh/``;
+* ``sequence.json``: what each output holds, its axes, units and frame timing.
 
 Local workers are processes that each load the bundle once; the Ray executor runs the same worker as a
 Ray actor per worker, which writes its frames to the output folder and returns their paths.
@@ -46,14 +54,25 @@ import numpy as np
 from ..export.bundle import Bundle, load_bundle
 from ..model.body.pose import SMPLXPose, check_pose_fields
 from ..model.body.sequence import lerp_frames, load_amass, resample_times
-from .codecs import encode_glb, encode_npz, encode_ply_points
+from ..model.ops.axes import UP_AXES, UP_INDEX, axes_description, check_up, convert_up
+from .codecs import encode_npz, encode_ply_points, glb_container
 
-FORMATS = ("npz", "pc2", "glb", "ply")
+FORMATS = ("npz", "pc2", "glb", "usd", "ply")
 STATE_FILE = "state.json"
+MANIFEST_FILE = "sequence.json"
+#: the files each sequence output writes (folders end in '/')
+OUTPUT_FILES = {"npz": ("sequence.npz",), "pc2": ("sequence.pc2", "sequence_base.ply"), "glb": ("sequence.glb",),
+                "usd": ("sequence.usd",), "ply": ("ply/",)}
 
 
 class AnimationError(ValueError):
-    """A motion or a run that cannot be done; the message says what and where (file, field, frame)."""
+    """A motion or a run that cannot be done; the message says what and where (file, field, frame), and
+    ``field`` names the option or input at fault and ``code`` the kind of error (the jobs API's error
+    ``field`` and ``code``)."""
+
+    def __init__(self, message: str, field: str = "body", code: str = "invalid_motion"):
+        super().__init__(message)
+        self.field, self.code = field, code
 
 
 # =====================================================================================================
@@ -62,12 +81,14 @@ class AnimationError(ValueError):
 @dataclass
 class MotionInput:
     """A motion to clothe: ``pose`` (``T`` frames of SMPL-X parameters) or ``vertices (T,V,3)`` float32,
-    sampled at ``fps``."""
+    sampled at ``fps``, in the body's Y-up world; ``up`` is the up axis of the world the caller's file was
+    in (``"z"`` for an AMASS file read with ``z_up``), which the outputs return to by default."""
 
     name: str
     fps: float
     pose: SMPLXPose | None = None
     vertices: np.ndarray | None = None
+    up: str = "y"
 
     @property
     def kind(self) -> str:
@@ -134,13 +155,14 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
     Args:
         source: a file path or a DeepMimic clip name.
         fps: output frame rate (None: the file's own).
-        z_up: AMASS-style pose files live in a Z-up world (AMASS): turn them Y-up.
+        z_up: AMASS-style pose files live in a Z-up world (AMASS): read them into the body's Y-up world
+            (``MotionInput.up`` records ``"z"``, so the outputs are turned back by default).
         max_frames: refuse longer motions (after resampling).
     Raises:
         AnimationError (a ValueError) naming the file and the problem; FileNotFoundError for a missing file.
     """
     if fps is not None and not (np.isfinite(fps) and fps > 0):
-        raise AnimationError(f"fps must be a positive number, got {fps}")
+        raise AnimationError(f"fps must be a positive number, got {fps}", field="fps")
     path = Path(source)
     name = path.name
     if path.suffix == ".npy" and path.is_file():
@@ -167,7 +189,7 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
                 mo = load_amass(path, fps=fps, z_up=z_up, with_betas=bundle.body.num_betas > 0, pelvis=rest_root)
             except ValueError as exc:
                 raise AnimationError(str(exc)) from None
-            m = MotionInput(path.stem, mo.fps, pose=mo.pose)
+            m = MotionInput(path.stem, mo.fps, pose=mo.pose, up="z" if z_up else "y")
     elif path.suffix in (".npy", ".npz"):
         raise FileNotFoundError(f"motion file not found: {path}")
     else:
@@ -273,6 +295,8 @@ class AnimateOptions:
     executor: str = "local"  #: "local" | "ray"
     address: str | None = None  #: Ray cluster address (None: start a local Ray)
     threads: int = 0  #: onnxruntime threads per worker (0: the cores shared evenly between the workers)
+    up: str | None = None  #: the outputs' up axis, "y" or "z" (None: the input's own, ``MotionInput.up``)
+    floor: bool = False  #: move the outputs so the first frame's lowest body vertex is on the ground plane
 
     def fingerprint_fields(self) -> dict:
         d = asdict(self)
@@ -295,11 +319,56 @@ class RunState:
     done: bool = False
     outputs: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
+    placement: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the outputs put the run's frames (computed in the body's Y-up world): turned into a world
+    whose up axis is ``up`` (``ops.axes.convert_up``, exact), then moved by ``offset`` (metres, output axes;
+    nonzero only along ``up``, with ``floor``)."""
+
+    up: str = "y"
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    floor: bool = False
+
+    def points(self, p: np.ndarray) -> np.ndarray:
+        q = convert_up(np.asarray(p, np.float32), "y", self.up)
+        return q + np.asarray(self.offset, np.float32) if any(self.offset) else q
+
+    def directions(self, n: np.ndarray) -> np.ndarray:
+        return convert_up(np.asarray(n, np.float32), "y", self.up)
+
+    def describe(self) -> dict:
+        return {"up": self.up, "axes": axes_description(self.up), "units": "metres", "meters_per_unit": 1.0,
+                "floor": self.floor, "offset_m": [float(x) for x in self.offset]}
+
+
+def first_body(bundle: Bundle, motion: MotionInput) -> np.ndarray:
+    """The first frame's posed body vertices ``(V,3)`` float32 (body world)."""
+    if motion.pose is not None:
+        return np.asarray(bundle.pose_to_body(motion.frame(0))[0][0], np.float32)
+    return np.asarray(motion.vertices[0], np.float32)
+
+
+def placement(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> Placement:
+    """The run's :class:`Placement`: ``opts.up`` (default the input's own up axis) and, with ``opts.floor``,
+    the offset along it that puts the lowest vertex of the first frame's body at height 0."""
+    try:
+        up = check_up(opts.up or motion.up)
+    except ValueError as exc:
+        raise AnimationError(str(exc), field="up", code="invalid_option") from None
+    off = [0.0, 0.0, 0.0]
+    if opts.floor:
+        v0 = convert_up(first_body(bundle, motion), "y", up)
+        off[UP_INDEX[up]] = 0.0 - float(v0[:, UP_INDEX[up]].min())  # 0.0 - x: no -0.0 when already on the floor
+    return Placement(up, tuple(np.float32(off).tolist()), bool(opts.floor))
 
 
 def run_fingerprint(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> str:
     blob = json.dumps({"motion": motion_digest(motion), "clothe": bundle.network_digest,
-                       "body": bundle.manifest["files"]["body.onnx"], "options": opts.fingerprint_fields()},
+                       "body": bundle.manifest["files"]["body.onnx"], "options": opts.fingerprint_fields(),
+                       "up": opts.up or motion.up},
                       sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -327,6 +396,7 @@ def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], o
                    on_frame: Callable[[int], None] | None = None, cancelled: Callable[[], bool] | None = None) -> list[str]:
     """Compute and write the given frames (skipping those already written); returns their paths."""
     paths = []
+    place = placement(bundle, motion, opts) if opts.mesh else None  # meshes are written in the output world
     for t in frames:
         if cancelled is not None and cancelled():
             break
@@ -334,22 +404,23 @@ def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], o
         if not p.is_file():
             f = clothe_frame(bundle, motion, t, opts.num_points, opts.max_abs_coordinate, opts.max_fit_residual_m)
             if opts.mesh:
-                _write_mesh(out, t, f, opts.mesh_depth)
+                _write_mesh(out, t, f, opts.mesh_depth, place)
             atomic_write(p, encode_npz(f))
         elif opts.mesh and not (Path(out) / "mesh" / f"{t:06d}.ply").is_file():
-            _write_mesh(out, t, _read_frame(out, t), opts.mesh_depth)
+            _write_mesh(out, t, _read_frame(out, t), opts.mesh_depth, place)
         paths.append(str(p))
         if on_frame is not None:
             on_frame(t)
     return paths
 
 
-def _write_mesh(out: Path, t: int, f: dict, depth: int) -> None:
+def _write_mesh(out: Path, t: int, f: dict, depth: int, place: Placement) -> None:
     from . import meshing
     from .codecs import encode_mesh
 
     v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=depth)
-    atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", v, faces, n))
+    n = None if n is None else place.directions(n)
+    atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", place.points(v), faces, n))
 
 
 # ---- workers ----------------------------------------------------------------------------------------
@@ -436,11 +507,21 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
     out = Path(out)
     for f in opts.formats:
         if f not in FORMATS:
-            raise AnimationError(f"unknown format {f!r}; choose from {', '.join(FORMATS)}")
+            raise AnimationError(f"unknown format {f!r}; choose from {', '.join(FORMATS)}", field="format",
+                                 code="invalid_option")
     if not 1 <= opts.num_points <= bundle.max_points:
-        raise AnimationError(f"num_points must be in [1, {bundle.max_points}] for outfit {bundle.name!r}, got {opts.num_points}")
+        raise AnimationError(f"num_points must be in [1, {bundle.max_points}] for outfit {bundle.name!r}, got {opts.num_points}",
+                             field="num_points", code="invalid_option")
     if opts.workers < 1:
-        raise AnimationError(f"workers must be at least 1, got {opts.workers}")
+        raise AnimationError(f"workers must be at least 1, got {opts.workers}", field="workers", code="invalid_option")
+    if opts.up is not None and opts.up not in UP_AXES:
+        raise AnimationError(f"up must be one of {', '.join(UP_AXES)}, got {opts.up!r}", field="up", code="invalid_option")
+    if "usd" in opts.formats:
+        try:
+            import pxr  # noqa: F401
+        except ImportError as exc:
+            raise AnimationError(f"the usd format needs usd-core (pip install 'closet[usd]'): {exc}", field="format",
+                                 code="missing_extra") from None
     if opts.mesh:
         from . import meshing
 
@@ -483,7 +564,9 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
         return st
     seconds = time.perf_counter() - t0
     frames = load_frames(out, T)  # every frame file read once for the outputs and the statistics
-    st.outputs = assemble(out, motion, opts, frames)
+    place = placement(bundle, motion, opts)
+    st.placement = place.describe()
+    st.outputs = assemble(out, motion, opts, frames, place)
     st.stats = {**sequence_stats(out, T, motion.fps, frames), "compute_seconds_this_run": round(seconds, 3),
                 "frames_this_run": len(todo)}
     st.done = True
@@ -516,69 +599,170 @@ def decode_pc2(blob: bytes) -> np.ndarray:
     return np.frombuffer(blob, "<f4", count=T * M * 3, offset=32).reshape(T, M, 3)
 
 
-def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float) -> bytes:
-    """A glTF 2.0 point-cloud flipbook: node ``t`` holds frame ``t`` and a stepped scale animation shows it
-    (scale 1) only during ``[t/fps, (t+1)/fps)``."""
-    import json as _json
+def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float, extras: dict | None = None,
+                        name: str = "clothed") -> bytes:
+    """An animated glTF 2.0 point cloud, one object whose size is linear in frames.
 
-    T = len(points)
-    base = encode_glb([{"positions": points[t], "normals": normals[t], "name": f"frame{t:06d}"} for t in range(T)])
-    # re-open the container to add the animation (times and scales in a second buffer view)
-    jlen = struct.unpack_from("<I", base, 12)[0]
-    gltf = _json.loads(base[20 : 20 + jlen])
-    blen = struct.unpack_from("<I", base, 20 + jlen)[0]
-    blob = bytearray(base[28 + jlen : 28 + jlen + blen])
-    times = (np.arange(T + 1, dtype="<f4") / np.float32(fps))
-    sampler_in = len(gltf["accessors"])
-    for arr, kind in ((times, "SCALAR"),):
-        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": int(arr.nbytes)})
-        blob.extend(arr.tobytes())
-        gltf["accessors"].append({"bufferView": len(gltf["bufferViews"]) - 1, "componentType": 5126, "count": int(arr.shape[0]),
-                                  "type": kind, "min": [float(arr.min())], "max": [float(arr.max())]})
-    channels, samplers = [], []
+    ``points``/``normals (T,M,3)`` in glTF's axes (+Y up, metres). One node holds one ``POINTS`` mesh: frame
+    0 as its attributes and frame ``t`` as morph target ``t-1`` (``POSITION`` and ``NORMAL`` differences from
+    frame 0, named in ``mesh.extras.targetNames``). One animation steps through them: key ``t`` at ``t / fps``
+    seconds (``STEP``) sets weight 1 on target ``t-1`` and 0 on the others. The ``T x (T-1)`` weights are a
+    sparse accessor (zeros plus ``T-1`` ones), so nothing in the file grows faster than the frames. The frame
+    rate, frame count and axes are in ``scenes[0].extras`` (``closet_fps``, ``closet_frames``, ...), which
+    Blender's importer keeps as scene properties."""
+    p = np.ascontiguousarray(points, "<f4")
+    n = np.ascontiguousarray(normals, "<f4")
+    T = len(p)
+    blob = bytearray()
+    views: list[dict] = []
+    accessors: list[dict] = []
+
+    def view(data: np.ndarray, target: int | None = None) -> int:
+        blob.extend(b"\x00" * (-len(blob) % 4))
+        v = {"buffer": 0, "byteOffset": len(blob), "byteLength": int(data.nbytes)}
+        if target is not None:
+            v["target"] = target
+        views.append(v)
+        blob.extend(np.ascontiguousarray(data).tobytes())
+        return len(views) - 1
+
+    def vec3(data: np.ndarray, bounds: bool) -> int:
+        acc = {"bufferView": view(data, 34962), "componentType": 5126, "count": int(len(data)), "type": "VEC3"}
+        if bounds:
+            acc["min"], acc["max"] = data.min(0).tolist(), data.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    prim = {"attributes": {"POSITION": vec3(p[0], True), "NORMAL": vec3(n[0], False)}, "mode": 0}
+    mesh: dict = {"name": name, "primitives": [prim]}
+    gltf: dict = {"asset": {"version": "2.0", "generator": "closet"}, "scene": 0,
+                  "scenes": [{"nodes": [0], "extras": {"closet_fps": float(fps), "closet_frames": T, **(extras or {})}}],
+                  "nodes": [{"name": name, "mesh": 0}], "meshes": [mesh]}
+    if T > 1:
+        prim["targets"] = [{"POSITION": vec3(p[t] - p[0], True), "NORMAL": vec3(n[t] - n[0], False)} for t in range(1, T)]
+        mesh["weights"] = [0.0] * (T - 1)
+        mesh["extras"] = {"targetNames": [f"frame{t:06d}" for t in range(1, T)]}
+        times = (np.arange(T, dtype=np.float64) / fps).astype("<f4")
+        accessors.append({"bufferView": view(times), "componentType": 5126, "count": T, "type": "SCALAR",
+                          "min": [float(times[0])], "max": [float(times[-1])]})
+        keys = np.arange(1, T, dtype=np.int64)
+        idx = (keys * (T - 1) + keys - 1).astype("<u4")  # key t: target t-1
+        accessors.append({"componentType": 5126, "count": T * (T - 1), "type": "SCALAR",
+                          "sparse": {"count": T - 1, "indices": {"bufferView": view(idx), "componentType": 5125},
+                                     "values": {"bufferView": view(np.ones(T - 1, "<f4"))}}})
+        gltf["animations"] = [{"name": name, "samplers": [{"input": len(accessors) - 2, "output": len(accessors) - 1,
+                                                           "interpolation": "STEP"}],
+                               "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
+    gltf.update({"accessors": accessors, "bufferViews": views})
+    return glb_container(gltf, bytes(blob))
+
+
+def point_width(points: np.ndarray) -> float:
+    """A point diameter (metres) that closes the gaps of a point cloud ``(M,3)``: twice the median distance
+    to the nearest other point, rounded to 0.1 mm (1 cm for fewer than 2 points)."""
+    if len(points) < 2:
+        return 0.01
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(np.asarray(points, np.float64)).query(points, k=2)
+    return max(1e-4, round(2.0 * float(np.median(d[:, 1])), 4))
+
+
+def write_usd(path: Path, points: np.ndarray, normals: np.ndarray, fps: float, up: str, width: float,
+              labels: np.ndarray | None = None, name: str = "clothed") -> None:
+    """``(T,M,3)`` points and normals (output world, metres) as a USD stage: one ``UsdGeomPoints`` at
+    ``/<name>`` with ``points`` and ``normals`` sampled at time codes ``0 .. T-1``, constant ``widths``
+    (``width`` each) and ``ids`` (point ``i`` is the same surface sample in every frame), optionally a
+    constant ``primvars:label`` (uniform per point); the stage's ``upAxis``, ``metersPerUnit`` (1),
+    ``timeCodesPerSecond`` and ``framesPerSecond`` (``fps``), and its start and end time codes. Written to
+    a temporary file and renamed (readers see all or nothing). ``.usd``, binary crate."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    T, M = points.shape[:2]
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    stage = Usd.Stage.CreateNew(str(tmp))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up == "z" else UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetTimeCodesPerSecond(float(fps))
+    stage.SetFramesPerSecond(float(fps))
+    stage.SetStartTimeCode(0.0)
+    stage.SetEndTimeCode(float(T - 1))
+    geom = UsdGeom.Points.Define(stage, Sdf.Path(f"/{name}"))
+    stage.SetDefaultPrim(geom.GetPrim())
+    pa, na = geom.CreatePointsAttr(), geom.CreateNormalsAttr()
+    geom.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    ext = geom.CreateExtentAttr()
     for t in range(T):
-        s = np.zeros((T + 1, 3), "<f4")
-        s[t] = 1.0
-        gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": int(s.nbytes)})
-        blob.extend(s.tobytes())
-        gltf["accessors"].append({"bufferView": len(gltf["bufferViews"]) - 1, "componentType": 5126, "count": T + 1,
-                                  "type": "VEC3"})
-        samplers.append({"input": sampler_in, "output": len(gltf["accessors"]) - 1, "interpolation": "STEP"})
-        channels.append({"sampler": t, "target": {"node": t, "path": "scale"}})
-        gltf["nodes"][t]["scale"] = [1.0, 1.0, 1.0] if t == 0 else [0.0, 0.0, 0.0]
-    gltf["animations"] = [{"name": "clothed", "samplers": samplers, "channels": channels}]
-    gltf["buffers"] = [{"byteLength": len(blob)}]
-    js = _json.dumps(gltf, separators=(",", ":")).encode()
-    js += b" " * (-len(js) % 4)
-    total = 12 + 8 + len(js) + 8 + len(blob)
-    return b"".join([struct.pack("<4sII", b"glTF", 2, total), struct.pack("<I4s", len(js), b"JSON"), js,
-                     struct.pack("<I4s", len(blob), b"BIN\x00"), bytes(blob)])
+        pa.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points[t], np.float32)), float(t))
+        na.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals[t], np.float32)), float(t))
+        lo, hi = points[t].min(0) - width / 2, points[t].max(0) + width / 2
+        ext.Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), float(t))
+    geom.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.full(M, width, np.float32)))
+    geom.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+    geom.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.arange(M, dtype=np.int64)))
+    if labels is not None:
+        pv = UsdGeom.PrimvarsAPI(geom).CreatePrimvar("label", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex)
+        pv.Set(Vt.IntArray.FromNumpy(np.asarray(labels, np.int32)))
+    stage.GetRootLayer().Save()
+    del stage
+    os.replace(tmp, path)
 
 
-def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict | None = None) -> dict[str, str]:
+def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict | None = None,
+             place: Placement | None = None) -> dict[str, str]:
     """Write the sequence outputs of a finished run from its frame files (or ``frames`` from
-    :func:`load_frames`); returns ``{format: relative path}``."""
+    :func:`load_frames`) in the output world ``place`` (default: the input's own axes, no floor), and
+    ``sequence.json`` describing them; returns ``{format: relative path}``."""
     T = motion.num_frames
     frames = frames if frames is not None else load_frames(out, T, ("points", "normals"))
-    pts, nrm = frames["points"], frames["normals"]
+    place = place or Placement(check_up(opts.up or motion.up))
+    pts, nrm = place.points(frames["points"]), place.directions(frames["normals"])
+    fps = float(motion.fps)
     outputs: dict[str, str] = {}
-    times = (np.arange(T) / motion.fps).astype(np.float32)
+    world = place.describe()
+    timing = {"fps": fps, "frames": T, "first_frame": 0,
+              "frame_time": "frame t is at t / fps seconds, scene frame t, USD time code t"}
+    manifest: dict = {"name": motion.name, "points": int(pts.shape[1]), **world, **timing,
+                      "input": {"kind": motion.kind, "up": motion.up}, "outputs": {}}
+    times = (np.arange(T) / fps).astype(np.float32)
     if "npz" in opts.formats:
-        atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(motion.fps),
-                                                        "times": times}))
+        atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(fps),
+                                                        "times": times, "up": np.array(place.up),
+                                                        "offset": np.asarray(place.offset, np.float32)}))
         outputs["npz"] = "sequence.npz"
+        manifest["outputs"]["npz"] = {"file": "sequence.npz", "axes": world["axes"],
+                                      "arrays": "points, normals (T,M,3); fps; times (T,) s; up; offset (3,) m"}
     if "pc2" in opts.formats:
-        atomic_write(out / "sequence.pc2", encode_pc2(pts, motion.fps))
+        atomic_write(out / "sequence.pc2", encode_pc2(pts, fps, start_frame=0.0))
+        atomic_write(out / "sequence_base.ply", encode_ply_points(pts[0], nrm[0]))
         outputs["pc2"] = "sequence.pc2"
+        manifest["outputs"]["pc2"] = {"file": "sequence.pc2", "base": "sequence_base.ply", "axes": world["axes"],
+                                      "start_frame": 0, "sample_rate": 1,
+                                      "note": "sample t is frame t; the base PLY is frame 0 in the same point order"}
     if "glb" in opts.formats:
-        atomic_write(out / "sequence.glb", encode_animated_glb(pts, nrm, motion.fps))
+        glb_extras = {"closet_up": "y", "closet_source_up": place.up, "closet_units": "metres"}
+        atomic_write(out / "sequence.glb", encode_animated_glb(convert_up(pts, place.up, "y"),
+                                                               convert_up(nrm, place.up, "y"), fps, glb_extras))
         outputs["glb"] = "sequence.glb"
+        manifest["outputs"]["glb"] = {"file": "sequence.glb", "axes": axes_description("y") + " (glTF's axes; a "
+                                      "Z-up importer such as Blender's turns them into the output world)",
+                                      "fps": fps, "layout": "one node, one morph target per frame, stepped weights"}
+    if "usd" in opts.formats:
+        width = point_width(pts[0])
+        write_usd(out / "sequence.usd", pts, nrm, fps, place.up, width)
+        outputs["usd"] = "sequence.usd"
+        manifest["outputs"]["usd"] = {"file": "sequence.usd", "prim": "/clothed", "axes": world["axes"],
+                                      "time_codes_per_second": fps, "start_time_code": 0, "end_time_code": T - 1,
+                                      "width_m": width}
     if "ply" in opts.formats:
         for t in range(T):
             atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t]))
         outputs["ply"] = "ply/"
+        manifest["outputs"]["ply"] = {"file": "ply/", "axes": world["axes"]}
     if opts.mesh:
         outputs["mesh"] = "mesh/"
+        manifest["outputs"]["mesh"] = {"file": "mesh/", "axes": world["axes"]}
+    atomic_write(out / MANIFEST_FILE, json.dumps(manifest, indent=1, sort_keys=True).encode())
     return outputs
 
 

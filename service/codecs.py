@@ -294,11 +294,19 @@ def encode_glb(primitives: list[dict]) -> bytes:
         "bufferViews": views,
         "buffers": [{"byteLength": len(blob)}],
     }
+    return glb_container(gltf, bytes(blob))
+
+
+def glb_container(gltf: dict, blob: bytes) -> bytes:
+    """The GLB container of a glTF document and its binary buffer: the header, the JSON chunk (padded with
+    spaces) and the BIN chunk (padded with zeros), each 4-byte aligned; sets ``buffers[0].byteLength``."""
+    blob = bytes(blob) + b"\x00" * (-len(blob) % 4)
+    gltf = {**gltf, "buffers": [{"byteLength": len(blob)}]}
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * (-len(js) % 4)
     total = 12 + 8 + len(js) + 8 + len(blob)
     return b"".join([struct.pack("<4sII", b"glTF", 2, total), struct.pack("<I4s", len(js), b"JSON"), js,
-                     struct.pack("<I4s", len(blob), b"BIN\x00"), bytes(blob)])
+                     struct.pack("<I4s", len(blob), b"BIN\x00"), blob])
 
 
 def _trimesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None):

@@ -67,9 +67,20 @@ NPZ_TYPES = ("application/x-npz", "application/npz", "application/zip")
 NPY_TYPES = ("application/x-npy", "application/npy")
 SNIFF_TYPES = ("application/octet-stream",)
 #: result media types per output (``ply`` and ``mesh`` are folders, downloaded as a zip)
-RESULT_TYPES = {"npz": "application/x-npz", "pc2": "application/octet-stream", "glb": "model/gltf-binary",
-                "ply": "application/zip", "mesh": "application/zip"}
-RESULT_FILES = {"npz": "sequence.npz", "pc2": "sequence.pc2", "glb": "sequence.glb", "ply": "ply", "mesh": "mesh"}
+RESULT_TYPES = {"npz": "application/x-npz", "pc2": "application/octet-stream", "pc2_base": "application/x-ply",
+                "glb": "model/gltf-binary", "usd": "application/octet-stream", "ply": "application/zip",
+                "mesh": "application/zip", "manifest": "application/json"}
+RESULT_FILES = {"npz": "sequence.npz", "pc2": "sequence.pc2", "pc2_base": "sequence_base.ply", "glb": "sequence.glb",
+                "usd": "sequence.usd", "ply": "ply", "mesh": "mesh", "manifest": "sequence.json"}
+
+
+def result_formats(options: dict) -> list[str]:
+    """The results a done job offers: its formats in the requested order (``pc2`` with its base mesh
+    ``pc2_base``), ``mesh`` when asked for, and always ``manifest`` (``sequence.json``: axes, units, timing)."""
+    out: list[str] = []
+    for f in options.get("formats", []):
+        out += [f, "pc2_base"] if f == "pc2" else [f]
+    return out + (["mesh"] if options.get("mesh") else []) + ["manifest"]
 #: the most characters of a failed child's stderr kept as the job's error
 ERROR_TAIL_CHARS = 2000
 #: keys of an upload's arrays that carry the frames: vertex sequences first, then pose files
@@ -104,7 +115,7 @@ def _atomic_write_json(path: Path, obj: dict) -> None:
 @dataclass
 class Job:
     """One job as stored in ``job.json``. ``options``: ``fps`` (None: the file's own rate), ``num_points``,
-    ``formats`` (in the requested order), ``mesh``, ``z_up``; ``input``: ``kind`` (pose | vertices),
+    ``formats`` (in the requested order), ``mesh``, ``z_up``, ``up`` (None: the input's own), ``floor``; ``input``: ``kind`` (pose | vertices),
     ``media_type``, ``file``, ``bytes``, ``sha256``, ``frames`` (as uploaded) and ``fps`` (the file's rate, or
     None)."""
 
@@ -443,8 +454,7 @@ class JobRunner:
                "created": job.created, "started": job.started, "finished": job.finished, "runs": job.runs,
                "error": job.error, "exit_code": job.exit_code, "result": None, "results": {}, "stats": None}
         if job.state == "done":
-            fmts = list(job.options.get("formats", [])) + (["mesh"] if job.options.get("mesh") else [])
-            doc["results"] = {f: f"{url}/result?format={f}" for f in fmts}
+            doc["results"] = {f: f"{url}/result?format={f}" for f in result_formats(job.options)}
             doc["result"] = f"{url}/result"
             doc["stats"] = job.stats
         return doc
@@ -619,6 +629,10 @@ class JobRunner:
             cmd.append("--mesh")
         if not o.get("z_up", True):
             cmd.append("--y-up")
+        if o.get("up"):
+            cmd += ["--up", str(o["up"])]
+        if o.get("floor"):
+            cmd.append("--floor")
         return cmd
 
     async def _worker(self) -> None:

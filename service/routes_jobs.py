@@ -17,7 +17,7 @@ from .auth import require
 from .body import check_declared_length
 from .deps import get_state
 from .errors import ApiError
-from .jobs import FINAL_STATES, NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner
+from .jobs import FINAL_STATES, NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner, result_formats
 from .schemas import ErrorBody
 from .state import ServiceState
 
@@ -30,9 +30,12 @@ JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
 class JobOptions(BaseModel):
     fps: float | None = Field(..., description="output frame rate (the motion is resampled); null: the file's own")
     num_points: int = Field(..., description="clothed points per frame")
-    formats: list[str] = Field(..., description="sequence outputs, in the requested order: npz, pc2, glb, ply")
+    formats: list[str] = Field(..., description="sequence outputs, in the requested order: npz, pc2, glb, usd, ply")
     mesh: bool = Field(..., description="also a Poisson mesh per frame")
-    z_up: bool = Field(..., description="AMASS-style pose files were read as Z-up (turned Y-up)")
+    z_up: bool = Field(..., description="AMASS-style pose files were read as Z-up (AMASS's world)")
+    up: Literal["y", "z"] | None = Field(None, description="up axis of the outputs (null: the input's own: z for Z-up "
+                                                           "AMASS files, y otherwise)")
+    floor: bool = Field(False, description="the outputs moved so the first frame's lowest body vertex is at height 0")
 
 
 class JobInput(BaseModel):
@@ -89,7 +92,7 @@ _TEXT = {
          "pickle_refused), vertices that are not a posing of the outfit's body (code fit_residual_too_large); "
          "a malformed job id",
     429: "Job queue full (jobs_max_queued); retry after the Retry-After seconds",
-    501: "mesh=true without the optional mesh extra (open3d) installed",
+    501: "mesh=true without the optional mesh extra (open3d) installed, or format usd without the usd extra",
     503: "Shutting down, or the jobs folder is used by another server process",
 }
 
@@ -114,9 +117,15 @@ UPLOAD_BODY = {
 RESULT_200 = {
     "description": "The output file of a done job",
     "content": {
-        "application/x-npz": {**_binary, "description": "sequence.npz: points, normals (T,M,3), fps, times (T,)"},
-        "application/octet-stream": {**_binary, "description": "sequence.pc2: PC2 point cache"},
-        "model/gltf-binary": {**_binary, "description": "sequence.glb: animated glTF point cloud"},
+        "application/x-npz": {**_binary, "description": "sequence.npz: points, normals (T,M,3), fps, times (T,), up, "
+                                                     "offset"},
+        "application/octet-stream": {**_binary, "description": "sequence.pc2: PC2 point cache; sequence.usd: USD "
+                                                             "stage (binary crate)"},
+        "application/x-ply": {**_binary, "description": "sequence_base.ply: frame 0, the mesh the point cache drives"},
+        "model/gltf-binary": {**_binary, "description": "sequence.glb: animated glTF point cloud (one node, a morph "
+                                                       "target per frame)"},
+        "application/json": {"schema": {"type": "object"}, "description": "sequence.json: the outputs' axes, units "
+                                                                          "and frame timing"},
         "application/zip": {**_binary, "description": "ply/ (per-frame PLY point clouds) or mesh/ (per-frame Poisson "
                                                      "meshes), stored with fixed timestamps"},
     },
@@ -196,6 +205,11 @@ def make_router(settings) -> APIRouter:
         num_points: int | None = Query(None, ge=1, le=100_000_000, description="points per frame (default: "
                                        f"{DEFAULT_NUM_POINTS} or the outfit's maximum if smaller)"),
         z_up: bool = Query(True, description="AMASS-style pose files are Z-up (AMASS); false: already Y-up"),
+        up: Literal["y", "z"] | None = Query(None, description="up axis of the outputs (default: the input's own: z "
+                                                               "for Z-up AMASS files, y for Y-up files and vertex "
+                                                               "sequences); docs/animation.md"),
+        floor: bool = Query(False, description="move the outputs along the up axis so that the first frame's lowest "
+                                               "body vertex is at height 0 (the ground plane)"),
         mesh: bool = Query(False, description="also a Poisson mesh per frame (needs the mesh extra)"),
         state: ServiceState = Depends(get_state),
     ) -> dict:
@@ -214,6 +228,12 @@ def make_router(settings) -> APIRouter:
         if not 1 <= n <= o.max_points:
             raise ApiError(422, f"num_points must be in [1, {o.max_points}] for outfit {outfit!r}, got {n}",
                            field="num_points")
+        if "usd" in fmts:
+            try:
+                import pxr  # noqa: F401
+            except ImportError:
+                raise ApiError(501, "format usd needs usd-core (the usd extra), which this server does not have",
+                               field="format", code="missing_extra") from None
         if mesh and not meshing.available():
             raise ApiError(501, "mesh=true needs Poisson reconstruction (open3d, the mesh extra), which this server "
                                 "does not have", field="mesh")
@@ -230,7 +250,7 @@ def make_router(settings) -> APIRouter:
                            field="content-type")
         check_declared_length(request, limit)
         options = {"fps": float(fps) or None, "num_points": int(n), "formats": fmts, "mesh": bool(mesh),
-                   "z_up": bool(z_up)}
+                   "z_up": bool(z_up), "up": up, "floor": bool(floor)}
         runner.reserve_slot()
         try:
             job = await runner.submit(request.stream(), container, media, outfit, options, limit)
@@ -303,8 +323,9 @@ def make_router(settings) -> APIRouter:
                 responses={200: RESULT_200, **_errors(401, 403, 404, 409, 422)})
     async def job_result(
         job_id: str = _job_id(),
-        format: Literal["npz", "pc2", "glb", "ply", "mesh"] | None = Query(
-            None, description="which output (default: the first requested)"),
+        format: Literal["npz", "pc2", "pc2_base", "glb", "usd", "ply", "mesh", "manifest"] | None = Query(
+            None, description="which output (default: the first requested); pc2_base is the PLY a point cache "
+                              "drives, manifest the run's sequence.json (axes, units, frame timing)"),
         state: ServiceState = Depends(get_state),
     ) -> Response:
         runner = _runner(state)
@@ -312,7 +333,7 @@ def make_router(settings) -> APIRouter:
         if job.state != "done":
             raise ApiError(409, f"job {job_id} is {job.state}, not done: no result "
                                 f"({job.frames_done} of {job.frames_total} frames)", field="job_id", code="not_done")
-        have = list(job.options.get("formats", [])) + (["mesh"] if job.options.get("mesh") else [])
+        have = result_formats(job.options)
         fmt = format or have[0]
         if fmt not in have:
             raise ApiError(404, f"job {job_id} has no {fmt} output; it has {', '.join(have)}", field="format")
@@ -320,7 +341,7 @@ def make_router(settings) -> APIRouter:
         if not path.is_file():
             raise ApiError(404, f"the {fmt} output of job {job_id} is missing on the server", field="format")
         ext = "zip" if fmt in ("ply", "mesh") else RESULT_FILES[fmt].rsplit(".", 1)[-1]
-        name = f"{job.outfit}-{job_id[:8]}{'-' + fmt if ext == 'zip' else ''}.{ext}"
+        name = f"{job.outfit}-{job_id[:8]}{'-' + fmt if ext == 'zip' or fmt == 'pc2_base' else ''}.{ext}"
         return FileResponse(path, media_type=RESULT_TYPES[fmt], filename=name,
                             headers={"X-Frame-Count": str(job.frames_total),
                                      "X-Point-Count": str(job.options["num_points"])})

@@ -1,11 +1,14 @@
-"""Animation: motion inputs, resumable deterministic runs, sequence outputs (npz, PC2, animated GLB, PLY),
-temporal statistics, previews, the CLI (killed with SIGKILL and resumed) and the Ray executor."""
+"""Animation: motion inputs, resumable deterministic runs, sequence outputs (npz, PC2 with its base mesh,
+animated GLB, USD, PLY) in the caller's axes and on the floor, temporal statistics, previews, the CLI
+(killed with SIGKILL and resumed) and the Ray executor. The outputs are read back by independent readers:
+struct for PC2, pygltflib/trimesh and the Khronos validator for glTF, pxr (usd-core) for USD."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
+import shutil
 import signal
 import struct
 import subprocess
@@ -33,6 +36,12 @@ from closet.service.animation import (
 )
 
 SEED = 7
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _z_up(p: np.ndarray) -> np.ndarray:
+    """Body (Y-up) coordinates in AMASS's Z-up world, written out independently of ops.axes: (x, -z, y)."""
+    return np.stack([p[..., 0], -p[..., 2], p[..., 1]], -1)
 
 
 @pytest.fixture(scope="module")
@@ -145,43 +154,177 @@ def test_run_outputs_match_the_bundle_frame_by_frame(run_dir, bundle):
     m, out, st = run_dir
     assert st.done and st.frames == 9 and set(st.outputs) == {"npz", "pc2", "glb", "ply"}
     with np.load(out / "sequence.npz") as z:
-        pts, nrm, fps = z["points"], z["normals"], float(z["fps"])
+        pts, nrm, fps, up, offset = z["points"], z["normals"], float(z["fps"]), str(z["up"]), z["offset"]
     assert pts.shape == (9, 300, 3) and fps == 30.0
-    for t in (0, 4, 8):  # independent: the bundle called directly on that frame
+    assert up == "z" and not offset.any()  # an AMASS (Z-up) file comes back in its own Z-up world
+    for t in (0, 4, 8):  # independent: the bundle called directly on that frame, turned Z-up by hand
         v, A = bundle.pose_to_body(m.pose[t])
         p, n = bundle.clothe(v, A, 300)
-        np.testing.assert_array_equal(pts[t], p[0])
-        np.testing.assert_array_equal(nrm[t], n[0])
-    np.testing.assert_array_equal(decode_pc2((out / "sequence.pc2").read_bytes()), pts)
-    hdr = struct.unpack_from("<12siiffi", (out / "sequence.pc2").read_bytes())
-    assert hdr[0] == b"POINTCACHE2\0" and hdr[2] == 300 and hdr[5] == 9
+        np.testing.assert_array_equal(pts[t], _z_up(p[0]))
+        np.testing.assert_array_equal(nrm[t], _z_up(n[0]))
+    blob = (out / "sequence.pc2").read_bytes()  # PC2 decoded here with struct, not by the module's decoder
+    sig, ver, M, start, rate, T = struct.unpack_from("<12siiffi", blob)
+    assert (sig, ver, M, start, rate, T) == (b"POINTCACHE2\0", 1, 300, 0.0, 1.0, 9) and len(blob) == 32 + 9 * 300 * 12
+    np.testing.assert_array_equal(np.frombuffer(blob, "<f4", offset=32).reshape(9, 300, 3), pts)
+    np.testing.assert_array_equal(decode_pc2(blob), pts)
+    import trimesh  # the base mesh the cache drives: frame 0, the same points in the same order
+
+    base = trimesh.load(out / "sequence_base.ply", process=False)
+    np.testing.assert_array_equal(np.asarray(base.vertices, np.float32), pts[0])
     ply_p, ply_n = read_ply_points(out / "ply" / "000004.ply")
     np.testing.assert_array_equal(ply_p, pts[4])
+    meta = json.loads((out / "sequence.json").read_text())
+    assert (meta["up"], meta["units"], meta["fps"], meta["frames"], meta["first_frame"]) == ("z", "metres", 30.0, 9, 0)
+    assert meta["outputs"]["pc2"]["base"] == "sequence_base.ply" and "+Z up" in meta["outputs"]["pc2"]["axes"]
+    assert "+Y up" in meta["outputs"]["glb"]["axes"]
 
 
-def test_animated_glb_is_a_playable_flipbook(run_dir):
+def _gltf(path: Path):
+    """The glTF document and a reader of its accessors (dense or sparse), by pygltflib."""
+    pygltflib = pytest.importorskip("pygltflib")
+    g = pygltflib.GLTF2().load(str(path))
+    blob = g.binary_blob()
+    sizes = {"SCALAR": 1, "VEC3": 3}
+
+    def read(i: int) -> np.ndarray:
+        a = g.accessors[i]
+        k = sizes[a.type]
+        if a.bufferView is None:
+            x = np.zeros((a.count, k), np.float32)
+        else:
+            v = g.bufferViews[a.bufferView]
+            x = np.frombuffer(blob, "<f4", count=a.count * k, offset=v.byteOffset + (a.byteOffset or 0)).reshape(-1, k).copy()
+        if a.sparse is not None:
+            iv, vv = g.bufferViews[a.sparse.indices.bufferView], g.bufferViews[a.sparse.values.bufferView]
+            idx = np.frombuffer(blob, "<u4", count=a.sparse.count, offset=iv.byteOffset)
+            x[idx] = np.frombuffer(blob, "<f4", count=a.sparse.count * k, offset=vv.byteOffset).reshape(-1, k)
+        return x
+
+    return g, read
+
+
+def test_animated_glb_is_one_object_that_steps_through_every_frame(run_dir):
     _, out, _ = run_dir
-    blob = (out / "sequence.glb").read_bytes()
-    magic, version, total = struct.unpack_from("<4sII", blob)
-    assert magic == b"glTF" and version == 2 and total == len(blob)
-    jlen = struct.unpack_from("<I", blob, 12)[0]
-    g = json.loads(blob[20 : 20 + jlen])
-    assert len(g["nodes"]) == 9 and len(g["animations"][0]["channels"]) == 9
-    bin_off = 20 + jlen + 8
-    acc = g["accessors"]
-    s = g["animations"][0]["samplers"][4]
-    assert s["interpolation"] == "STEP"
-
-    def read(i, comps):
-        a, v = acc[i], g["bufferViews"][acc[i]["bufferView"]]
-        return np.frombuffer(blob, "<f4", count=a["count"] * comps, offset=bin_off + v["byteOffset"]).reshape(a["count"], comps)
-
-    times, scale = read(s["input"], 1)[:, 0], read(s["output"], 3)
-    np.testing.assert_allclose(times[:3], [0, 1 / 30, 2 / 30], rtol=1e-6)
-    assert (scale[:, 0] > 0).nonzero()[0].tolist() == [4]  # node 4 visible only during frame 4
-    pos = read(g["meshes"][4]["primitives"][0]["attributes"]["POSITION"], 3)
+    g, read = _gltf(out / "sequence.glb")
     with np.load(out / "sequence.npz") as z:
-        np.testing.assert_array_equal(pos, z["points"][4])
+        pts = z["points"]
+    ref = np.stack([pts[..., 0], pts[..., 2], -pts[..., 1]], -1)  # Z-up output in glTF's Y-up axes
+    assert len(g.nodes) == 1 and len(g.meshes) == 1 and g.nodes[0].mesh == 0
+    prim = g.meshes[0].primitives[0]
+    assert prim.mode == 0 and len(prim.targets) == 8
+    assert g.meshes[0].extras["targetNames"][3] == "frame000004"
+    assert g.scenes[0].extras["closet_fps"] == 30.0 and g.scenes[0].extras["closet_frames"] == 9
+    (anim,) = g.animations
+    (ch,) = anim.channels
+    s = anim.samplers[ch.sampler]
+    assert (ch.target.node, ch.target.path, s.interpolation) == (0, "weights", "STEP")
+    times, w = read(s.input)[:, 0], read(s.output).reshape(9, 8)
+    np.testing.assert_allclose(times, np.arange(9) / 30, rtol=1e-6)
+    base = read(prim.attributes.POSITION)
+    np.testing.assert_array_equal(base, ref[0])
+    for t in range(9):  # the frame shown at key t: the base plus the weighted morph targets
+        shown = base + sum(w[t, k] * read(prim.targets[k]["POSITION"]) for k in range(8))
+        np.testing.assert_allclose(shown, ref[t], atol=1e-6)
+        assert w[t].sum() == (t > 0)
+    import trimesh
+
+    scene = trimesh.load(out / "sequence.glb")  # another reader sees one point cloud, frame 0
+    (geom,) = scene.geometry.values()
+    np.testing.assert_allclose(np.asarray(geom.vertices), ref[0], atol=1e-7)
+
+
+def test_animated_glb_grows_linearly_with_frames():
+    from closet.service.animation import encode_animated_glb
+
+    rng = np.random.default_rng(SEED)
+
+    def size(T):
+        p = rng.normal(size=(T, 50, 3)).astype(np.float32)
+        return len(encode_animated_glb(p, p / np.linalg.norm(p, axis=-1, keepdims=True), 30.0))
+
+    s20, s40, s80 = size(20), size(40), size(80)
+    per_frame_a, per_frame_b = (s40 - s20) / 20, (s80 - s40) / 40
+    assert abs(per_frame_b / per_frame_a - 1) < 0.05, (s20, s40, s80)  # a T^2 term would double it
+
+
+def test_glb_passes_the_khronos_validator(run_dir):
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed (the Khronos validator is an npm package)")
+    root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True).stdout.strip()
+    if not (Path(root) / "gltf-validator").is_dir():
+        pytest.skip("npm package gltf-validator is not installed (npm install -g gltf-validator@2.0.0-dev.3.10)")
+    _, out, _ = run_dir
+    r = subprocess.run([node, str(REPO / "bench" / "gltf_validate.js"), str(out / "sequence.glb")], capture_output=True,
+                       text=True, env={**os.environ, "NODE_PATH": root}, timeout=120)
+    report = json.loads(r.stdout)
+    assert (report["errors"], report["warnings"], report["infos"]) == (0, 0, 0), report["messages"]
+
+
+def test_usd_stage_holds_the_sequence(run_dir, bundle, tmp_path):
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    m, out, _ = run_dir
+    st = animate(bundle, m, tmp_path / "usd", AnimateOptions(num_points=300, formats=("usd",)))
+    assert st.outputs == {"usd": "sequence.usd"}
+    with np.load(out / "sequence.npz") as z:
+        pts, nrm = z["points"], z["normals"]
+    stage = Usd.Stage.Open(str(tmp_path / "usd" / "sequence.usd"))
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    assert stage.GetTimeCodesPerSecond() == 30.0 and stage.GetFramesPerSecond() == 30.0
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0.0, 8.0)
+    prims = [p for p in stage.Traverse() if p.IsA(UsdGeom.Points)]
+    assert len(prims) == 1 and stage.GetDefaultPrim() == prims[0]
+    g = UsdGeom.Points(prims[0])
+    assert g.GetPointsAttr().GetTimeSamples() == [float(t) for t in range(9)]
+    for t in (0, 5, 8):
+        np.testing.assert_array_equal(np.asarray(g.GetPointsAttr().Get(t)), pts[t])
+        np.testing.assert_array_equal(np.asarray(g.GetNormalsAttr().Get(t)), nrm[t])
+    widths = np.asarray(g.GetWidthsAttr().Get())
+    assert widths.shape == (300,) and 0 < widths[0] < 0.2 and g.GetWidthsInterpolation() == UsdGeom.Tokens.vertex
+    assert list(g.GetIdsAttr().Get()) == list(range(300))
+    lo, hi = np.asarray(g.GetExtentAttr().Get(5))
+    assert (lo <= pts[5].min(0)).all() and (hi >= pts[5].max(0)).all()
+
+
+def test_up_axis_and_floor(run_dir, bundle, tmp_path):
+    """--up y gives the body's own axes; --floor puts the first frame's lowest body vertex at height 0 and
+    moves every frame by the same vector (only along up)."""
+    m, out, _ = run_dir
+    st = animate(bundle, m, tmp_path / "yf", AnimateOptions(num_points=300, formats=("npz", "pc2"), up="y", floor=True))
+    with np.load(tmp_path / "yf" / "sequence.npz") as z:
+        pts, up, offset = z["points"], str(z["up"]), z["offset"]
+    v0, _ = bundle.pose_to_body(m.pose[0])
+    lift = -float(v0[0, :, 1].min())
+    assert up == "y" and 0.5 < lift < 1.2
+    np.testing.assert_allclose(offset, [0, lift, 0], atol=1e-6)
+    for t in (0, 8):
+        v, A = bundle.pose_to_body(m.pose[t])
+        p, _ = bundle.clothe(v, A, 300)
+        np.testing.assert_allclose(pts[t], p[0] + [0, lift, 0], atol=1e-6)
+    assert abs(float((v0[0, :, 1] + lift).min())) < 1e-6  # the lowest body vertex on the floor
+    assert st.placement["up"] == "y" and st.placement["floor"] is True
+    meta = json.loads((tmp_path / "yf" / "sequence.json").read_text())
+    assert meta["up"] == "y" and meta["floor"] is True and meta["offset_m"][1] == pytest.approx(lift, abs=1e-6)
+    with pytest.raises(AnimationError, match="up must be one of") as e:
+        animate(bundle, m, tmp_path / "bad", AnimateOptions(num_points=300, up="x"))
+    assert (e.value.field, e.value.code) == ("up", "invalid_option")
+
+
+def test_axes_conversion_is_exact_and_one_rotation():
+    from closet.model.ops.axes import check_up, convert_up, up_rotation
+
+    rng = np.random.default_rng(SEED)
+    p = rng.normal(size=(5, 7, 3)).astype(np.float32)
+    z = convert_up(p, "y", "z")
+    np.testing.assert_array_equal(z, _z_up(p))
+    np.testing.assert_array_equal(convert_up(z, "z", "y"), p)  # the round trip returns the same values
+    np.testing.assert_allclose(p.reshape(-1, 3) @ up_rotation("y", "z").T, z.reshape(-1, 3), atol=1e-6)
+    np.testing.assert_array_equal(up_rotation("z", "y") @ up_rotation("y", "z"), np.eye(3))
+    assert np.linalg.det(up_rotation("y", "z")) == 1.0  # a rotation: no mirror image
+    with pytest.raises(ValueError, match="up axis must be one of y, z"):
+        check_up("x")
 
 
 def test_runs_are_deterministic_resumable_and_refuse_other_runs(run_dir, bundle, tmp_path):
@@ -233,7 +376,7 @@ def test_clothing_follows_the_travelling_root(run_dir, bundle):
     p0, _ = bundle.clothe(v, A, 300)
     j0 = np.asarray(bundle.manifest["canonical"]["rest_root"])
     R = Rotation.from_rotvec(go).as_matrix()
-    np.testing.assert_allclose(p8, (p0[0] - j0) @ R.T + j0 + tr, atol=1e-4)
+    np.testing.assert_allclose(p8, _z_up((p0[0] - j0) @ R.T + j0 + tr), atol=1e-4)  # outputs in the file's Z-up
 
 
 def test_temporal_statistics_against_a_direct_computation(run_dir):
@@ -318,6 +461,17 @@ def test_data_motion_writes_a_travelling_amass_walk(tmp_path):
     assert m.num_frames == info["frames"] == 61 and m.fps == 30.0
     travel = m.pose.transl[-1] - m.pose.transl[0]
     assert 1.5 < np.linalg.norm(travel) < 2.5 and abs(travel[1]) < 0.05  # about 1 m/s over the ground (Y up)
+    # real root heights, as AMASS has them: the file's trans is about 0.85 m up (Z), and the first frame's
+    # lowest body vertex is on the floor (the torch body model, independently of the command)
+    from closet.model.body import load_body_model
+
+    with np.load(tmp_path / "w.npz") as z:
+        assert 0.7 < float(np.median(z["trans"][:, 2])) < 1.0
+    assert info["root_height_m"] == pytest.approx(float(np.median(np.load(tmp_path / "w.npz")["trans"][:, 2])), abs=1e-3)
+    body = load_body_model("anny")
+    pelvis = body.rest_joints[0].tolist()
+    first = load_amass(tmp_path / "w.npz", pelvis=pelvis).pose[0]
+    assert abs(float(body.forward_pose(first).vertices[0, :, 1].min())) < 1e-4
     assert CliRunner().invoke(app, ["data", "motion", "no_clip", "--out", str(tmp_path / "x.npz")]).exit_code != 0
 
 

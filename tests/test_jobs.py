@@ -122,10 +122,10 @@ def _error(r: httpx.Response, status: int) -> dict:
     return err
 
 
-def _direct(bundle, path: Path, out: Path, fps=30.0, formats=("npz",)) -> Path:
+def _direct(bundle, path: Path, out: Path, fps=30.0, formats=("npz",), **opts) -> Path:
     """The same motion and options run in this process (no server, no child)."""
     m = load_motion(path, bundle, fps=fps or None, z_up=True)
-    animate(bundle, m, out, AnimateOptions(num_points=POINTS, formats=tuple(formats)))
+    animate(bundle, m, out, AnimateOptions(num_points=POINTS, formats=tuple(formats), **opts))
     return out
 
 
@@ -152,12 +152,14 @@ def _job_dirs(jobs_dir: Path) -> list[str]:
 def test_pose_job_matches_direct_run(http, bundle, motions, tmp_path):
     doc = _accepted(_post(http, motions["short"], format="npz,pc2"))
     assert doc["frames_total"] == 8 and doc["fps"] == 30.0 and doc["outfit"] == OUTFIT
-    assert doc["options"] == {"fps": 30.0, "num_points": POINTS, "formats": ["npz", "pc2"], "mesh": False, "z_up": True}
+    assert doc["options"] == {"fps": 30.0, "num_points": POINTS, "formats": ["npz", "pc2"], "mesh": False, "z_up": True,
+                              "up": None, "floor": False}
     assert doc["input"]["kind"] == "pose" and doc["input"]["frames"] == 8
     done = _wait(http, doc["id"])
     assert done["state"] == "done", done
     assert done["frames_done"] == 8 and done["runs"] == 1 and done["error"] is None
-    assert set(done["results"]) == {"npz", "pc2"} and done["result"] == f"/v1/jobs/{doc['id']}/result"
+    assert list(done["results"]) == ["npz", "pc2", "pc2_base", "manifest"]
+    assert done["result"] == f"/v1/jobs/{doc['id']}/result"
     assert {"accel_clothed_mean", "accel_body_mean", "accel_ratio"} <= set(done["stats"])
     r = http.get(done["result"])
     assert r.status_code == 200 and r.headers["content-type"] == "application/x-npz"
@@ -170,7 +172,17 @@ def test_pose_job_matches_direct_run(http, bundle, motions, tmp_path):
     with np.load(io.BytesIO(r.content)) as z:
         assert z["points"].shape == (8, POINTS, 3)
         np.testing.assert_array_equal(decode_pc2(pc2.content), z["points"])
+    base = http.get(done["results"]["pc2_base"])
+    assert base.headers["content-type"] == "application/x-ply"
+    assert base.content == (ref / "sequence_base.ply").read_bytes()
+    meta = http.get(done["results"]["manifest"]).json()
+    assert meta["up"] == "z" and meta["frames"] == 8 and meta["outputs"]["pc2"]["base"] == "sequence_base.ply"
     assert _error(http.get(done["results"]["npz"].replace("npz", "glb")), 404)["field"] == "format"
+    # the caller's axes and the floor: up=y&floor=true gives the same bytes as the direct run with them
+    yf = _wait(http, _accepted(_post(http, motions["short"], format="npz", up="y", floor="true"))["id"])
+    assert yf["state"] == "done" and (yf["options"]["up"], yf["options"]["floor"]) == ("y", True), yf
+    ref_yf = _direct(bundle, motions["short"], tmp_path / "ref_yf", up="y", floor=True)
+    assert http.get(yf["results"]["npz"]).content == (ref_yf / "sequence.npz").read_bytes()
     listed = http.get("/v1/jobs", params={"state": "done"}).json()["jobs"]
     assert doc["id"] in [j["id"] for j in listed]
 
@@ -313,6 +325,7 @@ def test_bad_uploads_are_refused_and_leave_nothing(http, srv, jobs_dir, bundle, 
     assert _error(post(short, format="npz,mp4"), 422)["field"] == "format"
     assert _error(post(short, num_points=10**6), 422)["field"] == "num_points"
     assert _error(post(short, fps=-1), 422)["field"] == "fps"
+    assert _error(post(short, up="x"), 422)["field"] == "up"
     assert _error(post(short, headers={"Content-Type": "application/json"}), 415)["field"] == "content-type"
     assert _error(post(b""), 400)["field"] == "body"
     e = _error(post(b"\0" * (LIMIT + 1)), 413)

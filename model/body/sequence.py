@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..ops.axes import up_rotation
 from .pose import FACE_FIELDS, PoseError, SMPLXPose, parse_pose
 
 __all__ = ["Motion", "ROTATION_FIELDS", "AMASS_KEYS", "resample", "load_amass", "save_amass", "loop_motion"]
@@ -136,8 +137,8 @@ def load_amass(
             Other keys (``gender``, ``dmpls``, ...) are ignored.
         fps: resample to this rate; None keeps the file's rate. A file without a rate needs ``fps`` (it is
             then taken as the file's own rate, no resampling).
-        z_up: the file's world is Z-up (AMASS): rotate root orientation and translation by -90 deg about X
-            so +Z becomes +Y.
+        z_up: the file's world is Z-up (AMASS): turn the root orientation and translation into the body's
+            Y-up world (``ops.axes.up_rotation("z", "y")``); the posed body is then the file's, turned.
         with_betas: keep the file's ``betas`` (broadcast to every frame); off by default because the
             default body has no shape space.
         pelvis: the body's rest pelvis joint ``(3,)`` (file frame); makes the Z-up rotation exact about the
@@ -185,7 +186,7 @@ def load_amass(
     if not (rate > 0 and math.isfinite(rate)):
         raise ValueError(f"{path.name}: frame rate must be positive, got {rate}")
     if z_up:
-        pose = _rotate_root(pose, Rotation.from_euler("x", -90, degrees=True).as_matrix(), pelvis)
+        pose = _rotate_root(pose, up_rotation("z", "y"), pelvis)
     out_fps = rate
     if fps is not None and abs(fps - rate) > 1e-6 * rate:
         pose, out_fps = resample(pose, rate, fps), float(fps)
@@ -217,7 +218,7 @@ def save_amass(motion: Motion, path: str | Path, *, z_up: bool = True, pelvis: S
     p = motion.pose
     if z_up:
         p = _rotate_root(SMPLXPose(**{k: v.copy() for k, v in p.as_dict().items()}),
-                         Rotation.from_euler("x", 90, degrees=True).as_matrix(), pelvis)
+                         up_rotation("y", "z"), pelvis)
     T = p.batch_size
     poses = np.concatenate([p.global_orient, p.body_pose.reshape(T, -1), p.jaw_pose, p.leye_pose, p.reye_pose,
                             p.left_hand_pose.reshape(T, -1), p.right_hand_pose.reshape(T, -1)], 1)
