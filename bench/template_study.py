@@ -34,8 +34,9 @@ def load_model(path: Path, outfit: str):
 
 
 class TemplateOnly:
-    """A checkpoint's garment template placed by the body's local frames, ``x = p^u + T s r_g``: its prediction
-    with the pose residual ``r_p`` set to zero (normals from ``n_g`` and the normal prior alone)."""
+    """A checkpoint's garment template placed by its query points' frames alone, ``x = p^u + T s r_g``: its
+    prediction with the pose residual ``r_p`` set to zero (normals from ``n_g`` and the normal prior alone). The
+    frames are the body's, or with learned query skinning the learned table's (``ClosetModel.query_frames``)."""
 
     def __init__(self, points):
         self.inner = points
@@ -44,14 +45,16 @@ class TemplateOnly:
 
     @torch.no_grad()
     def __call__(self, frames: dict, i: int):
-        from closet.model.ops.sampling import interpolate, interpolate_matrices
+        from closet.model.ops.sampling import interpolate
 
         m, fi, b = self.model, self.face_idx, self.bary
-        g = m.garment_branch(frames["outfit"][i : i + 1], fi, b)
-        v, vt = frames["verts"][i : i + 1], frames["vtransf"][i : i + 1]
+        sl = slice(i, i + 1)
+        g = m.garment_branch(frames["outfit"][sl], fi, b)
+        v = frames["verts"][sl]
         prior_v = m.posed_prior_vertices(v)
         prior = None if prior_v is None else interpolate(prior_v, m.faces, fi, b)
-        x, n = m.place(interpolate_matrices(vt, m.faces, fi, b), interpolate(v, m.faces, fi, b), g["r_g"], g["n_g"], prior)
+        T, p_u = m.query_frames(v, frames["vtransf"][sl], frames["joint_transforms"][sl], m.rest_points(fi, b), fi, b)
+        x, n = m.place(T, p_u, g["r_g"], g["n_g"], prior)
         return x[0].numpy(), n[0].numpy()
 
     def garment_template(self, outfit_idx: int, outfit: str):
@@ -97,6 +100,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from closet.model.data.packed import frame_path, load_garment, read_frame
     from closet.model.data.scan import rest_scan
+    from closet.model.train.trainer import frame_joint_transforms
     from closet.model.viz.render import frame_bounds, render_points, save_png
 
     torch.set_num_threads(2)
@@ -121,6 +125,7 @@ def main(argv: list[str] | None = None) -> None:
             frames[k].append(torch.as_tensor(np.asarray(z[key], np.float32)))
     frames = {k: torch.stack(v) for k, v in frames.items()}
     frames["outfit"] = torch.zeros(len(args.frame), dtype=torch.long)
+    frames["joint_transforms"] = frame_joint_transforms(next(iter(runs.values()))[1], frames["verts"])
     frames["names"] = [f"{args.outfit}/{n}" for n in args.frame]
 
     size = (240, 320)

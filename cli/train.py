@@ -216,6 +216,12 @@ def export(
                                          "baked template in the manifest (default: the checkpoint's data_root; skipped "
                                          "where it has none)."),
     onnx_only: bool = typer.Option(False, "--onnx-only", help="Write only the ONNX graphs (no torch twins)."),
+    reliable_queries: bool = typer.Option(False, "--reliable-queries/--all-queries",
+                                          help="Bake the POINTS of --query-oversample x as many candidates that land "
+                                               "off the training scans least (needs the data's train split; "
+                                               "docs/method.md, 'Query points'). Default: every point, as the paper."),
+    query_oversample: float = typer.Option(1.2, min=1.0, help="Candidates per baked point for --reliable-queries."),
+    query_frame_stride: int = typer.Option(16, min=1, help="Every k-th training frame scores the candidates."),
     torchscript: bool = typer.Option(False, "--torchscript",
                                      help="Also write TorchScript twins (*.pt) for libtorch; torch.jit is deprecated "
                                           "upstream, the *.pt2 (torch.export) twins are the supported torch format."),
@@ -249,8 +255,28 @@ def export(
         ref = (sc.points, sc.labels)
     elif data is not None:
         raise typer.BadParameter(f"{data / name / 'garment.npz'} does not exist", param_hint="--data")
+    queries = None
+    if reliable_queries:
+        import torch
+
+        from closet.export.build import query_points
+        from closet.model.train.queries import reliable_queries as choose
+        from closet.model.train.trainer import load_frames
+
+        root = data or Path(tc.get("data_root", ""))
+        try:
+            frames = load_frames(root, [name], "train", body, stride=query_frame_stride)
+        except (FileNotFoundError, ValueError) as e:
+            raise typer.BadParameter(f"--reliable-queries needs the training frames of {name!r} under {root}: {e}",
+                                     param_hint="--data") from e
+        frames["outfit"] = torch.full_like(frames["outfit"], outfits.index(name))
+        candidates = query_points(model.template, model.faces, int(round(points * query_oversample)), 0)
+        queries = choose(model, frames, candidates, points, progress=True)
+        typer.echo(f"query points: kept {points} of {len(candidates[0])} (outlier rate {queries[2]['rate_kept']:.3f} "
+                   f"kept, {queries[2]['rate_dropped'] or 0:.3f} dropped, {queries[2]['frames']} training frames)")
     path = export_bundle(model, body, out, outfit=name, outfit_idx=outfits.index(name), num_points=points, metrics=m,
-                         training=training, program=not onnx_only, torchscript=torchscript, rest_reference=ref)
+                         training=training, program=not onnx_only, torchscript=torchscript, rest_reference=ref,
+                         queries=queries)
     typer.echo(str(path))
 
 

@@ -560,7 +560,8 @@ def template_record(template_pts: np.ndarray, rest_reference) -> dict:
 
 def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int = 0, num_points: int = 50_000,
                   seed: int = 0, metrics: dict | None = None, training: dict | None = None,
-                  program: bool = True, torchscript: bool = False, rest_reference=None) -> Path:
+                  program: bool = True, torchscript: bool = False, rest_reference=None,
+                  queries: tuple[torch.Tensor, torch.Tensor, dict] | None = None) -> Path:
     """Write a bundle folder for one outfit of a trained :class:`ClosetModel` on ``body``.
 
     Args:
@@ -574,6 +575,9 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
         rest_reference: optional ``(points (K,3), labels (K,))``, the outfit's rest garment scanned with the
             exposed rest body (:func:`closet.model.data.scan.rest_scan`): the manifest's ``template`` then records
             the baked template's :func:`closet.model.train.metrics.template_coverage` against it.
+        queries: optional ``(face_idx (M,), bary (M,3), record)``, a chosen subset of the seeded query set
+            (:func:`closet.model.train.queries.reliable_queries`); ``M`` replaces ``num_points`` and the record goes
+            to the manifest's ``query.selection``. None bakes ``query_points(..., num_points, seed)`` as it is.
     """
     if model.num_vertices != body.num_vertices:
         raise ValueError(f"model template has {model.num_vertices} vertices, body {body.name} has {body.num_vertices}")
@@ -587,7 +591,12 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
     tmp.mkdir(parents=True)
     model = export_copy(model)
     body = body.float().eval()
-    fi, b = query_points(model.template, model.faces, num_points, seed)
+    if queries is None:
+        fi, b = query_points(model.template, model.faces, num_points, seed)
+        selection = {"method": "all"}
+    else:
+        fi, b, selection = queries
+        num_points = len(fi)
     decode = DecodeGraph(model, fi, b, outfit_idx, fold_at_load=True).eval()  # computes the garment branch once
     with torch.no_grad():
         template_pts = model.rest_points(fi, b) + model.config.frame_scale * decode.r_g
@@ -625,7 +634,8 @@ def export_bundle(model, body, out_dir: str | Path, outfit: str, outfit_idx: int
                  "num_joints": body.num_joints, "body_joints": 23 if getattr(body, "kind", "") == "smpl" else 21,
                  "num_betas": int(body.num_betas), "joint_names": body.joint_names},
         "query": {"max_points": int(num_points), "seed": seed,
-                  "order": "fixed stratified surface samples in a seeded random order: any prefix is an even subset"},
+                  "order": "fixed stratified surface samples in a seeded random order: any prefix is an even subset",
+                  "selection": selection},
         "units": "metres",
         "frame": FRAME_NOTE,
         "canonical": canonical_manifest(body.rest_joints[0], body.joint_names[0], model.config.gravity_input),

@@ -105,8 +105,8 @@ def test_recovered_frame_transforms_are_the_posing_transforms(body):
 
 
 def test_export_parity_with_a_learned_table(body, tmp_path):
-    """The ONNX bundle (encode/decode halves, the frozen table in place of the body's weights) against the eager
-    network on the same world-space poses."""
+    """The ONNX bundle (encode/decode halves, the frozen table in place of the body's weights, a chosen subset of
+    query points) against the eager network on the same world-space poses at the same points."""
     from closet.export.build import ClotheGraph, export_bundle, query_points
     from closet.export.bundle import load_bundle
 
@@ -114,11 +114,17 @@ def test_export_parity_with_a_learned_table(body, tmp_path):
     with torch.no_grad():
         for p in m.network_parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    path = export_bundle(m, body, tmp_path / "b", outfit="t", num_points=600, seed=3, program=False)
+    # a chosen subset of a larger seeded set (as closet export --reliable-queries bakes): every 3rd candidate dropped
+    cfi, cb = query_points(m.template, m.faces, 900, seed=3)
+    keep = torch.as_tensor([i for i in range(900) if i % 3 != 1])
+    fi, b = cfi[keep], cb[keep]
+    record = {"method": "reliable", "candidates": 900, "kept": 600}
+    path = export_bundle(m, body, tmp_path / "b", outfit="t", num_points=50, seed=3, program=False,
+                         queries=(fi, b, record))
     bundle = load_bundle(path)
+    assert bundle.max_points == 600 and bundle.manifest["query"]["selection"] == record
     out = _posed(body, 2, SEED + 3)
     pts, nrm = bundle.clothe(out.vertices.numpy(), out.joint_transforms.numpy())
-    fi, b = query_points(m.template, m.faces, 600, seed=3)
     with torch.no_grad():
         baked = m.garment_branch(torch.tensor([0]), fi, b)
         ref = ClotheGraph(m, body.weights, body.rest_joints[0], fi, b, baked)(out.vertices, out.joint_transforms,
