@@ -266,6 +266,8 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     assert skin.network_overrides["query_skinning"] == "learned"
     assert dataclasses.replace(skin, network_overrides={k: v for k, v in skin.network_overrides.items() if k != "query_skinning"},
                                lr_skin=term.lr_skin, out_dir=term.out_dir) == term
+    skin_pd = cfgs["stage_term_skin_pd10"]  # and the pose residual penalised 10x
+    assert skin_pd.loss.lambda_pd == 10.0 and dataclasses.replace(skin_pd, loss=skin.loss, out_dir=skin.out_dir) == skin
     # the product run continues the stage+term variant from its last epoch, every 2nd frame, a decaying tail
     prod = cfgs["product"]
     assert prod.init_from.endswith(f"{term.out_dir}/epoch_{term.epochs:04d}.pt")
