@@ -268,6 +268,9 @@ def test_the_template_study_configs_differ_only_in_the_lever():
                                lr_skin=term.lr_skin, out_dir=term.out_dir) == term
     skin_pd = cfgs["stage_term_skin_pd10"]  # and the pose residual penalised 10x
     assert skin_pd.loss.lambda_pd == 10.0 and dataclasses.replace(skin_pd, loss=skin.loss, out_dir=skin.out_dir) == skin
+    free = cfgs["stage_term_skin_free"]  # a freer table: a higher rate, a weaker pull towards the body
+    assert free.loss.lambda_skin == 0.1 and free.lr_skin == 0.1
+    assert dataclasses.replace(free, loss=skin.loss, lr_skin=skin.lr_skin, out_dir=skin.out_dir) == skin
     # the product run continues the stage+term variant from its last epoch, every 2nd frame, a decaying tail
     prod = cfgs["product"]
     assert prod.init_from.endswith(f"{term.out_dir}/epoch_{term.epochs:04d}.pt")
