@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from . import need_extra
+
 app = typer.Typer(help="Body models: the embedded default (Anny) or your SMPL-X file.", no_args_is_help=True,
                   rich_markup_mode=None)
 
@@ -16,6 +18,7 @@ BODY_HELP = "Body model: 'anny' (default), 'anny-10pc', 'smplx' (CLOSET_SMPLX_MO
 @app.command()
 def info(body: str = typer.Option("anny", help=BODY_HELP)) -> None:
     """Print vertices, faces, joints, source and licence of a body model as JSON."""
+    need_extra("train", "closet body info")
     from closet.model.body import load_body_model
 
     typer.echo(json.dumps(load_body_model(body).describe(), indent=2))
@@ -31,6 +34,7 @@ def render(
     size: int = typer.Option(512, help="Image height in pixels per frame."),
 ) -> None:
     """Render a posed body to PNG (frames side by side)."""
+    need_extra("train", "closet body render")
     import numpy as np
     import torch
 
@@ -72,6 +76,7 @@ def freeze(
     name: str = typer.Option(None, help="Name stored in the file."),
 ) -> None:
     """Freeze an Anny phenotype (mixamo rig) into our own small file. Needs `pip install --no-deps anny==0.6.2 roma`."""
+    need_extra("train", "closet body freeze")
     from closet.model.body.freeze import freeze_anny
 
     phen = {}

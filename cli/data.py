@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from . import need_extra
+
 app = typer.Typer(help="Synthetic clothed-body data in the POP/ReSynth packed format: generate, inspect, render.",
                   no_args_is_help=True, rich_markup_mode=None)
 
@@ -37,6 +39,8 @@ def synth(
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
     """Generate (or resume) a synthetic dataset: motion clips -> quasi-static cloth -> scans -> packed .npz."""
+    need_extra("train", "closet data synth")
+    need_extra("synth", "closet data synth")
     from closet.model.data.garments import GARMENT_NAMES
     from closet.model.data.synth import SynthConfig, garment_cloth, run_synth
 
@@ -91,6 +95,7 @@ def check(
     Prints one row per clip (frames with a crossing; frames from the clip's first crossing on, whose cloth
     stays on the wrong side of the limb) and writes OUTFIT/stats/limbs_through_garment.json with the frames
     and bones."""
+    need_extra("train", "closet data check")
     from closet.model.body import load_body_model
     from closet.model.data.check import check_outfit
     from closet.model.data.packed import list_outfits
@@ -159,6 +164,7 @@ def render(
     out: Path = typer.Option(Path("preview.png"), help="Output PNG."),
 ) -> None:
     """A PNG of a few frames side by side: body + garment (meshes) and the scan (points by label)."""
+    need_extra("train", "closet data render")
     import numpy as np
 
     from closet.model.data.garments import Garment
@@ -221,6 +227,8 @@ def motion(
     """Write a motion as an AMASS-style SMPL-X .npz (poses (T,165), trans, mocap_framerate), e.g. a 10 s walk
     with root travel for `closet animate`: in AMASS's Z-up world with real root heights (the first frame's
     lowest body vertex on the floor, z = 0)."""
+    need_extra("train", "closet data motion")
+    need_extra("synth", "closet data motion")
     import numpy as np
 
     from closet.model.body.sequence import loop_motion, save_amass

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from . import need_extra
+
 BODY_HELP = "Body model of the dataset: 'anny' (default), 'anny-10pc', 'smplx:PATH', ..."
 
 
@@ -39,6 +41,7 @@ def train(
                                    "(weights, optimiser, epoch count; same outfits and network) on this data."),
 ) -> None:
     """Train CloSET on a packed dataset, with a progress bar, CSV log, loss-curve PNG and checkpoints."""
+    need_extra("train", "closet train")
     from closet.model.train.trainer import TrainConfig, Trainer
 
     d = json.loads(config.read_text()) if config else {}
@@ -100,6 +103,7 @@ def evaluate(
     """Evaluate a checkpoint or exported bundles on the test split (unseen motions; --split train: the training
     motions): JSON, markdown table, PNG renders; with baselines, and where the data has its garments, also without the frames whose ground truth
     has a limb through the garment."""
+    need_extra("train", "closet eval")
     from closet.model.data.check import after_first_failure, flag_frames
     from closet.model.train.evaluate import (
         FLAG_RULE,
@@ -159,6 +163,7 @@ def eval_compare(
     """Evaluations (of one split) side by side on the frames all of them scored: per outfit and motion, Chamfer as a
     fraction of the skinned template's, normals against the posed body's, outliers; a table and a PNG of the
     three targets across the runs."""
+    need_extra("train", "closet eval-compare")
     from closet.model.train import compare
 
     runs: dict[str, list[dict]] = {}
@@ -228,6 +233,7 @@ def export(
 ) -> None:
     """Export one outfit to a bundle: ONNX graphs with torch.export twins (*.pt2), manifest with hashes,
     template PLY."""
+    need_extra("train", "closet export")
     from closet.export.build import export_bundle
     from closet.model.train.trainer import load_checkpoint_model
 
@@ -287,6 +293,7 @@ def upgrade_bundle(
     """Upgrade an old bundle to the current format without its checkpoint: the canonical frame (root
     rotation and position removed before the network, put back after) is wrapped around its clothe
     graph, network weights unchanged; torch twins are dropped (re-export to get them)."""
+    need_extra("train", "closet upgrade-bundle")
     from closet.export.bundle import BundleError
     from closet.export.upgrade import upgrade_bundle as upgrade
 
@@ -311,6 +318,7 @@ def fit_outfit(
 ) -> None:
     """Fit an unseen outfit: freeze the trained network, optimise a new garment code to the scan(s) with the
     training loss, and export it as a bundle (POP's procedure for unseen garments)."""
+    need_extra("train", "closet fit-outfit")
     from closet.export.build import export_bundle
     from closet.model.train.fit import FitConfig, fit_garment_code, load_scans, with_garment_code, write_report
     from closet.model.train.trainer import load_checkpoint_model
@@ -347,6 +355,7 @@ def ablate(
     """The paper's ablation: POP (UV) and CloSET (continuous surface features), each with and without ETD, and
     the PointNet backbone, trained and evaluated with the same data, budget and seeds (resumable: run it again
     to continue). Writes a markdown table and renders."""
+    need_extra("train", "closet ablate")
     from closet.model.train.ablate import AblationConfig, run_ablation
 
     try:
@@ -384,6 +393,7 @@ def fit_eval(
     """Unseen outfits, evaluated (POP's protocol): train a network on the other outfits, fit a garment code of the
     held-out outfit to one scan with that network frozen, and compare it with the outfit-specific model on the
     held-out outfit's unseen motions (resumable: run it again to continue). Writes a markdown table and renders."""
+    need_extra("train", "closet fit-eval")
     from closet.model.train.holdout import HoldoutConfig, run_holdout
 
     try:

@@ -60,11 +60,14 @@ class BundleError(ValueError):
 
 
 def package_version() -> str:
-    """The installed ``closet`` distribution's version ("unknown" when run from a bare source tree)."""
+    """The installed distribution's version (:data:`closet.model.extras.DISTRIBUTION`; "unknown" when run from a bare
+    source tree)."""
     try:
         from importlib.metadata import version
 
-        return version("closet")
+        from ..model.extras import DISTRIBUTION
+
+        return version(DISTRIBUTION)
     except Exception:  # pragma: no cover - not installed
         return "unknown"
 

@@ -14,12 +14,13 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..model.extras import install_hint
 from .errors import ApiError
 
 log = logging.getLogger("closet.service")
 
 #: for the server log and the operator; never sent to clients (the 501 names no files or commands)
-INSTALL_HINT = "install the optional mesh extra: pip install 'closet[mesh]' (open3d-cpu 0.20 and libusb-package)"
+INSTALL_HINT = f"install the optional mesh extra: {install_hint('mesh')} (open3d-cpu 0.20 and libusb-package)"
 MIN_DEPTH, MAX_DEPTH = 6, 10
 UNAVAILABLE_MESSAGE = ("output=mesh is not available on this server: its optional Poisson meshing component is not "
                        "installed or cannot be loaded (the server log says why); ask for points instead")
