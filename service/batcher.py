@@ -39,7 +39,12 @@ class Overloaded(Exception):
 
 
 class Draining(Exception):
-    """The batcher is shutting down (or not started) and takes no new work."""
+    """The batcher is shutting down (or not started) and takes no new work. ``timed_out``: a waiting request was
+    answered because the graceful-shutdown timeout is nearly over (rather than refused on arrival)."""
+
+    def __init__(self, message: str, timed_out: bool = False):
+        super().__init__(message)
+        self.timed_out = timed_out
 
 
 class DeadlineExceeded(Exception):
@@ -214,7 +219,7 @@ class MicroBatcher:
         for job in list(self._pending):
             if not job.future.done():
                 job.abandoned = True
-                job.future.set_exception(Draining("shutdown timeout"))
+                job.future.set_exception(Draining("shutdown timeout", timed_out=True))
                 n += 1
         return n
 

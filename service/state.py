@@ -200,8 +200,7 @@ class ServiceState:
                                 f"{exc.retry_after} s", headers={"Retry-After": str(exc.retry_after)}) from None
         except Draining as exc:
             self.metrics.rejected.labels(outfit.name, "draining").inc()
-            why = ("the request did not finish within the shutdown timeout" if str(exc) == "shutdown timeout"
-                   else "not accepting new work")
+            why = "the request did not finish within the shutdown timeout" if exc.timed_out else "not accepting new work"
             raise ApiError(503, f"shutting down: {why}; retry on another instance",
                            headers={"Retry-After": "1"}) from None
         except DeadlineExceeded:

@@ -96,15 +96,12 @@ def check_transforms(arr, batch: int, body: BodyInfo, field: str = "joint_transf
     return np.ascontiguousarray(t)
 
 
-_FIELD_RE = re.compile(r"^(?:poses\[(\d+)\]: )?([a-z_]+):")
-
-
-def _pose_field(prefix: str, message: str) -> str:
-    m = _FIELD_RE.match(message)
-    if not m:
-        return prefix
-    idx, name = m.groups()
+def _pose_field(prefix: str, exc: PoseError, index: int | None = None) -> str:
+    """The request field a :class:`PoseError` concerns: ``prefix`` (``pose`` or ``poses``), the item of a list of
+    poses, and the pose field (``pose.body_pose``, ``poses.2.betas``), from the error's own ``index`` and ``field``."""
+    idx = exc.index if index is None else index
     base = f"{prefix}.{idx}" if idx is not None else prefix
+    name = exc.field
     return f"{base}.{name}" if name in POSE_FIELDS or name in ("poses", "trans") else base
 
 
@@ -116,8 +113,8 @@ def check_pose_for_body(pose: SMPLXPose, body: BodyInfo, field: str) -> None:
         try:
             check_pose_fields(pose if i is None else pose[i], body.pose_inputs, body.name, body.num_betas)
         except PoseError as exc:
-            msg = str(exc) if i is None else f"poses[{i}]: {exc}"
-            raise ApiError(422, f"{field}: {exc}" if i is None else msg, field=_pose_field(field, msg)) from None
+            msg = f"{field}: {exc}" if i is None else f"poses[{i}]: {exc}"
+            raise ApiError(422, msg, field=_pose_field(field, exc, i)) from None
 
 
 def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool) -> SMPLXPose:
@@ -126,7 +123,7 @@ def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool) -> SMPLXPos
         pose = parse_pose_batch(obj, body_joints=body.body_joints) if many else \
             parse_pose(obj, body_joints=body.body_joints)
     except PoseError as exc:
-        raise ApiError(422, f"{field}: {exc}", field=_pose_field(field, str(exc))) from None
+        raise ApiError(422, f"{field}: {exc}", field=_pose_field(field, exc)) from None
     check_batch(pose.batch_size, limits, field)
     check_pose_for_body(pose, body, field)
     return pose

@@ -95,3 +95,21 @@ def test_every_command_has_plain_help():
         assert "<bool>" not in res.output, cmd
         opts = re.findall(r"^\s+(-[-\w]+)", res.output, re.M)
         assert "--help" in opts and (len(opts) > 1 or not cmd), (cmd, res.output)
+
+
+def test_pose_errors_carry_their_field_and_item():
+    """Callers read PoseError's field and index, never its wording (the service's 422 field comes from them)."""
+    from closet.model.body.pose import PoseError, parse_pose, parse_pose_batch
+    from closet.service.validation import _pose_field
+
+    with pytest.raises(PoseError) as ei:
+        parse_pose({"body_pose": [1.0, 2.0]})
+    assert ei.value.field == "body_pose" and ei.value.index is None and ei.value.code == "invalid_pose"
+    assert _pose_field("pose", ei.value) == "pose.body_pose"
+    with pytest.raises(PoseError) as ei:
+        parse_pose_batch([{}, {"betas": "not numbers"}])
+    assert ei.value.field == "betas" and ei.value.index == 1
+    assert _pose_field("poses", ei.value) == "poses.1.betas"
+    with pytest.raises(PoseError) as ei:
+        parse_pose({"wings": [0.0]})
+    assert ei.value.field is None and _pose_field("pose", ei.value) == "pose"

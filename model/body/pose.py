@@ -57,7 +57,16 @@ FACE_FIELDS: tuple[str, ...] = ("jaw_pose", "leye_pose", "reye_pose")
 
 
 class PoseError(ValueError):
-    """A pose that cannot be used; the message names the field and the problem."""
+    """A pose that cannot be used. The message says what is wrong; ``field`` is the pose field it concerns (None
+    where it concerns the whole pose) and ``index`` the item of a list of poses; ``code`` is ``invalid_pose``.
+    Callers read the attributes, never the wording."""
+
+    code = "invalid_pose"
+
+    def __init__(self, message: str, field: str | None = None, index: int | None = None):
+        super().__init__(message)
+        self.field = field
+        self.index = index
 
 
 def check_pose_fields(pose: SMPLXPose, accepted: tuple[str, ...] | list[str] | set[str], body_name: str,
@@ -75,13 +84,13 @@ def check_pose_fields(pose: SMPLXPose, accepted: tuple[str, ...] | list[str] | s
     for name in FACE_FIELDS:
         if name not in accepted and np.any(getattr(pose, name) != 0):
             raise PoseError(f"{name}: body {body_name!r} has no jaw or eye joints, so a nonzero {name} cannot be "
-                            "applied; omit it or send zeros (SMPL-X bodies take it)")
+                            "applied; omit it or send zeros (SMPL-X bodies take it)", field=name)
     if pose.betas.shape[1] > num_betas:
         what = "has no shape parameters" if num_betas == 0 else f"takes at most {num_betas}"
-        raise PoseError(f"betas: {pose.betas.shape[1]} given; body {body_name!r} {what}")
+        raise PoseError(f"betas: {pose.betas.shape[1]} given; body {body_name!r} {what}", field="betas")
     if pose.expression.shape[1] > num_expression:
         what = "has no expression parameters" if num_expression == 0 else f"takes at most {num_expression}"
-        raise PoseError(f"expression: {pose.expression.shape[1]} given; body {body_name!r} {what}")
+        raise PoseError(f"expression: {pose.expression.shape[1]} given; body {body_name!r} {what}", field="expression")
 
 
 @dataclass
@@ -124,15 +133,15 @@ def _to_float32(name: str, value) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64)
     except OverflowError:  # a Python int beyond float64 (hundreds of digits)
-        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)") from None
+        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)", field=name) from None
     except (TypeError, ValueError):  # numpy's message quotes the offending value: not echoed
-        raise PoseError(f"{name}: not an array of numbers") from None
+        raise PoseError(f"{name}: not an array of numbers", field=name) from None
     if arr.dtype == object:
-        raise PoseError(f"{name}: ragged or non-numeric array")
+        raise PoseError(f"{name}: ragged or non-numeric array", field=name)
     with np.errstate(over="ignore"):
         out = arr.astype(np.float32)
     if not np.isfinite(out).all():  # checked after the cast: float64 beyond float32 range becomes inf
-        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)")
+        raise PoseError(f"{name}: contains NaN or infinite values (after conversion to float32)", field=name)
     return out
 
 
@@ -153,17 +162,17 @@ def parse_pose(params: dict, batch_size: int | None = None, body_joints: int = 2
         if poses.ndim == 1:
             poses = poses[None]
         if poses.ndim != 2 or poses.shape[1] not in (156, 165):
-            raise PoseError(f"poses: expected (B,165) SMPL-X or (B,156) SMPL-H layout, got {poses.shape}")
+            raise PoseError(f"poses: expected (B,165) SMPL-X or (B,156) SMPL-H layout, got {poses.shape}", field="poses")
         slices = dict(AMASS_SLICES)
         if poses.shape[1] == 156:  # SMPL-H: no jaw/eyes
             slices = {"global_orient": (0, 3), "body_pose": (3, 66), "left_hand_pose": (66, 111), "right_hand_pose": (111, 156)}
         for k, (a, b) in slices.items():
             if k in params:
-                raise PoseError(f"{k}: given both directly and inside 'poses'")
+                raise PoseError(f"{k}: given both directly and inside 'poses'", field=k)
             params[k] = poses[:, a:b]
     if "trans" in params:
         if "transl" in params:
-            raise PoseError("give 'transl' or 'trans', not both")
+            raise PoseError("give 'transl' or 'trans', not both", field="trans")
         params["transl"] = params.pop("trans")
     unknown = sorted(set(params) - set(POSE_FIELDS))
     if unknown:
@@ -179,7 +188,7 @@ def parse_pose(params: dict, batch_size: int | None = None, body_joints: int = 2
             if arr.ndim == 1:
                 arr = arr[None]
             if arr.ndim != 2:
-                raise PoseError(f"{name}: expected (S,) or (B,S), got shape {arr.shape}")
+                raise PoseError(f"{name}: expected (S,) or (B,S), got shape {arr.shape}", field=name)
         else:
             n = 3 * count
             if arr.ndim >= 1 and arr.shape[-1] == 3 and arr.ndim >= 2 and arr.shape[-2] == count and count > 1:
@@ -188,7 +197,7 @@ def parse_pose(params: dict, batch_size: int | None = None, body_joints: int = 2
                 arr = arr[None]
             if arr.ndim != 2 or arr.shape[1] != n:
                 want = f"[{n}]" if count == 1 else f"[{n}] or [{count}][3]"
-                raise PoseError(f"{name}: expected {want} (optionally batched), got shape {list(np.shape(params[name]))}")
+                raise PoseError(f"{name}: expected {want} (optionally batched), got shape {list(np.shape(params[name]))}", field=name)
             arr = arr.reshape(arr.shape[0], count, 3) if count > 1 else arr
         arrays[name] = arr
 
@@ -226,11 +235,11 @@ def parse_pose_batch(items, body_joints: int = 21) -> SMPLXPose:
         try:
             parts.append(parse_pose(item, body_joints=body_joints))
         except PoseError as exc:
-            raise PoseError(f"poses[{i}]: {exc}") from None
+            raise PoseError(f"poses[{i}]: {exc}", field=exc.field, index=i) from None
     for name in ("betas", "expression"):
         widths = {getattr(p, name).shape[1] for p in parts} - {0}
         if len(widths) > 1:
-            raise PoseError(f"poses disagree on the length of {name}: {sorted(widths)}")
+            raise PoseError(f"poses disagree on the length of {name}: {sorted(widths)}", field=name)
     return concat_poses(parts)
 
 
