@@ -25,6 +25,8 @@ def animate(
                                               "files, y for --y-up files, vertex sequences and DeepMimic clips)."),
     floor: bool = typer.Option(False, "--floor", help="Move the outputs along the up axis so that the first frame's "
                                                       "lowest body vertex is on the ground plane (height 0)."),
+    labels: bool = typer.Option(False, "--labels", help="Per-point labels, 0 body and 1 garment, in the npz, glb, "
+                                                        "usd and ply outputs (docs/animation.md, Labels)."),
     mesh: bool = typer.Option(False, "--mesh", help="Also a Poisson mesh per frame (needs open3d)."),
     workers: int = typer.Option(1, help="Worker processes (each loads the bundle once)."),
     executor: str = typer.Option("local", help="local (processes on this machine) or ray."),
@@ -77,7 +79,7 @@ def animate(
     opts = AnimateOptions(num_points=num_points, formats=tuple(dict.fromkeys(format)), mesh=mesh, workers=workers,
                           executor=executor, address=address, max_abs_coordinate=max_extent_m,
                           max_fit_residual_m=max_fit_residual_m, threads=threads,
-                          up=up.lower() if up else None, floor=floor)
+                          up=up.lower() if up else None, floor=floor, labels=labels)
     bar = None
     if progress:  # tqdm only when a bar is shown (the serving image runs jobs without it)
         from tqdm.auto import tqdm

@@ -141,6 +141,7 @@ class Bundle:
         self._pool = None  # decode workers (threads calling the single-threaded decode session)
         self._lock = threading.Lock()  # session creation and replacement (warm-up and requests run in threads)
         self._template = None
+        self._labels: np.ndarray | None = None
         self._recovery: JointRecovery | None = None
 
     # ---- graphs --------------------------------------------------------------------------------
@@ -308,6 +309,24 @@ class Bundle:
             except PlyError as exc:
                 raise BundleError(str(exc)) from None
         return self._template
+
+    def point_labels(self, num_points: int | None = None) -> np.ndarray:
+        """Labels ``(n,)`` uint8 of the points :meth:`clothe` returns for ``num_points`` (1 garment, 0 body):
+        :func:`closet.model.ops.labels.point_labels` of their template points on the rest body. Each point's
+        label depends on its template point alone, so the labels are computed once, as far as asked for."""
+        idx = self.point_index(num_points)
+        with self._lock:
+            have = 0 if self._labels is None else len(self._labels)
+            if have < len(idx):
+                from ..model.ops.labels import point_labels
+
+                tp = self.template()[0]
+                if len(tp) != self.max_points:
+                    raise BundleError(f"{self.path}: template.ply has {len(tp)} points, the bundle bakes "
+                                      f"{self.max_points} query points")
+                more = point_labels(tp[have : len(idx)], self.rest_vertices, self.faces)
+                self._labels = more if self._labels is None else np.concatenate([self._labels, more])
+            return self._labels[idx]
 
     def describe(self) -> dict:
         m = self.manifest

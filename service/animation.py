@@ -32,7 +32,9 @@ seconds, scene frame ``t`` and USD time code ``t`` in every output (docs/animati
 * ``sequence.usd``: one time-sampled ``UsdGeomPoints`` (points, normals, widths, ids), with the stage's
   up axis, metres per unit and time codes per second (needs ``usd-core``, the ``usd`` extra);
 * ``ply/`` per-frame PLY point clouds, and with ``mesh`` per-frame Poisson meshes in ``mesh/``;
-* ``sequence.json``: what each output holds, its axes, units and frame timing.
+* ``sequence.json``: what each output holds, its axes, units and frame timing;
+* with ``labels``, per-point labels (0 body, 1 garment; :meth:`Bundle.point_labels`) in the npz, GLB, USD and
+  per-frame PLY outputs, and their meaning in ``sequence.json``.
 
 Local workers are processes that each load the bundle once; the Ray executor runs the same worker as a
 Ray actor per worker, which writes its frames to the output folder and returns their paths.
@@ -51,10 +53,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..export.bundle import Bundle, load_bundle
+from ..export.bundle import Bundle, BundleError, load_bundle
 from ..model.body.pose import SMPLXPose, check_pose_fields
 from ..model.body.sequence import lerp_frames, load_amass, resample_times
+from ..model.extras import install_hint
 from ..model.ops.axes import UP_AXES, UP_INDEX, axes_description, check_up, convert_up
+from ..model.ops.labels import GARMENT_THRESHOLD_M, LABEL_NAMES
 from .codecs import encode_npz, encode_ply_points, glb_container
 
 FORMATS = ("npz", "pc2", "glb", "usd", "ply")
@@ -297,11 +301,14 @@ class AnimateOptions:
     threads: int = 0  #: onnxruntime threads per worker (0: the cores shared evenly between the workers)
     up: str | None = None  #: the outputs' up axis, "y" or "z" (None: the input's own, ``MotionInput.up``)
     floor: bool = False  #: move the outputs so the first frame's lowest body vertex is on the ground plane
+    labels: bool = False  #: per-point labels (0 body, 1 garment; ``Bundle.point_labels``) in the outputs
 
     def fingerprint_fields(self) -> dict:
         d = asdict(self)
         for k in ("workers", "executor", "address", "threads"):
             d.pop(k)
+        if not d["labels"]:  # a run without labels keeps the fingerprint it had before labels existed
+            d.pop("labels")
         d["formats"] = sorted(d["formats"])
         return d
 
@@ -363,6 +370,17 @@ def placement(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> Plac
         v0 = convert_up(first_body(bundle, motion), "y", up)
         off[UP_INDEX[up]] = 0.0 - float(v0[:, UP_INDEX[up]].min())  # 0.0 - x: no -0.0 when already on the floor
     return Placement(up, tuple(np.float32(off).tolist()), bool(opts.floor))
+
+
+def run_labels(bundle: Bundle, opts: AnimateOptions) -> np.ndarray | None:
+    """The run's per-point labels ``(num_points,)`` uint8 (``Bundle.point_labels``), or None without
+    ``opts.labels``."""
+    if not opts.labels:
+        return None
+    try:
+        return bundle.point_labels(opts.num_points)
+    except BundleError as exc:
+        raise AnimationError(f"labels: {exc}", field="labels", code="invalid_option") from None
 
 
 def run_fingerprint(bundle: Bundle, motion: MotionInput, opts: AnimateOptions) -> str:
@@ -457,7 +475,7 @@ def _run_parallel(bundle: Bundle, motion: MotionInput, todo: list[int], out: Pat
         try:
             import ray
         except ImportError as exc:
-            raise AnimationError(f"--executor ray needs the ray extra (pip install 'closet[ray]'): {exc}") from None
+            raise AnimationError(f"--executor ray needs the ray extra ({install_hint('ray')}): {exc}") from None
         started = False
         if not ray.is_initialized():
             ray.init(address=opts.address, num_cpus=None if opts.address else cores, include_dashboard=False,
@@ -520,13 +538,14 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
         try:
             import pxr  # noqa: F401
         except ImportError as exc:
-            raise AnimationError(f"the usd format needs usd-core (pip install 'closet[usd]'): {exc}", field="format",
+            raise AnimationError(f"the usd format needs usd-core ({install_hint('usd')}): {exc}", field="format",
                                  code="missing_extra") from None
     if opts.mesh:
         from . import meshing
 
         if not meshing.available():
             raise AnimationError("--mesh needs Poisson reconstruction (open3d), which is not available here")
+    labels = run_labels(bundle, opts)  # before any frame: a bundle that cannot give them fails at once
     fp = run_fingerprint(bundle, motion, opts)
     T = motion.num_frames
     st = read_state(out)
@@ -566,7 +585,7 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
     frames = load_frames(out, T)  # every frame file read once for the outputs and the statistics
     place = placement(bundle, motion, opts)
     st.placement = place.describe()
-    st.outputs = assemble(out, motion, opts, frames, place)
+    st.outputs = assemble(out, motion, opts, frames, place, labels)
     st.stats = {**sequence_stats(out, T, motion.fps, frames), "compute_seconds_this_run": round(seconds, 3),
                 "frames_this_run": len(todo)}
     st.done = True
@@ -600,7 +619,7 @@ def decode_pc2(blob: bytes) -> np.ndarray:
 
 
 def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float, extras: dict | None = None,
-                        name: str = "clothed") -> bytes:
+                        name: str = "clothed", labels: np.ndarray | None = None) -> bytes:
     """An animated glTF 2.0 point cloud, one object whose size is linear in frames.
 
     ``points``/``normals (T,M,3)`` in glTF's axes (+Y up, metres). One node holds one ``POINTS`` mesh: frame
@@ -609,7 +628,9 @@ def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float, ext
     seconds (``STEP``) sets weight 1 on target ``t-1`` and 0 on the others. The ``T x (T-1)`` weights are a
     sparse accessor (zeros plus ``T-1`` ones), so nothing in the file grows faster than the frames. The frame
     rate, frame count and axes are in ``scenes[0].extras`` (``closet_fps``, ``closet_frames``, ...), which
-    Blender's importer keeps as scene properties."""
+    Blender's importer keeps as scene properties. ``labels (M,)`` (0 body, 1 garment) become the base
+    geometry's custom attribute ``_LABEL``: unsigned bytes, one per point, each in its own 4 bytes (glTF
+    aligns every vertex attribute element to 4 bytes), not morphed."""
     p = np.ascontiguousarray(points, "<f4")
     n = np.ascontiguousarray(normals, "<f4")
     T = len(p)
@@ -634,6 +655,13 @@ def encode_animated_glb(points: np.ndarray, normals: np.ndarray, fps: float, ext
         return len(accessors) - 1
 
     prim = {"attributes": {"POSITION": vec3(p[0], True), "NORMAL": vec3(n[0], False)}, "mode": 0}
+    if labels is not None:
+        lab = np.zeros((len(p[0]), 4), np.uint8)
+        lab[:, 0] = np.asarray(labels, np.uint8)
+        v = view(lab, 34962)
+        views[v]["byteStride"] = 4
+        accessors.append({"bufferView": v, "componentType": 5121, "count": int(len(lab)), "type": "SCALAR"})
+        prim["attributes"]["_LABEL"] = len(accessors) - 1
     mesh: dict = {"name": name, "primitives": [prim]}
     gltf: dict = {"asset": {"version": "2.0", "generator": "closet"}, "scene": 0,
                   "scenes": [{"nodes": [0], "extras": {"closet_fps": float(fps), "closet_frames": T, **(extras or {})}}],
@@ -672,10 +700,11 @@ def write_usd(path: Path, points: np.ndarray, normals: np.ndarray, fps: float, u
               labels: np.ndarray | None = None, name: str = "clothed") -> None:
     """``(T,M,3)`` points and normals (output world, metres) as a USD stage: one ``UsdGeomPoints`` at
     ``/<name>`` with ``points`` and ``normals`` sampled at time codes ``0 .. T-1``, constant ``widths``
-    (``width`` each) and ``ids`` (point ``i`` is the same surface sample in every frame), optionally a
-    constant ``primvars:label`` (uniform per point); the stage's ``upAxis``, ``metersPerUnit`` (1),
-    ``timeCodesPerSecond`` and ``framesPerSecond`` (``fps``), and its start and end time codes. Written to
-    a temporary file and renamed (readers see all or nothing). ``.usd``, binary crate."""
+    (``width`` each) and ``ids`` (point ``i`` is the same surface sample in every frame), optionally
+    ``primvars:label`` (``labels``: an int per point, vertex interpolation, not time-sampled); the stage's
+    ``upAxis``, ``metersPerUnit`` (1), ``timeCodesPerSecond`` and ``framesPerSecond`` (``fps``), and its start
+    and end time codes. Written to a temporary file and renamed (readers see all or nothing). ``.usd``, binary
+    crate."""
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     T, M = points.shape[:2]
@@ -709,10 +738,12 @@ def write_usd(path: Path, points: np.ndarray, normals: np.ndarray, fps: float, u
 
 
 def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict | None = None,
-             place: Placement | None = None) -> dict[str, str]:
+             place: Placement | None = None, labels: np.ndarray | None = None) -> dict[str, str]:
     """Write the sequence outputs of a finished run from its frame files (or ``frames`` from
     :func:`load_frames`) in the output world ``place`` (default: the input's own axes, no floor), and
-    ``sequence.json`` describing them; returns ``{format: relative path}``."""
+    ``sequence.json`` describing them; returns ``{format: relative path}``. ``labels (M,)`` uint8 (0 body,
+    1 garment; ``Bundle.point_labels``) go into every point output: ``labels`` in the npz, ``_LABEL`` in the
+    GLB, ``primvars:label`` in the USD, a ``label`` property in the per-frame PLY files."""
     T = motion.num_frames
     frames = frames if frames is not None else load_frames(out, T, ("points", "normals"))
     place = place or Placement(check_up(opts.up or motion.up))
@@ -724,14 +755,27 @@ def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict 
               "frame_time": "frame t is at t / fps seconds, scene frame t, USD time code t"}
     manifest: dict = {"name": motion.name, "points": int(pts.shape[1]), **world, **timing,
                       "input": {"kind": motion.kind, "up": motion.up}, "outputs": {}}
+    if labels is not None:
+        labels = np.asarray(labels, np.uint8)
+        if labels.shape != (pts.shape[1],):
+            raise AnimationError(f"labels must be ({pts.shape[1]},), got {labels.shape}", field="labels",
+                                 code="invalid_option")
+        manifest["labels"] = {"values": {str(k): v for k, v in LABEL_NAMES.items()},
+                              "counts": {v: int((labels == k).sum()) for k, v in LABEL_NAMES.items()},
+                              "threshold_m": GARMENT_THRESHOLD_M,
+                              "rule": "garment where the point's rest-space template point lies farther than "
+                                      "threshold_m from the rest body's surface, else body"}
     times = (np.arange(T) / fps).astype(np.float32)
     if "npz" in opts.formats:
-        atomic_write(out / "sequence.npz", encode_npz({"points": pts, "normals": nrm, "fps": np.float32(fps),
-                                                        "times": times, "up": np.array(place.up),
-                                                        "offset": np.asarray(place.offset, np.float32)}))
+        arrays = {"points": pts, "normals": nrm, "fps": np.float32(fps), "times": times, "up": np.array(place.up),
+                  "offset": np.asarray(place.offset, np.float32)}
+        if labels is not None:
+            arrays["labels"] = labels
+        atomic_write(out / "sequence.npz", encode_npz(arrays))
         outputs["npz"] = "sequence.npz"
         manifest["outputs"]["npz"] = {"file": "sequence.npz", "axes": world["axes"],
-                                      "arrays": "points, normals (T,M,3); fps; times (T,) s; up; offset (3,) m"}
+                                      "arrays": "points, normals (T,M,3); fps; times (T,) s; up; offset (3,) m"
+                                                + ("; labels (M,) uint8" if labels is not None else "")}
     if "pc2" in opts.formats:
         atomic_write(out / "sequence.pc2", encode_pc2(pts, fps, start_frame=0.0))
         atomic_write(out / "sequence_base.ply", encode_ply_points(pts[0], nrm[0]))
@@ -742,23 +786,30 @@ def assemble(out: Path, motion: MotionInput, opts: AnimateOptions, frames: dict 
     if "glb" in opts.formats:
         glb_extras = {"closet_up": "y", "closet_source_up": place.up, "closet_units": "metres"}
         atomic_write(out / "sequence.glb", encode_animated_glb(convert_up(pts, place.up, "y"),
-                                                               convert_up(nrm, place.up, "y"), fps, glb_extras))
+                                                               convert_up(nrm, place.up, "y"), fps, glb_extras,
+                                                               labels=labels))
         outputs["glb"] = "sequence.glb"
         manifest["outputs"]["glb"] = {"file": "sequence.glb", "axes": axes_description("y") + " (glTF's axes; a "
                                       "Z-up importer such as Blender's turns them into the output world)",
                                       "fps": fps, "layout": "one node, one morph target per frame, stepped weights"}
+        if labels is not None:
+            manifest["outputs"]["glb"]["labels"] = "_LABEL: unsigned byte per point (byte stride 4), base geometry"
     if "usd" in opts.formats:
         width = point_width(pts[0])
-        write_usd(out / "sequence.usd", pts, nrm, fps, place.up, width)
+        write_usd(out / "sequence.usd", pts, nrm, fps, place.up, width, labels=labels)
         outputs["usd"] = "sequence.usd"
         manifest["outputs"]["usd"] = {"file": "sequence.usd", "prim": "/clothed", "axes": world["axes"],
                                       "time_codes_per_second": fps, "start_time_code": 0, "end_time_code": T - 1,
                                       "width_m": width}
+        if labels is not None:
+            manifest["outputs"]["usd"]["labels"] = "primvars:label: int[], vertex interpolation, not time-sampled"
     if "ply" in opts.formats:
         for t in range(T):
-            atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t]))
+            atomic_write(out / "ply" / f"{t:06d}.ply", encode_ply_points(pts[t], nrm[t], labels))
         outputs["ply"] = "ply/"
         manifest["outputs"]["ply"] = {"file": "ply/", "axes": world["axes"]}
+        if labels is not None:
+            manifest["outputs"]["ply"]["labels"] = "vertex property label (uchar)"
     if opts.mesh:
         outputs["mesh"] = "mesh/"
         manifest["outputs"]["mesh"] = {"file": "mesh/", "axes": world["axes"]}
@@ -819,7 +870,7 @@ def render_preview(out: str | Path, path: str | Path, size: tuple[int, int] = (3
         try:
             import imageio.v2 as imageio
         except ImportError as exc:
-            raise AnimationError(f".mp4 previews need the animate extra (pip install 'closet[animate]'): {exc}") from None
+            raise AnimationError(f".mp4 previews need the animate extra ({install_hint('animate')}): {exc}") from None
         w = imageio.get_writer(str(tmp), fps=st.fps, codec="libx264", quality=7, macro_block_size=8,
                                ffmpeg_log_level="error")
         try:

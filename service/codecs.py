@@ -221,8 +221,8 @@ def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def encode_ply_points(points: np.ndarray, normals: np.ndarray | None) -> bytes:
-    return write_ply_points(None, points, normals)
+def encode_ply_points(points: np.ndarray, normals: np.ndarray | None, labels: np.ndarray | None = None) -> bytes:
+    return write_ply_points(None, points, normals, labels)
 
 
 #: decimals of coordinates in JSON outputs: micrometres

@@ -115,7 +115,7 @@ def _atomic_write_json(path: Path, obj: dict) -> None:
 @dataclass
 class Job:
     """One job as stored in ``job.json``. ``options``: ``fps`` (None: the file's own rate), ``num_points``,
-    ``formats`` (in the requested order), ``mesh``, ``z_up``, ``up`` (None: the input's own), ``floor``; ``input``: ``kind`` (pose | vertices),
+    ``formats`` (in the requested order), ``mesh``, ``z_up``, ``up`` (None: the input's own), ``floor``, ``labels``; ``input``: ``kind`` (pose | vertices),
     ``media_type``, ``file``, ``bytes``, ``sha256``, ``frames`` (as uploaded) and ``fps`` (the file's rate, or
     None)."""
 
@@ -633,6 +633,8 @@ class JobRunner:
             cmd += ["--up", str(o["up"])]
         if o.get("floor"):
             cmd.append("--floor")
+        if o.get("labels"):
+            cmd.append("--labels")
         return cmd
 
     async def _worker(self) -> None:

@@ -36,6 +36,7 @@ class JobOptions(BaseModel):
     up: Literal["y", "z"] | None = Field(None, description="up axis of the outputs (null: the input's own: z for Z-up "
                                                            "AMASS files, y otherwise)")
     floor: bool = Field(False, description="the outputs moved so the first frame's lowest body vertex is at height 0")
+    labels: bool = Field(False, description="per-point labels (0 body, 1 garment) in the npz, glb, usd and ply outputs")
 
 
 class JobInput(BaseModel):
@@ -211,6 +212,9 @@ def make_router(settings) -> APIRouter:
         floor: bool = Query(False, description="move the outputs along the up axis so that the first frame's lowest "
                                                "body vertex is at height 0 (the ground plane)"),
         mesh: bool = Query(False, description="also a Poisson mesh per frame (needs the mesh extra)"),
+        labels: bool = Query(False, description="per-point labels, 0 body and 1 garment, in the npz (labels), glb "
+                                                "(_LABEL), usd (primvars:label) and ply (label) outputs; "
+                                                "docs/animation.md"),
         state: ServiceState = Depends(get_state),
     ) -> dict:
         runner = _runner(state)
@@ -250,7 +254,7 @@ def make_router(settings) -> APIRouter:
                            field="content-type")
         check_declared_length(request, limit)
         options = {"fps": float(fps) or None, "num_points": int(n), "formats": fmts, "mesh": bool(mesh),
-                   "z_up": bool(z_up), "up": up, "floor": bool(floor)}
+                   "z_up": bool(z_up), "up": up, "floor": bool(floor), "labels": bool(labels)}
         runner.reserve_slot()
         try:
             job = await runner.submit(request.stream(), container, media, outfit, options, limit)

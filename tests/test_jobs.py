@@ -153,7 +153,7 @@ def test_pose_job_matches_direct_run(http, bundle, motions, tmp_path):
     doc = _accepted(_post(http, motions["short"], format="npz,pc2"))
     assert doc["frames_total"] == 8 and doc["fps"] == 30.0 and doc["outfit"] == OUTFIT
     assert doc["options"] == {"fps": 30.0, "num_points": POINTS, "formats": ["npz", "pc2"], "mesh": False, "z_up": True,
-                              "up": None, "floor": False}
+                              "up": None, "floor": False, "labels": False}
     assert doc["input"]["kind"] == "pose" and doc["input"]["frames"] == 8
     done = _wait(http, doc["id"])
     assert done["state"] == "done", done
@@ -178,11 +178,16 @@ def test_pose_job_matches_direct_run(http, bundle, motions, tmp_path):
     meta = http.get(done["results"]["manifest"]).json()
     assert meta["up"] == "z" and meta["frames"] == 8 and meta["outputs"]["pc2"]["base"] == "sequence_base.ply"
     assert _error(http.get(done["results"]["npz"].replace("npz", "glb")), 404)["field"] == "format"
-    # the caller's axes and the floor: up=y&floor=true gives the same bytes as the direct run with them
-    yf = _wait(http, _accepted(_post(http, motions["short"], format="npz", up="y", floor="true"))["id"])
-    assert yf["state"] == "done" and (yf["options"]["up"], yf["options"]["floor"]) == ("y", True), yf
-    ref_yf = _direct(bundle, motions["short"], tmp_path / "ref_yf", up="y", floor=True)
-    assert http.get(yf["results"]["npz"]).content == (ref_yf / "sequence.npz").read_bytes()
+    # the caller's axes, the floor and labels: up=y&floor=true&labels=true gives the same bytes as the direct run
+    yf = _wait(http, _accepted(_post(http, motions["short"], format="npz", up="y", floor="true", labels="true"))["id"])
+    assert yf["state"] == "done" and (yf["options"]["up"], yf["options"]["floor"], yf["options"]["labels"]) == \
+        ("y", True, True), yf
+    ref_yf = _direct(bundle, motions["short"], tmp_path / "ref_yf", up="y", floor=True, labels=True)
+    blob = http.get(yf["results"]["npz"]).content
+    assert blob == (ref_yf / "sequence.npz").read_bytes()
+    with np.load(io.BytesIO(blob)) as z:
+        np.testing.assert_array_equal(z["labels"], bundle.point_labels(POINTS))
+    assert http.get(yf["results"]["manifest"]).json()["labels"]["values"] == {"0": "body", "1": "garment"}
     listed = http.get("/v1/jobs", params={"state": "done"}).json()["jobs"]
     assert doc["id"] in [j["id"] for j in listed]
 
