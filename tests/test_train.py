@@ -271,6 +271,12 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     free = cfgs["stage_term_skin_free"]  # a freer table: a higher rate, a weaker pull towards the body
     assert free.loss.lambda_skin == 0.1 and free.lr_skin == 0.1
     assert dataclasses.replace(free, loss=skin.loss, lr_skin=skin.lr_skin, out_dir=skin.out_dir) == skin
+    # the learned-skinning product run continues the freer-table variant as the product run continues stage+term
+    prod_skin = cfgs["product_skin"]
+    assert prod_skin.init_from.endswith(f"{free.out_dir}/epoch_{free.epochs:04d}.pt")
+    assert dataclasses.replace(prod_skin, init_from=cfgs["product"].init_from, out_dir=cfgs["product"].out_dir,
+                               network_overrides=cfgs["product"].network_overrides, lr_skin=cfgs["product"].lr_skin,
+                               loss=cfgs["product"].loss) == cfgs["product"]
     # the product run continues the stage+term variant from its last epoch, every 2nd frame, a decaying tail
     prod = cfgs["product"]
     assert prod.init_from.endswith(f"{term.out_dir}/epoch_{term.epochs:04d}.pt")
