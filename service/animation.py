@@ -47,6 +47,7 @@ import json
 import os
 import struct
 import time
+import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -144,7 +145,10 @@ def _vertex_motion(name: str, v, fps_file: float | None, fps: float | None, bund
         raise AnimationError(f"{name}: {err}")
     src = fps_file or fps
     if src is None:
-        raise AnimationError(f"{name}: a vertex sequence has no frame rate; pass fps (or store 'fps' in the .npz)")
+        raise AnimationError(f"{name}: a vertex sequence has no frame rate; pass fps (or store 'fps' in the .npz)",
+                             field="fps")
+    if not (float(src) > 0 and np.isfinite(float(src))):
+        raise AnimationError(f"{name}: the frame rate must be a positive number, got {src}", field="fps")
     out_fps = float(src)
     if fps is not None and abs(fps - src) > 1e-6 * src:
         i0, i1, w = resample_times(len(v32), src, fps)
@@ -173,7 +177,7 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
         try:
             v = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
-            raise AnimationError(f"{name}: not a readable .npy ({exc})") from None
+            raise AnimationError(f"{name}: not a readable .npy ({exc})", code="unreadable_motion") from None
         m = _vertex_motion(name, v, None, fps, bundle, max_abs_coordinate)
     elif path.suffix == ".npz" and path.is_file():
         try:
@@ -182,8 +186,8 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
                 vkey = next((k for k in ("vertices", "verts", "body_vertices") if k in keys), None)
                 v = z[vkey] if vkey else None
                 fps_file = float(np.asarray(z["fps"], np.float64).reshape(-1)[0]) if vkey and "fps" in keys else None
-        except (ValueError, OSError, EOFError, TypeError, IndexError, AttributeError) as exc:
-            raise AnimationError(f"{name}: not a readable .npz ({exc})") from None
+        except (ValueError, OSError, EOFError, TypeError, IndexError, AttributeError, zipfile.BadZipFile) as exc:
+            raise AnimationError(f"{name}: not a readable .npz ({exc})", code="unreadable_motion") from None
         if v is not None:
             m = _vertex_motion(name, v, fps_file, fps, bundle, max_abs_coordinate)
         else:
@@ -191,8 +195,9 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
                 # the Z-up turn is exact about the body's rest pelvis (AMASS's convention for trans)
                 rest_root = bundle.manifest.get("canonical", {}).get("rest_root")
                 mo = load_amass(path, fps=fps, z_up=z_up, with_betas=bundle.body.num_betas > 0, pelvis=rest_root)
-            except ValueError as exc:
-                raise AnimationError(str(exc)) from None
+            except ValueError as exc:  # MotionError says what is at fault; other ValueErrors are the body's
+                raise AnimationError(str(exc), field=getattr(exc, "field", "body"),
+                                     code=getattr(exc, "code", "invalid_motion")) from None
             m = MotionInput(path.stem, mo.fps, pose=mo.pose, up="z" if z_up else "y")
     elif path.suffix in (".npy", ".npz"):
         raise FileNotFoundError(f"motion file not found: {path}")
@@ -216,7 +221,8 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
         except ValueError as exc:
             raise AnimationError(f"{name}: {exc}") from None
     if max_frames is not None and m.num_frames > max_frames:
-        raise AnimationError(f"{name}: {m.num_frames} frames at {m.fps:g} fps; at most {max_frames} are allowed")
+        raise AnimationError(f"{name}: {m.num_frames} frames at {m.fps:g} fps; at most {max_frames} are allowed",
+                             code="too_many_frames")
     return m
 
 

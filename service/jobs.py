@@ -268,20 +268,16 @@ def expected_frames(frames: int, file_fps: float | None, fps: float | None) -> i
 
 
 def _motion_error(exc: Exception, file_name: str) -> ApiError:
-    """An :class:`~closet.service.animation.AnimationError` from ``load_motion`` as the API's 4xx: the
-    message without the server's file name, the field ``fps`` when the frame rate is the problem."""
+    """An :class:`~closet.service.animation.AnimationError` from ``load_motion`` as the API's 4xx, with the
+    error's own ``field`` and ``code`` (400 for an unreadable upload, else 422) and its message without the
+    server's file name."""
     msg = str(exc)
     for prefix in (f"{file_name}: ", f"{Path(file_name).stem}: "):
         if msg.startswith(prefix):
             msg = msg[len(prefix):]
     msg = msg.replace(file_name, "the upload")
-    if "frame rate" in msg or msg.startswith("fps "):
-        return ApiError(422, f"fps: {msg}", field="fps", code="invalid_motion")
-    if "not a readable" in msg:
-        return ApiError(400, f"body: {msg}", field="body", code="unreadable_motion")
-    if "frames at" in msg and "are allowed" in msg:
-        return ApiError(422, f"body: {msg}", field="body", code="too_many_frames")
-    return ApiError(422, f"body: {msg}", field="body", code="invalid_motion")
+    field, code = getattr(exc, "field", "body"), getattr(exc, "code", "invalid_motion")
+    return ApiError(400 if code == "unreadable_motion" else 422, f"{field}: {msg}", field=field, code=code)
 
 
 # =====================================================================================================

@@ -314,3 +314,28 @@ def test_split_by_motion():
     assert tr == ["walk"] and te == ["run"]
     with pytest.raises(ValueError, match="moonwalk"):
         split_clips(names, test=["moonwalk"])
+
+
+def test_motion_errors_carry_field_and_code_to_the_jobs_api(tmp_path):
+    """load_amass's errors say what is at fault (field, code) and the jobs API answers with them, whatever the
+    wording: no frame rate -> 422 on fps; not a readable file -> 400 unreadable_motion."""
+    import numpy as np
+    import pytest
+
+    from closet.model.body.sequence import MotionError, load_amass
+    from closet.service.animation import AnimationError
+    from closet.service.jobs import _motion_error
+
+    no_rate = tmp_path / "clip.npz"
+    np.savez(no_rate, poses=np.zeros((3, 165), np.float32), trans=np.zeros((3, 3), np.float32))
+    with pytest.raises(MotionError) as ei:
+        load_amass(no_rate)
+    assert ei.value.field == "fps" and ei.value.code == "invalid_motion"
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(MotionError) as eb:
+        load_amass(broken)
+    assert eb.value.code == "unreadable_motion"
+    for exc, status, field, code in ((ei.value, 422, "fps", "invalid_motion"), (eb.value, 400, "body", "unreadable_motion")):
+        api = _motion_error(AnimationError(str(exc), field=exc.field, code=exc.code), "clip.npz")
+        assert (api.status, api.field, api.code) == (status, field, code)

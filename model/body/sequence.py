@@ -7,6 +7,7 @@ stack. Rotations are SMPL-X axis-angle; resampling slerps them (shortest path) a
 from __future__ import annotations
 
 import math
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,16 @@ class Motion:
         return (self.num_frames - 1) / self.fps
 
 
+class MotionError(ValueError):
+    """A motion file that cannot be used. ``field`` is what is at fault (``body``: the file's contents, ``fps``: its
+    frame rate) and ``code`` the kind (``unreadable_motion``: not a readable file; ``invalid_motion``: readable,
+    but not a motion this takes); callers read them, never the wording."""
+
+    def __init__(self, message: str, field: str = "body", code: str = "invalid_motion"):
+        super().__init__(message)
+        self.field, self.code = field, code
+
+
 def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Quaternion slerp ``(...,4)`` x ``(...,4)`` with weights ``(...,1)``, shortest path."""
     dot = (q0 * q1).sum(-1, keepdims=True)
@@ -64,7 +75,7 @@ def resampled_count(num_frames: int, src_fps: float, dst_fps: float) -> int:
     """How many frames ``dst_fps`` puts over the time span of ``num_frames`` frames at ``src_fps``: the first
     at time 0, the last at or before the source's last frame."""
     if not (src_fps > 0 and dst_fps > 0 and math.isfinite(src_fps) and math.isfinite(dst_fps)):
-        raise ValueError(f"frame rates must be positive, got {src_fps} -> {dst_fps}")
+        raise MotionError(f"frame rates must be positive, got {src_fps} -> {dst_fps}", field="fps")
     return int(math.floor((num_frames - 1) * dst_fps / src_fps + 1e-6)) + 1
 
 
@@ -153,10 +164,10 @@ def load_amass(
         raise FileNotFoundError(f"AMASS sequence not found: {path}")
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path.name}: not a readable .npz ({exc})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise MotionError(f"{path.name}: not a readable .npz ({exc})", code="unreadable_motion") from None
     if not hasattr(z, "files"):
-        raise ValueError(f"{path.name}: a bare .npy array, not an .npz with named pose fields")
+        raise MotionError(f"{path.name}: a bare .npy array, not an .npz with named pose fields")
     try:
         with z:
             data = {k: z[k] for k in z.files if k in AMASS_KEYS}
@@ -167,24 +178,24 @@ def load_amass(
                     break
             betas = np.asarray(z["betas"]) if with_betas and "betas" in z.files else None
     except (ValueError, OSError, TypeError, IndexError) as exc:  # object arrays (pickles), corrupt members
-        raise ValueError(f"{path.name}: unreadable field ({exc})") from None
+        raise MotionError(f"{path.name}: unreadable field ({exc})", code="unreadable_motion") from None
     if not data:
-        raise ValueError(f"{path.name}: no pose fields; expected 'poses' (T,165|156) + 'trans', or named SMPL-X fields")
+        raise MotionError(f"{path.name}: no pose fields; expected 'poses' (T,165|156) + 'trans', or named SMPL-X fields")
     for k in ("poses", "body_pose"):
         if k in data and np.ndim(data[k]) not in (2, 3):
-            raise ValueError(f"{path.name}: '{k}' must be a (T,...) sequence, got shape {list(np.shape(data[k]))}")
+            raise MotionError(f"{path.name}: '{k}' must be a (T,...) sequence, got shape {list(np.shape(data[k]))}")
     if betas is not None:
         data["betas"] = betas.reshape(1, -1) if betas.ndim == 1 else betas
     try:
         pose = parse_pose(data)
     except PoseError as exc:
-        raise ValueError(f"{path.name}: {exc}") from None
+        raise MotionError(f"{path.name}: {exc}") from None
     if rate is None:
         if fps is None:
-            raise ValueError(f"{path.name}: no mocap_frame_rate/mocap_framerate in the file; pass fps")
+            raise MotionError(f"{path.name}: no mocap_frame_rate/mocap_framerate in the file; pass fps", field="fps")
         rate = float(fps)
     if not (rate > 0 and math.isfinite(rate)):
-        raise ValueError(f"{path.name}: frame rate must be positive, got {rate}")
+        raise MotionError(f"{path.name}: frame rate must be positive, got {rate}", field="fps")
     if z_up:
         pose = _rotate_root(pose, up_rotation("z", "y"), pelvis)
     out_fps = rate
