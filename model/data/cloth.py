@@ -23,12 +23,12 @@ that frame's pose. There is no inertia: the target is the map pose -> shape. Per
    cloth pulled harder along the body slides. The bound applies anew every round, so over a substep more
    than ``friction`` times the push can be taken back: ``friction`` is the rule's coefficient, not a
    measured coefficient of the cloth, and its effect grows with ``iterations``. Without it, a trouser leg on a raised
-   or bent leg slides along it under gravity frame after frame: on ``getup_faceup`` (lying with the knees
-   up, then crouching) both legs slid out of their trouser legs (docs/results/skirt_study.md section 7).
+   or bent leg slides along it under gravity frame after frame, off the leg in a motion that lies with the
+   knees up (measured in docs/results/skirt_study.md).
    Tension releases the hold: a vertex with an edge longer than ``friction_release`` times its rest length
    (measured at the round's start) slides. Friction holds a vertex wherever it lies, also one caught on the
    wrong side of a limb, whose triangles then span the limb stretched to several times their size; the
-   release lets the cloth's own pull free it (section 8 of the same file).
+   release lets the cloth's own pull free it.
 
 A frame runs ``substeps`` substeps and then, while one substep still moves the 99th percentile of the free
 vertices by more than ``settle_tol``, more, up to ``max_substeps``: a quasi-static step moves cloth by at

@@ -6,7 +6,7 @@ the pose encoder ``F_p``, the learned garment code for the garment encoder ``F_g
 never changes, farthest point sampling, ball query and the 3-NN interpolation of the feature
 propagation are computed once, in :class:`TemplateIndex`, and held as buffers. At forward time the
 network only gathers with these constant indices, so it traces into TorchScript/ONNX with the indices
-baked in as constants (no FPS loop in the graph; see the project notes, geometry_inference.md §3).
+baked in as constants (no FPS loop in the graph).
 
 Index construction (deterministic, numpy float64 + ``scipy.spatial.cKDTree``):
 
