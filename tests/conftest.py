@@ -88,3 +88,19 @@ def _one_torch_thread():
     yield
     if torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+
+
+def gltf_validator() -> tuple[list[str], dict]:
+    """The command (and its environment) that runs the Khronos glTF validator on a file appended to it
+    (``bench/gltf_validate.js``), or a pytest skip where node or the npm package is not installed."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed (the Khronos validator is an npm package)")
+    root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True).stdout.strip()
+    if not (Path(root) / "gltf-validator").is_dir():
+        pytest.skip("npm package gltf-validator is not installed (npm install -g gltf-validator@2.0.0-dev.3.10)")
+    return [node, str(Path(__file__).resolve().parents[1] / "bench" / "gltf_validate.js")], {**os.environ, "NODE_PATH": root}

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import struct
 import subprocess
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import gltf_validator
 from test_service_http import service_bundle_dir
 
 from closet.export.bundle import load_bundle
@@ -248,15 +248,9 @@ def test_animated_glb_grows_linearly_with_frames():
 
 
 def test_glb_passes_the_khronos_validator(run_dir):
-    node = shutil.which("node")
-    if node is None:
-        pytest.skip("node is not installed (the Khronos validator is an npm package)")
-    root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True).stdout.strip()
-    if not (Path(root) / "gltf-validator").is_dir():
-        pytest.skip("npm package gltf-validator is not installed (npm install -g gltf-validator@2.0.0-dev.3.10)")
+    cmd, env = gltf_validator()
     _, out, _ = run_dir
-    r = subprocess.run([node, str(REPO / "bench" / "gltf_validate.js"), str(out / "sequence.glb")], capture_output=True,
-                       text=True, env={**os.environ, "NODE_PATH": root}, timeout=120)
+    r = subprocess.run(cmd + [str(out / "sequence.glb")], capture_output=True, text=True, env=env, timeout=120)
     report = json.loads(r.stdout)
     assert (report["errors"], report["warnings"], report["infos"]) == (0, 0, 0), report["messages"]
 

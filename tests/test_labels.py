@@ -6,13 +6,12 @@ Khronos validator, pxr); without labels the outputs are what they were."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import gltf_validator
 from test_animate import _amass, _gltf
 from test_service_http import service_bundle_dir
 
@@ -174,20 +173,14 @@ def test_labels_off_leave_the_outputs_unchanged(runs, bundle):
 
 
 def test_labelled_glb_passes_the_khronos_validator(runs, tmp_path):
-    node = shutil.which("node")
-    if node is None:
-        pytest.skip("node is not installed (the Khronos validator is an npm package)")
-    root = subprocess.run(["npm", "root", "-g"], capture_output=True, text=True).stdout.strip()
-    if not (Path(root) / "gltf-validator").is_dir():
-        pytest.skip("npm package gltf-validator is not installed (npm install -g gltf-validator@2.0.0-dev.3.10)")
+    cmd, env = gltf_validator()
     rng = np.random.default_rng(SEED)
     p = rng.normal(size=(4, 37, 3)).astype(np.float32)  # 37 points: labels whose count is not a multiple of 4
     path = tmp_path / "l.glb"
     path.write_bytes(encode_animated_glb(p, p / np.linalg.norm(p, axis=-1, keepdims=True), 30.0,
                                          labels=(rng.random(37) > 0.5).astype(np.uint8)))
     for f in (path, runs[1] / "lab" / "sequence.glb"):
-        r = subprocess.run([node, str(REPO / "bench" / "gltf_validate.js"), str(f)], capture_output=True, text=True,
-                           env={**os.environ, "NODE_PATH": root}, timeout=120)
+        r = subprocess.run(cmd + [str(f)], capture_output=True, text=True, env=env, timeout=120)
         report = json.loads(r.stdout)
         assert (report["errors"], report["warnings"], report["infos"], report["hints"]) == (0, 0, 0, 0), \
             (f, report["messages"])

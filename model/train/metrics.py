@@ -43,6 +43,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..ops.labels import surface_distance  # the one closest-point-on-a-mesh distance (trimesh)
+
 __all__ = ["CHAMFER_SCALE", "NORMAL_SCALE", "OUTLIER_DISTANCE", "nearest", "chamfer_pop", "summarize", "evaluate_frames",
            "template_coverage", "surface_distance", "garment_thickness", "mesh_distance", "COVERAGE_DISTANCES"]
 
@@ -196,16 +198,6 @@ def template_coverage(template_pts: np.ndarray, ref_pts: np.ndarray, ref_labels:
         out[f"far_{round(dist * 100)}cm"] = float((d_r2t[garment] > dist).mean())
     out["far_2cm_skin"] = float((d_r2t[~garment] > 0.02).mean()) if (~garment).any() else float("nan")
     return out
-
-
-def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Distance ``(N,)`` of each point to a triangle mesh's surface (closest point on any triangle; trimesh)."""
-    import trimesh
-
-    P = _as_points(points, "points")
-    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-    _, dist, _ = trimesh.proximity.closest_point(mesh, P)
-    return np.asarray(dist, np.float64)
 
 
 def garment_thickness(pred_pts: np.ndarray, gt_pts: np.ndarray, gt_labels: np.ndarray, garment_vertices: np.ndarray,
