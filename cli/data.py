@@ -232,10 +232,11 @@ def motion(
     import numpy as np
 
     from closet.model.body.sequence import loop_motion, save_amass
-    from closet.model.data.motions import DEEPMIMIC_CLIPS, load_deepmimic
+    from closet.model.data.motions import DEEPMIMIC_CLIPS, SUPINE_CLIPS, load_deepmimic
 
-    if clip not in DEEPMIMIC_CLIPS:
-        raise typer.BadParameter(f"unknown clip {clip!r}; known: {', '.join(DEEPMIMIC_CLIPS)}", param_hint="CLIP")
+    known = (*DEEPMIMIC_CLIPS, *SUPINE_CLIPS)
+    if clip not in known:
+        raise typer.BadParameter(f"unknown clip {clip!r}; known: {', '.join(known)}", param_hint="CLIP")
     m = load_deepmimic(clip, fps=fps)
     if seconds is not None:
         if not m.loop:

@@ -17,6 +17,7 @@ from closet.model.data.motions import (  # noqa: E402
     DEEPMIMIC_CLIPS,
     DEFAULT_TEST_CLIPS,
     POSE_LIMITS,
+    SUPINE_CLIPS,
     deepmimic_skeleton,
     list_clips,
     load_amass,
@@ -26,6 +27,7 @@ from closet.model.data.motions import (  # noqa: E402
     retarget_deepmimic,
     sample_poses,
     split_clips,
+    supine,
 )
 
 # native frame counts and rates of the clips in pybullet 3.2.7
@@ -55,16 +57,16 @@ def _dm_frame(values: dict[int, float] | None = None) -> np.ndarray:
 
 
 # ---- DeepMimic clips ---------------------------------------------------------------------------
-def test_list_clips_has_all_20():
+def test_list_clips_has_all_20_and_the_supine_ones():
     names = list_clips()
-    assert len(names) == 20 and names == list(DEEPMIMIC_CLIPS)
+    assert len(names) == 22 and names == list(DEEPMIMIC_CLIPS) + list(SUPINE_CLIPS)
     assert {"walk", "run", "dance_a", "cartwheel", "getup_faceup"} <= set(names)
     assert sum(n.startswith("walker/") for n in names) == 5
 
 
 def test_all_clips_load_finite_and_plausible():
     total_native = 0
-    for name in list_clips():
+    for name in DEEPMIMIC_CLIPS:
         m = load_deepmimic(name)  # 30 fps
         p = m.pose
         T = p.batch_size
@@ -83,6 +85,25 @@ def test_all_clips_load_finite_and_plausible():
             assert (native.num_frames, native.fps) == NATIVE[name]
         assert abs(native.duration - m.duration) < 1.0 / 30 + 1e-6
     assert total_native == 1810
+
+
+def test_supine_clips_lie_face_up_with_the_mocap_joint_angles():
+    for name, src_name in SUPINE_CLIPS.items():
+        m, src = load_deepmimic(name), load_deepmimic(src_name)
+        T = m.num_frames
+        assert m.name == name and 30 <= T <= src.num_frames and not m.loop
+        R = Rotation.from_rotvec(m.pose.global_orient.astype(np.float64)).as_matrix()
+        Rs = Rotation.from_rotvec(src.pose.global_orient[:T].astype(np.float64)).as_matrix()
+        assert (Rs[:, 1, 2] < -0.7).all() and (R[:, 1, 2] > 0.7).all()  # source face down, derived face up
+        # one rigid turn for the whole clip: 180 degrees about a horizontal axis through the first root
+        flip = R @ np.swapaxes(Rs, 1, 2)
+        np.testing.assert_allclose(flip, np.broadcast_to(flip[0], flip.shape), atol=1e-5)
+        assert abs(np.trace(flip[0]) + 1.0) < 1e-5 and abs(flip[0][1, 1] + 1.0) < 1e-5
+        np.testing.assert_allclose(m.pose.transl - m.pose.transl[0],
+                                   (src.pose.transl[:T] - src.pose.transl[0]) @ flip[0].T, atol=1e-5)
+        np.testing.assert_array_equal(m.pose.body_pose, src.pose.body_pose[:T])
+    with pytest.raises(ValueError, match="face down"):
+        supine(load_deepmimic("walk").pose)
 
 
 def test_skeleton_from_urdf():

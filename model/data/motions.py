@@ -42,6 +42,8 @@ __all__ = [
     "Motion",
     "DEEPMIMIC_CLIPS",
     "DEFAULT_TEST_CLIPS",
+    "SUPINE_CLIPS",
+    "supine",
     "DM_TO_SMPLX",
     "POSE_LIMITS",
     "deepmimic_dir",
@@ -62,6 +64,9 @@ DEEPMIMIC_CLIPS: tuple[str, ...] = (
     "kick", "punch", "roll", "run", "spin", "spinkick", "walk",
     "walker/0walk_forward", "walker/turn_left0", "walker/turn_left1", "walker/turn_right0", "walker/turn_right1",
 )
+#: face-up clips derived from face-down ones (:func:`supine`): no DeepMimic clip outside the test set holds a
+#: body lying on its back, so without them the model meets a face-up body only in the test motion getup_faceup
+SUPINE_CLIPS: dict[str, str] = {"supine/getup_facedown": "getup_facedown", "supine/crawl": "crawl"}
 #: the default held-out motions: a dance, a walk-like clip, a kick and a get-up
 DEFAULT_TEST_CLIPS: tuple[str, ...] = ("dance_b", "walker/turn_right1", "spinkick", "getup_faceup")
 
@@ -138,8 +143,10 @@ def _clip_path(name: str) -> Path:
 
 
 def list_clips() -> list[str]:
-    """Names of the 20 DeepMimic humanoid clips found in the installed ``pybullet`` package."""
-    return [n for n in DEEPMIMIC_CLIPS if _clip_path(n).is_file()]
+    """The 20 DeepMimic humanoid clips found in the installed ``pybullet`` package, then the face-up clips
+    derived from them (:data:`SUPINE_CLIPS`)."""
+    found = [n for n in DEEPMIMIC_CLIPS if _clip_path(n).is_file()]
+    return found + [n for n, src in SUPINE_CLIPS.items() if src in found]
 
 
 @dataclass(frozen=True)
@@ -308,8 +315,8 @@ def load_deepmimic(
     """Load and retarget one DeepMimic humanoid clip.
 
     Args:
-        name_or_path: a name from :func:`list_clips` (``"walk"``, ``"walker/turn_left0"``, ...) or the path
-            of a DeepMimic humanoid JSON ``.txt`` file.
+        name_or_path: a name from :func:`list_clips` (``"walk"``, ``"walker/turn_left0"``,
+            ``"supine/crawl"``, ...) or the path of a DeepMimic humanoid JSON ``.txt`` file.
         fps: resample to this rate (slerp rotations, lerp translation); None keeps the clip's own rate
             (16 to 60 frames/s).
         scale: multiplies the root translation (the retarget itself is unitless); pass
@@ -321,6 +328,9 @@ def load_deepmimic(
         ValueError: unknown clip name (the message lists the known ones) or malformed file.
     """
     key = str(name_or_path)
+    if key in SUPINE_CLIPS:
+        src = load_deepmimic(SUPINE_CLIPS[key], fps=fps, scale=scale, align_heading=align_heading)
+        return Motion(name=key, fps=src.fps, pose=supine(src.pose), loop=False)
     if key in DEEPMIMIC_CLIPS:
         path, name = _clip_path(key), key
         if not path.is_file():  # pragma: no cover - a broken pybullet install
@@ -340,6 +350,42 @@ def load_deepmimic(
     if fps is not None and abs(fps - native) > 1e-6 * native:
         pose, out_fps = resample(pose, native, fps), float(fps)
     return Motion(name=name, fps=out_fps, pose=pose, loop=loop)
+
+
+def supine(pose: SMPLXPose, max_front_up: float = -0.7) -> SMPLXPose:
+    """The face-down prefix of a clip turned onto its back: a face-up clip with the same joint angles.
+
+    The frames kept run from the first to the last before the body's front (the root's +Z) first rises above
+    ``max_front_up`` (its world up component; -1 is face down), so the clip ends before the body gets up. The
+    whole prefix turns by 180 degrees about the horizontal line through the first frame's root along its
+    spine (the root's +Y projected onto the floor): the front then faces up, the root keeps its height, and
+    gravity acts on the garment from the other side, as on a body lying on its back. The joint angles stay
+    those of the mocap.
+
+    Args:
+        pose: ``T`` frames; the first must lie face down (front up component below ``max_front_up``).
+        max_front_up: the face-down bound on the front's up component.
+    Returns:
+        the flipped prefix, ``T' <= T`` frames.
+    Raises:
+        ValueError: the first frame does not lie face down, or its spine is vertical.
+    """
+    R = _aa_to_mat(pose.global_orient.astype(np.float64))
+    front_up = R[:, 1, 2]
+    if not front_up[0] < max_front_up:
+        raise ValueError(f"the clip's first frame does not lie face down (front up component {front_up[0]:.2f})")
+    above = np.flatnonzero(front_up >= max_front_up)
+    n = int(above[0]) if above.size else len(front_up)
+    axis = R[0, :, 1].copy()
+    axis[1] = 0.0
+    if np.linalg.norm(axis) < 1e-3:
+        raise ValueError("the clip's first frame has a vertical spine: no lying axis to turn about")
+    flip = _aa_to_mat(np.pi * axis / np.linalg.norm(axis))
+    t = pose.transl[:n].astype(np.float64)
+    out = pose[:n]
+    out.global_orient = _mat_to_aa(flip[None] @ R[:n]).astype(np.float32)
+    out.transl = ((t - t[0]) @ flip.T + t[0]).astype(np.float32)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------
