@@ -1,9 +1,11 @@
-"""Binary little-endian PLY point clouds (x y z [nx ny nz] float32, optionally a ``label`` uchar): scans given to ``closet fit-outfit``,
-the bundle's ``template.ply`` and the service's PLY output. Plain functions over numpy arrays; no mesh
-library needed."""
+"""PLY point clouds: scans given to ``closet fit-outfit``, the bundle's ``template.ply`` and the service's PLY
+output. Reading goes through trimesh's PLY loader (ASCII and binary of either byte order, any numeric
+property type, point clouds and meshes); writing is binary little-endian x y z [nx ny nz] float32 with an
+optional ``label`` uchar, the layout the service streams."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -13,51 +15,60 @@ class PlyError(ValueError):
     """A PLY file this reader cannot take: the message says why."""
 
 
-#: the PLY property types these functions read and write, as little-endian numpy types
-_TYPES = {"float": "<f4", "float32": "<f4", "uchar": "u1", "uint8": "u1"}
+def _load(path: str | Path):
+    """The trimesh geometry of a PLY file (a ``PointCloud`` or a ``Trimesh``, never processed or merged)."""
+    import trimesh
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise PlyError(f"{path}: cannot read the file ({exc.strerror or exc})") from exc
+    if not data.startswith(b"ply"):
+        raise PlyError(f"{path}: not a PLY file (no 'ply' magic)")
+    try:
+        geom = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    except Exception as exc:  # trimesh raises ValueError, KeyError, IndexError... on malformed files
+        raise PlyError(f"{path}: malformed PLY ({type(exc).__name__}: {exc})") from exc
+    if not hasattr(geom, "vertices"):
+        raise PlyError(f"{path}: no vertex element")
+    return geom
 
 
-def _read_vertices(path: str | Path) -> np.ndarray:
-    """The vertex element of a binary little-endian PLY whose properties are ``float`` or ``uchar``: a
-    structured array with one field per property."""
-    with open(path, "rb") as fh:
-        header = []
-        while True:
-            line = fh.readline()
-            if not line:
-                raise PlyError(f"{path}: truncated PLY header")
-            header.append(line.decode("ascii").strip())
-            if header[-1] == "end_header":
-                break
-        if "format binary_little_endian 1.0" not in header:
-            raise PlyError(f"{path}: not a binary little-endian PLY")
-        n = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
-        props = [h.split()[1:3] for h in header if h.startswith("property ")]
-        if any(t not in _TYPES for t, _ in props):
-            raise PlyError(f"{path}: vertex properties must be float or uchar, got {[t for t, _ in props]}")
-        dtype = np.dtype([(name, _TYPES[t]) for t, name in props])
-        raw = fh.read()
-    if len(raw) != n * dtype.itemsize:
-        raise PlyError(f"{path}: expected {n} vertices of {dtype.itemsize} bytes, found {len(raw)} bytes")
-    return np.frombuffer(raw, dtype=dtype, count=n)
+def _read_vertices(path: str | Path) -> tuple[dict[str, np.ndarray], object]:
+    """The vertex element of a PLY file, one array per property, and its geometry."""
+    geom = _load(path)
+    raw = geom.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if isinstance(raw, np.ndarray) and raw.dtype.names:  # binary: one structured array
+        return {k: raw[k] for k in raw.dtype.names}, geom
+    if isinstance(raw, dict) and raw:  # ASCII: one (N, 1) array per scalar property
+        return {k: np.asarray(a).reshape(len(a), -1)[:, 0] for k, a in raw.items()}, geom
+    raise PlyError(f"{path}: no vertex element")
 
 
 def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a binary little-endian PLY point cloud (x y z [nx ny nz] float32) as written by ``write_ply_points``
-    (a ``label`` property is skipped: :func:`read_ply_labels`)."""
-    v = _read_vertices(path)
-    names = v.dtype.names
-    if not {"x", "y", "z"} <= set(names):
+    """Read the points ``(N,3)`` and normals ``(N,3)`` float32 of a PLY point cloud or mesh.
+
+    Normals are the ``nx ny nz`` vertex properties; a mesh without them gets its area-weighted vertex normals
+    (a scanner's triangulated output); a bare point cloud has None. Other properties (``label``,
+    colours) are skipped: :func:`read_ply_labels`."""
+    v, geom = _read_vertices(path)
+    names = set(v)
+    if not {"x", "y", "z"} <= names:
         raise PlyError(f"{path}: no x y z vertex properties")
     pts = np.stack([v[c] for c in "xyz"], 1).astype(np.float32)
-    nrm = np.stack([v[c] for c in ("nx", "ny", "nz")], 1).astype(np.float32) if "nx" in names else None
+    if {"nx", "ny", "nz"} <= names:
+        nrm = np.stack([v[c] for c in ("nx", "ny", "nz")], 1).astype(np.float32)
+    elif len(getattr(geom, "faces", ())) > 0:
+        nrm = np.asarray(geom.vertex_normals, np.float32)
+    else:
+        nrm = None
     return np.ascontiguousarray(pts), (None if nrm is None else np.ascontiguousarray(nrm))
 
 
 def read_ply_labels(path: str | Path) -> np.ndarray | None:
     """The ``label`` vertex property ``(N,)`` uint8 of a PLY written by ``write_ply_points`` (None without one)."""
-    v = _read_vertices(path)
-    return np.array(v["label"], np.uint8) if "label" in v.dtype.names else None
+    v, _ = _read_vertices(path)
+    return np.array(v["label"], np.uint8) if "label" in v else None
 
 
 def write_ply_points(path_or_file, points: np.ndarray, normals: np.ndarray | None = None,
