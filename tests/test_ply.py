@@ -47,8 +47,9 @@ def test_big_endian_doubles(tmp_path):
     assert read_ply_labels(tmp_path / "b.ply") is None
 
 
-def test_mesh_without_normals_gets_area_weighted_vertex_normals(tmp_path):
-    # a closed tetrahedron, outward-wound faces; vertex normals computed here from the cross products
+def test_mesh_without_normals_gets_angle_weighted_vertex_normals(tmp_path):
+    # a closed tetrahedron, outward-wound faces; vertex normals computed here: unit face normals weighted by
+    # each face's corner angle at the vertex
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     head = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
@@ -58,8 +59,11 @@ def test_mesh_without_normals_gets_area_weighted_vertex_normals(tmp_path):
     pts, nrm = read_ply_points(tmp_path / "m.ply")
     want = np.zeros((4, 3))
     for tri in f:
-        cross = np.cross(v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]])  # length = 2 x area: area-weighted
-        want[tri] += cross
+        cross = np.cross(v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]])
+        for k in range(3):
+            a, b = v[tri[(k + 1) % 3]] - v[tri[k]], v[tri[(k + 2) % 3]] - v[tri[k]]
+            angle = np.arccos(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+            want[tri[k]] += angle * cross / np.linalg.norm(cross)
     want /= np.linalg.norm(want, axis=1, keepdims=True)
     np.testing.assert_allclose(pts, v, atol=0)
     np.testing.assert_allclose(nrm, want, atol=1e-6)

@@ -48,7 +48,7 @@ def _read_vertices(path: str | Path) -> tuple[dict[str, np.ndarray], object]:
 def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Read the points ``(N,3)`` and normals ``(N,3)`` float32 of a PLY point cloud or mesh.
 
-    Normals are the ``nx ny nz`` vertex properties; a mesh without them gets its area-weighted vertex normals
+    Normals are the ``nx ny nz`` vertex properties; a mesh without them gets its vertex normals (trimesh's, angle-weighted)
     (a scanner's triangulated output); a bare point cloud has None. Other properties (``label``,
     colours) are skipped: :func:`read_ply_labels`."""
     v, geom = _read_vertices(path)
