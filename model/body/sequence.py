@@ -1,6 +1,6 @@
 """Motion sequences as SMPL-X parameters: the :class:`Motion` holder, resampling, and AMASS-style files.
 
-numpy + scipy only (no torch), so the animation service reads and resamples uploads without the training
+numpy only (no torch, no scipy), so the animation service reads and resamples uploads without the training
 stack. Rotations are SMPL-X axis-angle; resampling slerps them (shortest path) and lerps everything else.
 """
 
@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..ops.axes import up_rotation
 from .pose import FACE_FIELDS, PoseError, SMPLXPose, parse_pose
@@ -54,6 +53,50 @@ class MotionError(ValueError):
     def __init__(self, message: str, field: str = "body", code: str = "invalid_motion"):
         super().__init__(message)
         self.field, self.code = field, code
+
+
+# Rotations in numpy, (x, y, z, w) quaternions: scipy.spatial.transform.Rotation's formulas (its from_rotvec,
+# from_quat, from_matrix for orthogonal matrices, composition and as_rotvec), so the serving image needs no
+# scipy; tests/test_docker_files.py checks the results against scipy's.
+def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    angle = np.sqrt((v * v).sum(-1, keepdims=True))
+    a2 = angle * angle
+    small = angle <= 1e-3
+    scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(angle / 2) / np.where(small, 1.0, angle))
+    return np.concatenate([v * scale, np.cos(angle / 2)], -1)
+
+
+def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
+    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
+    x, y, z, w = np.moveaxis(q, -1, 0)  # the canonical sign: w > 0, else the first nonzero of x, y, z positive
+    flip = (w < 0) | ((w == 0) & ((x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))))
+    q = np.where(flip[..., None], -q, q)
+    angle = 2 * np.arctan2(np.sqrt((q[..., :3] ** 2).sum(-1, keepdims=True)), q[..., 3:])
+    a2 = angle * angle
+    small = angle <= 1e-3
+    scale = np.where(small, 2 + a2 / 12 + 7 * a2 * a2 / 2880, angle / np.where(small, 1.0, np.sin(angle / 2)))
+    return scale * q[..., :3]
+
+
+def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """An orthogonal ``(3,3)`` rotation matrix as a unit quaternion."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], tr]))
+    q = np.empty(4)
+    if i == 3:
+        q[:] = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 1 + tr
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q[i], q[j], q[k], q[3] = 1 - tr + 2 * m[i, i], m[j, i] + m[i, j], m[k, i] + m[i, k], m[k, j] - m[j, k]
+    return q / np.sqrt((q * q).sum())
+
+
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The composition ``p * q`` (``q`` first), broadcast over ``(..., 4)``."""
+    c = np.cross(p[..., :3], q[..., :3])
+    xyz = p[..., 3:] * q[..., :3] + q[..., 3:] * p[..., :3] + c
+    w = p[..., 3] * q[..., 3] - p[..., 0] * q[..., 0] - p[..., 1] * q[..., 1] - p[..., 2] * q[..., 2]
+    return np.concatenate([xyz, w[..., None]], -1)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -111,9 +154,9 @@ def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
             out[k] = np.zeros((n,) + v.shape[1:], np.float32)
         elif k in ROTATION_FIELDS:
             shp = v.shape
-            q = Rotation.from_rotvec(v.astype(np.float64).reshape(-1, 3)).as_quat().reshape(T, -1, 4)
+            q = _quat_from_rotvec(v.astype(np.float64).reshape(-1, 3)).reshape(T, -1, 4)
             qi = _slerp(q[i0], q[i1], w[:, None, None])
-            out[k] = Rotation.from_quat(qi.reshape(-1, 4)).as_rotvec().reshape((n,) + shp[1:]).astype(np.float32)
+            out[k] = _rotvec_from_quat(qi.reshape(-1, 4)).reshape((n,) + shp[1:]).astype(np.float32)
         else:
             out[k] = lerp_frames(v, i0, i1, w).astype(np.float32)
     return SMPLXPose(**out)
@@ -121,8 +164,8 @@ def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
 
 def _rotate_root(pose: SMPLXPose, R: np.ndarray, pelvis: np.ndarray | None) -> SMPLXPose:
     """Turn the whole sequence by ``R`` about the world origin (or exactly about ``pelvis``)."""
-    go = Rotation.from_matrix(R) * Rotation.from_rotvec(pose.global_orient.astype(np.float64))
-    pose.global_orient = go.as_rotvec().astype(np.float32)
+    go = _quat_mul(_quat_from_matrix(np.asarray(R, np.float64)), _quat_from_rotvec(pose.global_orient.astype(np.float64)))
+    pose.global_orient = _rotvec_from_quat(go).astype(np.float32)
     t = pose.transl.astype(np.float64)
     if pelvis is not None:
         p = np.asarray(pelvis, np.float64).reshape(3)
