@@ -71,11 +71,18 @@ def animate(
             b = bundles[names.index(outfit)] if outfit else bundles[0]
     except (BundleError, FileNotFoundError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--bundle") from None
+
+    def fail(message: str):  # one line on stderr, exit status 2
+        typer.echo(f"closet animate: {' '.join(str(message).split())}", err=True)
+        return typer.Exit(2)
+
     try:
         m = load_motion(motion, b, fps=fps or None, z_up=not y_up, max_frames=max_frames,
                         max_abs_coordinate=max_extent_m)
     except (AnimationError, FileNotFoundError) as exc:
-        raise typer.BadParameter(str(exc), param_hint="MOTION") from None
+        raise fail(exc) from None
+    except MemoryError:
+        raise fail(f"{motion}: the motion does not fit in memory") from None
     opts = AnimateOptions(num_points=num_points, formats=tuple(dict.fromkeys(format)), mesh=mesh, workers=workers,
                           executor=executor, address=address, max_abs_coordinate=max_extent_m,
                           max_fit_residual_m=max_fit_residual_m, threads=threads,
@@ -96,8 +103,11 @@ def animate(
     except AnimationError as exc:
         if bar is not None:
             bar.close()
-        typer.echo(f"closet animate: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise fail(exc) from None
+    except OSError as exc:  # an unwritable or full --out
+        if bar is not None:
+            bar.close()
+        raise fail(f"cannot write {exc.filename or out}: {exc.strerror or exc}") from None
     if bar is not None:
         bar.close()
     summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "outputs": st.outputs,
@@ -106,8 +116,7 @@ def animate(
         try:
             summary["preview"] = str(render_preview(out, preview, view=preview_view))
         except AnimationError as exc:
-            typer.echo(f"closet animate: {exc}", err=True)
-            raise typer.Exit(2) from None
+            raise fail(exc) from None
     typer.echo(json.dumps(summary, indent=1))
 
 

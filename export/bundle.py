@@ -138,6 +138,9 @@ class Bundle:
         self.threads = threads
         self.spinning = spinning
         self._sessions: dict = {}
+        self._bindings: dict = {}  # (thread, session) -> its onnxruntime IOBinding (decode writes into the result)
+        self._arange = np.arange(self.max_points, dtype=np.int64)  # point_index(n) is a view of its first n
+        self._arange.flags.writeable = False
         self._pool = None  # decode workers (threads calling the single-threaded decode session)
         self._lock = threading.Lock()  # session creation and replacement (warm-up and requests run in threads)
         self._template = None
@@ -149,7 +152,7 @@ class Bundle:
         """Set the onnxruntime session options; sessions are re-created on their next use."""
         with self._lock:
             if (threads, spinning) != (self.threads, self.spinning):
-                self.threads, self.spinning, self._sessions = threads, spinning, {}
+                self.threads, self.spinning, self._sessions, self._bindings = threads, spinning, {}, {}
                 if self._pool is not None:
                     self._pool.shutdown(wait=False)
                     self._pool = None
@@ -176,6 +179,9 @@ class Bundle:
                     opts.intra_op_num_threads = self.threads
                 if self.spinning is not None:  # busy-waiting worker threads: faster alone, slower on shared cores
                     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
+                if self.spinning is not False:  # spinning threads stop when a run ends: the body's and encoder's
+                    # pools do not spin on the cores the decode chunks run on next (results do not change)
+                    opts.add_session_config_entry("session.force_spinning_stop", "1")
                 self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
                                                              providers=["CPUExecutionProvider"])
             return self._sessions[graph]
@@ -219,10 +225,11 @@ class Bundle:
         return lbs_residual(vertices, self.rest_vertices, self.weights, joint_transforms)
 
     def point_index(self, num_points: int | None) -> np.ndarray:
+        """``arange(n)`` int64 (a read-only view, made once per bundle)."""
         n = self.max_points if num_points is None else int(num_points)
         if not 1 <= n <= self.max_points:
             raise ValueError(f"num_points must be in [1, {self.max_points}], got {n}")
-        return np.arange(n, dtype=np.int64)
+        return self._arange[:n]
 
     @property
     def network_digest(self) -> str:
@@ -270,14 +277,19 @@ class Bundle:
         """The per-point half (format 3) at ``point_index (n,)``: points, normals ``(B,n,3)``.
 
         The points are cut into chunks of at most ``chunk`` rows (``chunk // B`` points of each of the
-        ``B`` poses) and at least :attr:`decode_workers` chunks, which run side by side on a
-        single-threaded session: a chunk's activations stay in its core's caches, and every op of the
-        graph runs in parallel, where one multi-threaded run parallelises only inside its large ops.
+        ``B`` poses) and at least :attr:`decode_workers` chunks, which run side by side (the calling thread
+        and ``decode_workers - 1`` pool threads) on a single-threaded session: a chunk's activations stay in
+        its core's caches, and every op of the graph runs in parallel, where one multi-threaded run
+        parallelises only inside its large ops. With one pose, each chunk's graph writes its points into the
+        result itself (IOBinding: no per-chunk output arrays, no copy).
         ``session``: another onnxruntime session of a graph with the decode signature (e.g. a quantised
         copy); default the bundle's own."""
         if chunk < 1:
             raise ValueError(f"chunk must be at least 1, got {chunk}")
-        B, n = vertex_features.shape[0], point_index.shape[0]
+        feats = np.ascontiguousarray(vertex_features, np.float32)
+        root = np.ascontiguousarray(root, np.float32)
+        point_index = np.ascontiguousarray(point_index, np.int64)
+        B, n = feats.shape[0], point_index.shape[0]
         pts, nrm = np.empty((B, n, 3), np.float32), np.empty((B, n, 3), np.float32)
         sess = session if session is not None else self.session("decode")
         workers = self.decode_workers
@@ -285,8 +297,18 @@ class Bundle:
         step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
 
         def run(i: int) -> None:
-            feed = {"vertex_features": vertex_features, "root": root, "point_index": point_index[i : i + step]}
-            pts[:, i : i + step], nrm[:, i : i + step] = sess.run(["points", "normals"], feed)
+            j = min(n, i + step)
+            if B == 1:  # a chunk's rows are contiguous in the result: the graph writes them there (no copy)
+                io = self._binding(sess)
+                io.bind_cpu_input("vertex_features", feats)
+                io.bind_cpu_input("root", root)
+                io.bind_cpu_input("point_index", point_index[i:j])
+                for name, out in (("points", pts), ("normals", nrm)):
+                    io.bind_output(name, "cpu", 0, np.float32, (1, j - i, 3), out[:, i:j].ctypes.data)
+                sess.run_with_iobinding(io)
+                return
+            feed = {"vertex_features": feats, "root": root, "point_index": point_index[i:j]}
+            pts[:, i:j], nrm[:, i:j] = sess.run(["points", "normals"], feed)
 
         starts = range(0, n, step)
         if workers == 1 or len(starts) == 1:
@@ -296,10 +318,34 @@ class Bundle:
             if self._pool is None:
                 with self._lock:
                     if self._pool is None:
-                        self._pool = ThreadPoolExecutor(workers, thread_name_prefix=f"decode-{self.name}")
-            for f in [self._pool.submit(run, i) for i in starts]:
-                f.result()
+                        self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix=f"decode-{self.name}")
+            # the calling thread decodes beside workers - 1 pool threads instead of waiting idle: each takes
+            # the next chunk until none is left
+            todo, take = iter(starts), threading.Lock()
+
+            def drain() -> None:
+                while True:
+                    with take:
+                        i = next(todo, None)
+                    if i is None:
+                        return
+                    run(i)
+
+            futures = [self._pool.submit(drain) for _ in range(min(workers, len(starts)) - 1)]
+            try:
+                drain()
+            finally:
+                for f in futures:
+                    f.result()
         return pts, nrm
+
+    def _binding(self, sess):
+        """This thread's IOBinding of ``sess`` (an IOBinding is not shared between concurrent runs)."""
+        key = (threading.get_ident(), id(sess))
+        hit = self._bindings.get(key)
+        if hit is None or hit[0] is not sess:
+            hit = self._bindings[key] = (sess, sess.io_binding())
+        return hit[1]
 
     def template(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The garment template in rest space: points ``(M,3)``, normals ``(M,3)``."""

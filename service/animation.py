@@ -48,6 +48,7 @@ import os
 import struct
 import time
 import zipfile
+import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -105,6 +106,22 @@ class MotionInput:
 
     def frame(self, t: int) -> SMPLXPose | np.ndarray:
         return self.pose[t] if self.pose is not None else self.vertices[t : t + 1]
+
+
+#: the frame rates a motion file may have and an output may ask for (frames per second)
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+#: keys a pose file's frame rate is read from, in the loader's order (``load_amass``)
+RATE_KEYS = ("mocap_frame_rate", "mocap_framerate", "fps")
+
+
+def check_rate(value, field: str = "fps", what: str = "fps") -> float:
+    """``value`` as a frame rate: a finite number in [:data:`MIN_FPS`, :data:`MAX_FPS`], else
+    :class:`AnimationError` (``field``)."""
+    v = float(value)
+    if not (np.isfinite(v) and MIN_FPS <= v <= MAX_FPS):
+        raise AnimationError(f"{what} must be a number of frames per second in [{MIN_FPS:g}, {MAX_FPS:g}], got {v:.6g}",
+                             field=field)
+    return v
 
 
 #: how far a motion may travel from the origin (float32 keeps 0.1 mm resolution up to about 1 km)
@@ -169,8 +186,8 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
     Raises:
         AnimationError (a ValueError) naming the file and the problem; FileNotFoundError for a missing file.
     """
-    if fps is not None and not (np.isfinite(fps) and fps > 0):
-        raise AnimationError(f"fps must be a positive number, got {fps}", field="fps")
+    if fps is not None:
+        check_rate(fps, "fps")
     path = Path(source)
     name = path.name
     if path.suffix == ".npy" and path.is_file():
@@ -185,9 +202,13 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
                 keys = set(z.files)
                 vkey = next((k for k in ("vertices", "verts", "body_vertices") if k in keys), None)
                 v = z[vkey] if vkey else None
-                fps_file = float(np.asarray(z["fps"], np.float64).reshape(-1)[0]) if vkey and "fps" in keys else None
-        except (ValueError, OSError, EOFError, TypeError, IndexError, AttributeError, zipfile.BadZipFile) as exc:
+                rate_key = next((k for k in (("fps",) if vkey else RATE_KEYS) if k in keys), None)
+                fps_file = float(np.asarray(z[rate_key], np.float64).reshape(-1)[0]) if rate_key else None
+        except (ValueError, OSError, EOFError, TypeError, IndexError, AttributeError, zipfile.BadZipFile,
+                zlib.error) as exc:
             raise AnimationError(f"{name}: not a readable .npz ({exc})", code="unreadable_motion") from None
+        if fps_file is not None:  # the rate the loader will use: one finite number in range, never overflowing
+            check_rate(fps_file, "fps", f"{name}: the file's frame rate ({rate_key})")
         if v is not None:
             m = _vertex_motion(name, v, fps_file, fps, bundle, max_abs_coordinate)
         else:
@@ -198,6 +219,8 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
             except ValueError as exc:  # MotionError says what is at fault; other ValueErrors are the body's
                 raise AnimationError(str(exc), field=getattr(exc, "field", "body"),
                                      code=getattr(exc, "code", "invalid_motion")) from None
+            except (zipfile.BadZipFile, zlib.error, EOFError, OverflowError) as exc:  # a corrupt member
+                raise AnimationError(f"{name}: not a readable .npz ({exc})", code="unreadable_motion") from None
             m = MotionInput(path.stem, mo.fps, pose=mo.pose, up="z" if z_up else "y")
     elif path.suffix in (".npy", ".npz"):
         raise FileNotFoundError(f"motion file not found: {path}")

@@ -15,7 +15,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic.json_schema import models_json_schema
 
 from ..export.bundle import package_version
-from . import logredact, routes_jobs, routes_ops, routes_v1, routes_v2
+from . import logredact, routes_jobs, routes_ops, routes_stream, routes_v1, routes_v2
 from .errors import GuardMiddleware, install_error_handlers
 from .metrics import MetricsMiddleware
 from .schemas import EXTRA_SCHEMAS
@@ -64,17 +64,22 @@ def create_app(settings: Settings | None = None, *, bundles: list | None = None)
         try:
             yield
         finally:
+            state.begin_drain()
+            await app.state.closet_streams.close_all()  # open pose streams end first (close code 1001)
             await state.shutdown()
 
     app = FastAPI(title="CloSET service", version=package_version(), description=DESCRIPTION, openapi_tags=TAGS,
                   lifespan=lifespan, docs_url=None, redoc_url=None)
     app.state.closet = state
+    app.state.closet_streams = routes_stream.StreamHub()
     install_error_handlers(app)
     _offline_docs(app)
     logredact.install()
     app.include_router(routes_v1.make_router(settings))
     app.include_router(routes_v2.make_router(settings))
     app.include_router(routes_ops.make_router(settings))
+    app.include_router(routes_stream.make_router(settings))  # WS /v1/outfits/{name}/stream
+    routes_stream.mount_viewer(app)  # GET /viewer and its assets
     if settings.jobs_enabled:
         app.include_router(routes_jobs.make_router(settings))
     app.add_middleware(GuardMiddleware)  # inside the metrics: they count its 500s and 503s

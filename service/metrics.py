@@ -33,6 +33,23 @@ class Metrics:
         self.queue_depth = Gauge("closet_queue_depth", "Jobs waiting for a batch", ["outfit"], registry=r)
         self.rejected = Counter("closet_rejected", "Requests refused before compute", ["outfit", "reason"], registry=r)
         self.ready = Gauge("closet_ready", "1 when warm and not draining", registry=r)
+        # pose streaming (routes_stream)
+        self.stream_connections = Gauge("closet_stream_connections", "Open pose-stream sockets", registry=r)
+        self.stream_frames = Counter("closet_stream_frames", "Clothed frames sent on pose streams", ["outfit"], registry=r)
+        self.stream_dropped = Counter("closet_stream_dropped", "Stream poses replaced by a newer one before they were "
+                                      "clothed, or over the message rate", ["outfit"], registry=r)
+        self.stream_errors = Counter("closet_stream_errors", "Error messages sent on pose streams", ["code"], registry=r)
+        self.stream_latency = Histogram("closet_stream_latency_seconds", "Stream pose arrival to its frame sent",
+                                        ["outfit"], buckets=LATENCY_BUCKETS, registry=r)
+        # animation jobs: closet.service.jobs.JobRunner sets these gauges' functions (read at each scrape)
+        self.jobs = Gauge("closet_jobs", "Animation jobs by state", ["state"], registry=r)
+        self.jobs_disk_bytes = Gauge("closet_jobs_disk_bytes", "Bytes the jobs take on disk (unfinished jobs at "
+                                     "their expected size)", registry=r)
+        self.jobs_frames_per_second = Gauge("closet_jobs_frames_per_second", "Frames per second of the running "
+                                            "jobs together", registry=r)
+        self.jobs_frames = Gauge("closet_jobs_frames_computed", "Frames computed by job processes since the start",
+                                 registry=r)
+        self.jobs_uploads = Gauge("closet_jobs_uploads_in_progress", "Job uploads being received", registry=r)
 
     def observer(self, outfit: str):
         wait, inf, size = self.queue_wait.labels(outfit), self.inference.labels(outfit), self.batch_size.labels(outfit)

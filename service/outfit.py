@@ -227,7 +227,7 @@ class Outfit:
                 "max_points": self.max_points, "version": self.version, "url": f"/v1/outfits/{self.name}"}
 
     def detail(self) -> dict:
-        d = self.bundle.describe()
+        d = strip_paths(self.bundle.describe())
         d["version"] = self.version
         d["limits"] = {"max_points": self.max_points, "max_request_batch": self.settings.max_request_batch,
                        "json_max_points": self.settings.json_max_points,
@@ -240,3 +240,22 @@ class Outfit:
                         "mesh": ["application/x-ply", "model/gltf-binary", "model/obj", "application/x-npz"]}
         d["mesh_available"] = meshing.available()
         return d
+
+
+#: metadata keys that name places on the machine that built a bundle (never served)
+PATH_KEYS = ("root", "dir", "path", "file", "folder")
+
+
+def strip_paths(obj):
+    """``obj`` (a bundle's metadata) without the values that are file-system paths: keys ending in one of
+    :data:`PATH_KEYS` whose value is a string, and any string that is an absolute path."""
+    if isinstance(obj, dict):
+        return {k: strip_paths(v) for k, v in obj.items()
+                if not (isinstance(v, str) and (str(k).lower().endswith(PATH_KEYS) or _is_path(v)))}
+    if isinstance(obj, list):
+        return [strip_paths(v) for v in obj if not (isinstance(v, str) and _is_path(v))]
+    return obj
+
+
+def _is_path(text: str) -> bool:
+    return text.startswith(("/", "~/", "\\\\")) or (len(text) > 2 and text[1] == ":" and text[2] in "\\/")

@@ -1,29 +1,38 @@
 """The jobs API: animating motion sequences (``/v1/jobs``). Uploads are validated before a job exists;
-jobs run as child processes (:mod:`closet.service.jobs`) and survive server restarts."""
+jobs run as child processes (:mod:`closet.service.jobs`) and survive server restarts. Each job belongs to
+the API key that made it: other keys get 404 for it, ``admin`` keys see and manage every job."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import re
 from typing import Any, Literal
 
 from fastapi import APIRouter, Depends, Path, Query, Request
-from fastapi.responses import FileResponse, Response, StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 
 from . import codecs, meshing
 from .animation import FORMATS
-from .auth import require
+from .auth import Caller, caller
 from .body import check_declared_length
 from .deps import get_state
 from .errors import ApiError
-from .jobs import FINAL_STATES, NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner, result_formats
+from .jobs import NPY_TYPES, NPZ_TYPES, RESULT_FILES, RESULT_TYPES, SNIFF_TYPES, JobRunner, result_formats
+from .jobs_store import FINAL_STATES, decode_cursor, encode_cursor
+from .jobs_upload import MAX_FPS, MIN_FPS
 from .schemas import ErrorBody
 from .state import ServiceState
 
 #: points per frame when the request does not say (at most the outfit's maximum)
 DEFAULT_NUM_POINTS = 10_000
 JOB_ID_PATTERN = r"^[0-9a-f]{32}$"
+#: jobs per page of ``GET /v1/jobs``: the default and the most
+PAGE_DEFAULT, PAGE_MAX = 100, 1000
+_CHUNK = 1 << 20
+_RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
+_EVENT_ID = re.compile(r"^(\d{1,12})-(\d{1,12}|end)$")
 
 
 # ---- documents -------------------------------------------------------------------------------------
@@ -54,47 +63,59 @@ class JobDocument(BaseModel):
     events: str = Field(..., description="the job's server-sent event stream")
     state: Literal["queued", "running", "done", "failed", "cancelled"]
     outfit: str
+    owner: str | None = Field(None, description="the name of the API key that made the job (null without keys)")
     options: JobOptions
     input: JobInput
     fps: float = Field(..., description="frame rate of the output")
     frames_total: int
-    frames_done: int = Field(..., description="frame files written so far (resumed runs keep theirs)")
+    frames_done: int = Field(..., description="frames the job's process reports done (resumed runs keep theirs)")
     eta_s: float | None = Field(None, description="running: seconds until every frame is written, from the frame "
                                                   "rate observed in this run (null until it is known)")
     frames_per_s: float | None = Field(None, description="running: the observed frame rate")
     created: str = Field(..., description="ISO 8601, UTC")
     started: str | None = Field(None, description="when the latest run started")
-    finished: str | None = None
+    finished: str | None = Field(None, description="when it ended; finished jobs expire jobs_expire_s after this")
     runs: int = Field(..., description="child processes started for this job (more than 1: it was resumed)")
-    error: str | None = Field(None, description="failed: why, with the tail of the animate process's stderr")
-    exit_code: int | None = Field(None, description="failed: the animate process's exit status (negative: signal)")
+    error: str | None = Field(None, description="failed: why, one line (the job process's own message)")
+    error_code: str | None = Field(None, description="failed: what kind of error (e.g. invalid_motion, "
+                                                     "insufficient_storage, damaged_record)")
+    exit_code: int | None = Field(None, description="failed: the job process's exit status (negative: signal)")
     result: str | None = Field(None, description="done: download URL of the first output")
     results: dict[str, str] = Field(default_factory=dict, description="done: download URL per output")
     stats: dict[str, Any] | None = Field(None, description="done: the run's statistics (temporal jitter: mean and "
                                                            "p95 per-point acceleration of the clothed points and of "
                                                            "the body, m/s^2, and their ratio)")
+    disk_bytes: int | None = Field(None, description="finished: bytes its folder takes (counted in the key's quota)")
 
 
 class JobList(BaseModel):
     jobs: list[JobDocument]
+    next: str | None = Field(None, description="cursor of the next page (?cursor=); null on the last page")
 
 
 _TEXT = {
-    400: "Unreadable upload (not a .npz/.npy, corrupt archive, bad .npy header, body that does not match its "
-         "Content-Type), empty body, or a Content-Length that is not an integer",
+    400: "Unreadable upload (not a .npz/.npy, corrupt archive or compressed data, bad checksum, bad .npy header, "
+         "body that does not match its Content-Type), empty body, a Content-Length that is not an integer, a bad "
+         "cursor or Range header",
     401: "Missing or unknown API key (only when the server has keys); see WWW-Authenticate",
     403: "The API key lacks this route's scope",
-    404: "No such job (or deleted), or an unknown outfit (field outfit)",
-    409: "The job is not done (yet): no result to download",
+    404: "No such job, or one that belongs to another API key (or deleted, or expired), or an unknown outfit",
+    408: "The upload stalled or was too slow (code upload_timeout)",
+    409: "The job is not done (yet): no result to download (code not_done), or its result was found damaged and is "
+         "being computed again (code result_damaged)",
     413: "Upload larger than the jobs body limit (max_body_bytes.jobs), also counted uncompressed for a .npz",
     415: "Content-Type is not application/x-npz, application/x-npy or application/octet-stream",
-    422: "Invalid parameters or motion: unknown format, num_points out of range, wrong shape for the outfit's body, "
-         "no frame rate (field fps), too many frames (code too_many_frames), Python objects in the file (code "
-         "pickle_refused), vertices that are not a posing of the outfit's body (code fit_residual_too_large); "
-         "a malformed job id",
-    429: "Job queue full (jobs_max_queued); retry after the Retry-After seconds",
+    416: "A Range that does not overlap the file (code range_not_satisfiable)",
+    422: "Invalid parameters or motion: unknown format, num_points or fps out of range, wrong shape for the outfit's "
+         "body, an invalid or ambiguous frame rate (field fps), sequence arrays of different lengths, too many "
+         "frames (too_many_frames) or frames x points (job_too_large), too many archive members "
+         "(too_many_members), Python objects (pickle_refused), vertices that are not a posing of the outfit's "
+         "body (fit_residual_too_large); a malformed job id",
+    429: "Job queue full (queue_full) or the API key's quota of jobs or bytes reached (quota_exceeded); retry after "
+         "the Retry-After seconds",
     501: "mesh=true without the optional mesh extra (open3d) installed, or format usd without the usd extra",
-    503: "Shutting down, or the jobs folder is used by another server process",
+    503: "Shutting down, or the jobs folder is used by another server process (every job route)",
+    507: "The server's disk is full (code insufficient_storage)",
 }
 
 
@@ -116,7 +137,7 @@ UPLOAD_BODY = {
     },
 }
 RESULT_200 = {
-    "description": "The output file of a done job",
+    "description": "The output file of a done job (206 with Content-Range for a satisfiable Range)",
     "content": {
         "application/x-npz": {**_binary, "description": "sequence.npz: points, normals (T,M,3), fps, times (T,), up, "
                                                      "offset"},
@@ -134,8 +155,9 @@ RESULT_200 = {
 EVENTS_200 = {
     "description": "text/event-stream: `event: progress` with the job document whenever its state or frames_done "
                    "changes (first at once), a `: keep-alive` comment after jobs_keepalive_s without events, and a "
-                   "final `event: done`, `failed` or `cancelled` with the document; the stream also ends when the "
-                   "server shuts down (reconnect: it starts with the current document again)",
+                   "final `event: done`, `failed` or `cancelled` with the document. Every event has an `id:`; a "
+                   "reconnect with `Last-Event-ID` gets only what changed after that event (nothing twice, the final "
+                   "event always). The stream also ends when the server shuts down",
     "content": {"text/event-stream": {"schema": {"type": "string"}}},
 }
 
@@ -148,11 +170,12 @@ def _runner(state: ServiceState) -> JobRunner:
     runner = getattr(state, "jobs", None)
     if runner is None:
         raise ApiError(404, "the jobs API is disabled on this server (jobs_enabled)")
+    runner.check_available()
     return runner
 
 
-def _job(runner: JobRunner, job_id: str):
-    job = runner.get(job_id)
+def _job(runner: JobRunner, job_id: str, who: Caller | None):
+    job = runner.get(job_id, who)
     if job is None:
         raise ApiError(404, f"no job {job_id}", field="job_id")
     return job
@@ -174,26 +197,80 @@ def _formats(values: list[str]) -> list[str]:
     return out
 
 
-def _sse(event: str, data: dict) -> str:
-    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'), allow_nan=False)}\n\n"
+def _sse(event: str, data: dict, event_id: str) -> str:
+    return f"event: {event}\nid: {event_id}\ndata: {json.dumps(data, separators=(',', ':'), allow_nan=False)}\n\n"
+
+
+def _event_key(text: str | None) -> tuple[int, int] | None:
+    """The position of an event id (``<seq>-<frames>`` or ``<seq>-end``; None when absent or not ours)."""
+    m = _EVENT_ID.fullmatch((text or "").strip())
+    if m is None:
+        return None
+    return int(m[1]), (1 << 62) if m[2] == "end" else int(m[2])
+
+
+def byte_range(header: str | None, size: int) -> tuple[int, int] | None:
+    """The one range ``[start, end]`` a ``Range`` header asks of ``size`` bytes (None: the whole file; a list
+    of several ranges is answered whole). 400 ``invalid_range`` when malformed, 416 when it misses the file."""
+    if header is None:
+        return None
+    h = header.strip().replace(" ", "")
+    if "," in h and h.startswith("bytes="):
+        return None
+    m = _RANGE.fullmatch(h)
+    if m is None or (m[1] == "" and m[2] == ""):
+        raise ApiError(400, "Range must be 'bytes=START-END', 'bytes=START-' or 'bytes=-SUFFIX'", field="range",
+                       code="invalid_range")
+    if m[1] == "":
+        n = int(m[2])
+        start, end = max(0, size - n), size - 1
+        if n == 0:
+            start = size
+    else:
+        start, end = int(m[1]), min(int(m[2]) if m[2] else size - 1, size - 1)
+        if m[2] and int(m[2]) < start:
+            raise ApiError(400, "Range: the end is before the start", field="range", code="invalid_range")
+    if start >= size or start > end:
+        raise ApiError(416, f"Range is outside the file ({size} bytes)", field="range", code="range_not_satisfiable",
+                       headers={"Content-Range": f"bytes */{size}"})
+    return start, end
+
+
+async def _file_body(fh, start: int, length: int):
+    """The bytes ``[start, start + length)`` of an open file, a megabyte at a time; closes it."""
+    try:
+        await asyncio.to_thread(fh.seek, start)
+        left = length
+        while left > 0:
+            block = await asyncio.to_thread(fh.read, min(_CHUNK, left))
+            if not block:
+                break
+            left -= len(block)
+            yield block
+    finally:
+        await asyncio.to_thread(fh.close)
 
 
 def make_router(settings) -> APIRouter:
     router = APIRouter(prefix="/v1", tags=["jobs"])
     limit = settings.body_limit("jobs")
+    reader = caller("read", "infer")
+    writer = caller("infer")
 
     @router.post("/jobs", status_code=202, response_model=JobDocument, summary="Animate a motion sequence",
                  description=(
                      "The body is the motion file itself: an AMASS-style SMPL-X `.npz`, or a posed-vertex sequence "
                      "(`.npz` with `vertices`, or `.npy` (T,V,3)) in the outfit's body topology. It is validated "
                      "before the job exists (a refused upload leaves nothing behind); the job then runs in the "
-                     "background, resumably. Answers 202 with `Location: /v1/jobs/{id}` and the job document. "
-                     f"Limits: {limit} bytes per upload, {settings.jobs_max_frames} frames per job (after "
-                     f"resampling), {settings.jobs_max_queued} queued jobs."),
-                 dependencies=[Depends(require("infer"))],
+                     "background, resumably, and belongs to the calling API key. Answers 202 with "
+                     f"`Location: /v1/jobs/{{id}}` and the job document. Limits: {limit} bytes per upload, "
+                     f"{settings.jobs_max_frames} frames per job (after resampling), {settings.jobs_max_points} "
+                     f"frames x points per job, {settings.jobs_max_queued} queued jobs, "
+                     f"{settings.jobs_max_queued_per_key} unfinished jobs and {settings.jobs_max_bytes_per_key} bytes "
+                     "on disk per API key."),
                  responses={202: {"description": "Accepted: the job document",
                                   "headers": {"Location": {"description": "the job's URL", "schema": {"type": "string"}}}},
-                            **_errors(400, 401, 403, 404, 413, 415, 422, 429, 501, 503)},
+                            **_errors(400, 401, 403, 404, 408, 413, 415, 422, 429, 501, 503, 507)},
                  openapi_extra={"requestBody": UPLOAD_BODY})
     async def create_job(
         request: Request,
@@ -201,8 +278,8 @@ def make_router(settings) -> APIRouter:
         outfit: str | None = Query(None, max_length=200, description="outfit name (GET /v1/outfits); may be left out "
                                                                       "when the server serves one outfit"),
         format: list[str] = Query(["npz"], description=f"outputs, repeatable or comma-separated: {', '.join(FORMATS)}"),
-        fps: float = Query(30.0, ge=0, le=1000, description="output frame rate (the motion is resampled); 0 keeps "
-                                                             "the file's own"),
+        fps: float = Query(30.0, ge=0, le=MAX_FPS, description=f"output frame rate (the motion is resampled), "
+                                                               f"{MIN_FPS:g}-{MAX_FPS:g}; 0 keeps the file's own"),
         num_points: int | None = Query(None, ge=1, le=100_000_000, description="points per frame (default: "
                                        f"{DEFAULT_NUM_POINTS} or the outfit's maximum if smaller)"),
         z_up: bool = Query(True, description="AMASS-style pose files are Z-up (AMASS); false: already Y-up"),
@@ -215,11 +292,15 @@ def make_router(settings) -> APIRouter:
         labels: bool = Query(False, description="per-point labels, 0 body and 1 garment, in the npz (labels), glb "
                                                 "(_LABEL), usd (primvars:label) and ply (label) outputs; "
                                                 "docs/animation.md"),
+        who: Caller | None = Depends(writer),
         state: ServiceState = Depends(get_state),
     ) -> dict:
         runner = _runner(state)
         if state.draining:
             raise ApiError(503, "shutting down: not accepting jobs", headers={"Retry-After": "1"})
+        if fps != 0 and not MIN_FPS <= fps <= MAX_FPS:
+            raise ApiError(422, f"fps must be 0 (the file's own rate) or in [{MIN_FPS:g}, {MAX_FPS:g}]", field="fps",
+                           code="invalid_parameter")
         if outfit is None:
             if len(state.outfits) != 1:
                 raise ApiError(422, f"outfit is required: this server serves {sorted(state.outfits)}", field="outfit")
@@ -255,59 +336,71 @@ def make_router(settings) -> APIRouter:
         check_declared_length(request, limit)
         options = {"fps": float(fps) or None, "num_points": int(n), "formats": fmts, "mesh": bool(mesh),
                    "z_up": bool(z_up), "up": up, "floor": bool(floor), "labels": bool(labels)}
-        runner.reserve_slot()
+        owner = None if who is None else who.owner
+        runner.reserve_slot(owner, keyed=who is not None and not who.admin)
         try:
-            job = await runner.submit(request.stream(), container, media, outfit, options, limit)
+            job = await runner.submit(request.stream(), container, media, outfit, options, limit, caller=who)
         finally:
-            runner.release_slot()
+            runner.release_slot(owner)
         response.headers["Location"] = f"/v1/jobs/{job.id}"
         return runner.document(job)
 
-    @router.get("/jobs", response_model=JobList, summary="List the jobs (oldest first)",
-                dependencies=[Depends(require("read"))], responses=_errors(401, 403, 422))
+    @router.get("/jobs", response_model=JobList, summary="List the jobs (oldest first), a page at a time",
+                description="The caller's jobs (an admin key: every job), oldest first. A page holds at most `limit` "
+                            "jobs; `next` is the cursor of the following page (null on the last).",
+                responses=_errors(400, 401, 403, 422, 503))
     async def list_jobs(
         job_state: Literal["queued", "running", "done", "failed", "cancelled"] | None = Query(
             None, alias="state", description="only jobs in this state"),
-        limit_: int = Query(1000, alias="limit", ge=1, le=100_000, description="at most this many (the newest)"),
+        limit_: int = Query(PAGE_DEFAULT, alias="limit", ge=1, le=PAGE_MAX, description="jobs per page"),
+        cursor: str | None = Query(None, max_length=200, description="the `next` of the previous page"),
+        who: Caller | None = Depends(reader),
         state: ServiceState = Depends(get_state),
     ) -> dict:
         runner = _runner(state)
-        jobs = sorted(runner.jobs.values(), key=lambda j: (j.created, j.id))
-        if job_state is not None:
-            jobs = [j for j in jobs if j.state == job_state]
-        return {"jobs": [runner.document(j) for j in jobs[-limit_:]]}
+        after = None
+        if cursor is not None:
+            after = decode_cursor(cursor)
+            if after is None:
+                raise ApiError(400, "cursor is not one this server gave (the `next` of a previous page)",
+                               field="cursor", code="invalid_cursor")
+        jobs, nxt = runner.page(who, job_state, after, limit_)
+        return {"jobs": [runner.document(j) for j in jobs], "next": encode_cursor(nxt) if nxt else None}
 
     @router.get("/jobs/{job_id}", response_model=JobDocument, summary="A job: state, progress, ETA, result",
-                dependencies=[Depends(require("read"))], responses=_errors(401, 403, 404, 422))
-    async def get_job(job_id: str = _job_id(), state: ServiceState = Depends(get_state)) -> dict:
+                responses=_errors(401, 403, 404, 422, 503))
+    async def get_job(job_id: str = _job_id(), who: Caller | None = Depends(reader),
+                      state: ServiceState = Depends(get_state)) -> dict:
         runner = _runner(state)
-        return runner.document(_job(runner, job_id))
+        return runner.document(_job(runner, job_id, who))
 
     @router.get("/jobs/{job_id}/events", summary="A job's progress as server-sent events",
-                dependencies=[Depends(require("read"))], response_class=StreamingResponse,
-                responses={200: EVENTS_200, **_errors(401, 403, 404, 422)})
-    async def job_events(job_id: str = _job_id(), state: ServiceState = Depends(get_state)) -> StreamingResponse:
+                response_class=StreamingResponse, responses={200: EVENTS_200, **_errors(401, 403, 404, 422, 503)})
+    async def job_events(request: Request, job_id: str = _job_id(), who: Caller | None = Depends(reader),
+                         state: ServiceState = Depends(get_state)) -> StreamingResponse:
         runner = _runner(state)
-        _job(runner, job_id)
+        _job(runner, job_id, who)
         keepalive = settings.jobs_keepalive_s
+        seen = _event_key(request.headers.get("last-event-id"))
 
         async def stream():
+            nonlocal seen
             loop = asyncio.get_running_loop()
             yield "retry: 2000\n\n"
-            last = None
             sent = loop.time()
             while True:
                 changed = runner.changed()  # taken before reading, so no change is missed
-                job = runner.get(job_id)
+                job = runner.get(job_id, who)
                 if job is None:
                     return
-                doc = runner.document(job)
-                key = (doc["state"], doc["frames_done"])
-                if key != last:
-                    yield _sse("progress", doc)
-                    last, sent = key, loop.time()
+                key = (job.seq, job.frames_done)
+                if seen is None or key > seen:
+                    yield _sse("progress", runner.document(job), f"{key[0]}-{key[1]}")
+                    seen, sent = key, loop.time()
                 if job.state in FINAL_STATES:
-                    yield _sse(job.state, doc)
+                    end = (job.seq, 1 << 62)
+                    if seen < end:
+                        yield _sse(job.state, runner.document(job), f"{job.seq}-end")
                     return
                 if runner.closing or state.draining:
                     return
@@ -322,18 +415,20 @@ def make_router(settings) -> APIRouter:
         return StreamingResponse(stream(), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
-    @router.get("/jobs/{job_id}/result", summary="Download a done job's output",
-                dependencies=[Depends(require("read"))], response_class=Response,
-                responses={200: RESULT_200, **_errors(401, 403, 404, 409, 422)})
+    @router.get("/jobs/{job_id}/result", summary="Download a done job's output (HEAD: its headers only)",
+                response_class=Response, responses={200: RESULT_200, 206: {"description": "the requested range"},
+                                                    **_errors(400, 401, 403, 404, 409, 416, 422, 503)})
     async def job_result(
+        request: Request,
         job_id: str = _job_id(),
         format: Literal["npz", "pc2", "pc2_base", "glb", "usd", "ply", "mesh", "manifest"] | None = Query(
             None, description="which output (default: the first requested); pc2_base is the PLY a point cache "
                               "drives, manifest the run's sequence.json (axes, units, frame timing)"),
+        who: Caller | None = Depends(reader),
         state: ServiceState = Depends(get_state),
     ) -> Response:
         runner = _runner(state)
-        job = _job(runner, job_id)
+        job = _job(runner, job_id, who)
         if job.state != "done":
             raise ApiError(409, f"job {job_id} is {job.state}, not done: no result "
                                 f"({job.frames_done} of {job.frames_total} frames)", field="job_id", code="not_done")
@@ -341,24 +436,47 @@ def make_router(settings) -> APIRouter:
         fmt = format or have[0]
         if fmt not in have:
             raise ApiError(404, f"job {job_id} has no {fmt} output; it has {', '.join(have)}", field="format")
-        path = await runner.result_file(job, fmt)
-        if not path.is_file():
-            raise ApiError(404, f"the {fmt} output of job {job_id} is missing on the server", field="format")
+        dl = await runner.open_result(job, fmt)
+        if dl is None:
+            if runner.get(job_id, who) is None:
+                raise ApiError(404, f"no job {job_id}", field="job_id")
+            raise ApiError(409, f"the {fmt} output of job {job_id} was found damaged or missing; the job is queued "
+                                "to compute it again", field="format", code="result_damaged",
+                           headers={"Retry-After": str(runner.retry_after())})
+        try:
+            rng = byte_range(request.headers.get("range"), dl.size)
+        except ApiError:
+            await asyncio.to_thread(dl.fh.close)
+            raise
         ext = "zip" if fmt in ("ply", "mesh") else RESULT_FILES[fmt].rsplit(".", 1)[-1]
         name = f"{job.outfit}-{job_id[:8]}{'-' + fmt if ext == 'zip' or fmt == 'pc2_base' else ''}.{ext}"
-        return FileResponse(path, media_type=RESULT_TYPES[fmt], filename=name,
-                            headers={"X-Frame-Count": str(job.frames_total),
-                                     "X-Point-Count": str(job.options["num_points"])})
+        start, end = rng if rng else (0, dl.size - 1)
+        headers = {"Content-Disposition": f'attachment; filename="{name}"', "Accept-Ranges": "bytes",
+                   "Content-Length": str(max(0, end - start + 1)), "X-Frame-Count": str(job.frames_total),
+                   "X-Point-Count": str(job.options["num_points"])}
+        if dl.etag:
+            headers["ETag"] = dl.etag
+        if rng:
+            headers["Content-Range"] = f"bytes {start}-{end}/{dl.size}"
+        status = 206 if rng else 200
+        if request.method == "HEAD":
+            await asyncio.to_thread(dl.fh.close)
+            return Response(status_code=status, headers=headers, media_type=RESULT_TYPES[fmt])
+        return StreamingResponse(_file_body(dl.fh, start, end - start + 1), status_code=status, headers=headers,
+                                 media_type=RESULT_TYPES[fmt])
+
+    router.add_api_route("/jobs/{job_id}/result", job_result, methods=["HEAD"], include_in_schema=False,
+                         response_class=Response)
 
     @router.delete("/jobs/{job_id}", response_model=JobDocument, summary="Cancel a job, or delete a finished one",
                    description="A queued or running job is cancelled (its process killed, its files removed) and "
                                "answered with its document (state cancelled); a finished job (done, failed, "
-                               "cancelled) is deleted: 204, and 404 from then on.",
-                   dependencies=[Depends(require("infer"))],
-                   responses={204: {"description": "deleted"}, **_errors(401, 403, 404, 422)})
-    async def delete_job(job_id: str = _job_id(), state: ServiceState = Depends(get_state)):
+                               "cancelled) is deleted: 204, and 404 from then on. Downloads already started complete.",
+                   responses={204: {"description": "deleted"}, **_errors(401, 403, 404, 422, 503)})
+    async def delete_job(job_id: str = _job_id(), who: Caller | None = Depends(writer),
+                         state: ServiceState = Depends(get_state)):
         runner = _runner(state)
-        job = await runner.cancel_or_delete(_job(runner, job_id))
+        job = await runner.cancel_or_delete(_job(runner, job_id, who))
         if job is None:
             return Response(status_code=204)
         return runner.document(job)

@@ -126,6 +126,20 @@ class Settings(BaseModel):
     poisson_depth: int = Field(8, ge=6, le=10, description="default Poisson octree depth")
     poisson_max_depth: int = Field(10, ge=6, le=10, description="largest depth a request may ask for")
     mesh_queue_size: int = Field(2, ge=1, le=64, description="mesh reconstructions waiting or running; beyond: 429")
+    # pose streaming (WS /v1/outfits/{name}/stream, closet.service.routes_stream) and the viewer (GET /viewer)
+    stream_max_connections: int = Field(16, ge=0, le=10_000, description="open stream sockets; beyond: refused "
+                                        "(close code 4429; 0: streaming off)")
+    stream_default_points: int = Field(10_000, ge=1, le=100_000_000, description="points per streamed frame when a "
+                                       "pose message gives no num_points (at most the outfit's max_points)")
+    stream_max_message_bytes: int = Field(65_536, ge=256, le=16 * MIB, description="largest pose message; beyond: "
+                                          "an error message on the socket (the socket stays open)")
+    stream_max_messages_per_s: float = Field(240.0, gt=0, le=100_000, description="pose messages one socket may "
+                                             "send per second; the excess is dropped unread (counted)")
+    stream_idle_timeout_s: float = Field(300.0, gt=0, le=86_400, description="a socket with no message for this "
+                                         "long is closed (close code 1000)")
+    stream_send_timeout_s: float = Field(10.0, gt=0, le=3600, description="a frame the client does not read within "
+                                         "this long closes its socket (close code 1008): a stalled client holds "
+                                         "at most one frame and one pose")
     # auth
     api_keys: list[ApiKey] = Field(default_factory=list, description="empty: no authentication")
     public_metrics: bool = Field(True, description="/metrics without a key even when keys are configured")
@@ -148,6 +162,20 @@ class Settings(BaseModel):
                                     "this long without an event")
     jobs_kill_after_s: float = Field(5.0, ge=0, le=300, description="shutdown: SIGKILL a job's child this long after "
                                      "its SIGTERM (the job resumes at the next start)")
+    jobs_max_points: int = Field(30_000_000, ge=0, le=10**12, description="work one job may ask for: frames (after "
+                                 "resampling) x points per frame; beyond: 422 job_too_large (0: no cap)")
+    jobs_max_queued_per_key: int = Field(8, ge=1, le=100_000, description="queued or running jobs (and uploads in "
+                                         "progress) one API key may have; beyond: 429 quota_exceeded. Without keys "
+                                         "every client is the same owner")
+    jobs_max_bytes_per_key: int = Field(16 << 30, ge=0, description="bytes on disk one API key's jobs may take "
+                                        "(unfinished jobs counted at their expected size); beyond: 429 "
+                                        "quota_exceeded (0: no cap)")
+    jobs_expire_s: float = Field(7 * 86400.0, ge=0, description="finished, failed and cancelled jobs are deleted, "
+                                 "files and all, this long after they finished (0: kept until DELETE)")
+    jobs_upload_timeout_s: float = Field(30.0, gt=0, le=3600, description="job uploads: 408 when no byte arrives "
+                                         "for this long; also the grace before jobs_upload_min_rate applies")
+    jobs_upload_min_rate: float = Field(65536.0, ge=0, description="job uploads: 408 when the average rate falls "
+                                        "below this many bytes/s after jobs_upload_timeout_s (0: no minimum)")
 
     @field_validator("max_body_bytes")
     @classmethod

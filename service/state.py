@@ -52,7 +52,7 @@ class ServiceState:
         if settings.jobs_enabled:
             from .jobs import JobRunner
 
-            self.jobs = JobRunner(settings, self.outfits)
+            self.jobs = JobRunner(settings, self.outfits, metrics=self.metrics)
 
     # ---- readiness -----------------------------------------------------------------------------
     @property

@@ -137,7 +137,9 @@ def _running_child(srv, jobs_dir: Path, job_id: str, min_frames: int = 1, timeou
     t0 = time.time()
     while time.time() - t0 < timeout:
         r = runner.running.get(job_id)
-        if r is not None and frames.is_dir() and len(list(frames.glob("[0-9]*.npz"))) >= min_frames:
+        # the server has read the child's own progress report, and the frame files are there
+        if r is not None and runner.jobs[job_id].frames_done >= min_frames and frames.is_dir() \
+                and len(list(frames.glob("[0-9]*.npz"))) >= min_frames:
             os.kill(r.proc.pid, signal.SIGSTOP)
             return r.proc
         time.sleep(0.005)
@@ -268,8 +270,12 @@ def test_restart_resumes_byte_identical(bundle_dir, bundle, motions, tmp_path):
         doc = _accepted(_post(c, motions["long"], format="npz,glb"))
         _running_child(s1, jobs, doc["id"], min_frames=2)
     on_disk = json.loads((jobs / doc["id"] / "job.json").read_text())
-    written = len(list((jobs / doc["id"] / "out" / "frames").glob("[0-9]*.npz")))
-    assert on_disk["state"] == "running" and 2 <= written < 40
+    frames = sorted((jobs / doc["id"] / "out" / "frames").glob("[0-9]*.npz"))
+    written = len(frames)
+    assert on_disk["state"] == "queued" and on_disk["pid"] is None and 2 <= written < 40  # interrupted: queued again
+    # damage after a crash (item 11): a truncated frame file is computed again, not counted as done
+    frames[0].write_bytes(frames[0].read_bytes()[:100])
+    written -= 1
     with LiveServer(_settings(bundle_dir, jobs), bundles=[bundle]) as s2, s2.client() as c:
         first = c.get(f"/v1/jobs/{doc['id']}").json()
         assert first["state"] in ("queued", "running") and first["frames_done"] >= written
@@ -364,6 +370,9 @@ def test_failed_job_reports_stderr(http, srv, jobs_dir, bundle, motions):
     failed = _wait(http, doc["id"])
     assert failed["state"] == "failed" and failed["exit_code"] == 2, failed
     assert "frame 5" in failed["error"] and failed["result"] is None
+    # the child's own message, one line, without server paths or a traceback (items 9, 11, 18)
+    assert "\n" not in failed["error"] and "Traceback" not in failed["error"] and str(jobs_dir) not in failed["error"]
+    assert failed["error_code"] == "invalid_motion"
     assert _error(http.get(f"/v1/jobs/{doc['id']}/result"), 409)["code"] == "not_done"
     assert http.delete(f"/v1/jobs/{doc['id']}").status_code == 204
 
@@ -380,12 +389,16 @@ def test_scopes_and_openapi(bundle_dir, bundle, motions, tmp_path):
         assert _error(c.get("/v1/jobs"), 401)["code"] == "unauthorized"
         assert _error(c.post("/v1/jobs", params=params, content=body, headers={**NPZ, **reader}), 403)
         doc = _accepted(c.post("/v1/jobs", params=params, content=body, headers={**NPZ, **writer}))
-        assert _error(c.get(f"/v1/jobs/{doc['id']}", headers=writer), 403)["code"] == "forbidden"
-        assert _error(c.get(f"/v1/jobs/{doc['id']}/events", headers=writer), 403)
-        with httpx.Client(base_url=s.url, headers=reader, timeout=60) as rc:
-            done = _wait(rc, doc["id"])
-            assert done["state"] == "done" and rc.get(done["result"]).status_code == 200
-            assert _error(rc.delete(f"/v1/jobs/{doc['id']}"), 403)
+        # an infer-only key reads its own jobs (item 1); a read-only key does not see another key's job
+        with httpx.Client(base_url=s.url, headers=writer, timeout=60) as wc:
+            done = _wait(wc, doc["id"])
+            assert done["state"] == "done" and wc.get(done["result"]).status_code == 200
+            assert done["owner"] == "writer"
+            assert [j["id"] for j in wc.get("/v1/jobs").json()["jobs"]] == [doc["id"]]
+        assert _error(c.get(f"/v1/jobs/{doc['id']}", headers=reader), 404)["field"] == "job_id"
+        assert _error(c.get(f"/v1/jobs/{doc['id']}/events", headers=reader), 404)
+        assert c.get("/v1/jobs", headers=reader).json()["jobs"] == []
+        assert _error(c.delete(f"/v1/jobs/{doc['id']}", headers=reader), 403)
         assert c.delete(f"/v1/jobs/{doc['id']}", headers=writer).status_code == 204
         spec = c.get("/openapi.json").json()
     paths = spec["paths"]

@@ -345,7 +345,7 @@ def test_motion_errors_carry_field_and_code_to_the_jobs_api(tmp_path):
 
     from closet.model.body.sequence import MotionError, load_amass
     from closet.service.animation import AnimationError
-    from closet.service.jobs import _motion_error
+    from closet.service.jobs_upload import _motion_error
 
     no_rate = tmp_path / "clip.npz"
     np.savez(no_rate, poses=np.zeros((3, 165), np.float32), trans=np.zeros((3, 3), np.float32))
