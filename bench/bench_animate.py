@@ -19,10 +19,10 @@ from pathlib import Path
 
 from machine import cpu
 
+from closet.animation import AnimateOptions, MotionInput, animate
 from closet.export.bundle import load_bundle
 from closet.model.body.sequence import loop_motion
 from closet.model.data.motions import load_deepmimic
-from closet.service.animation import AnimateOptions, MotionInput, animate
 
 
 def timed_run(bundle_path: str, motion: MotionInput, opts: AnimateOptions, threads: int | None = None) -> float:

@@ -178,6 +178,40 @@ def _int8(b, bodies, n: int, rep: int) -> dict:
     return out
 
 
+def group_runtimes(a: dict) -> dict:
+    """Every runtime and precision this machine can run (issue 33), side by side in one process: seconds per
+    frame and the point deviation from onnxruntime fp32 over the bench poses. A reduced precision runs with the
+    layers its manifest record lists (``closet calibrate``), even where serving would refuse it (noted)."""
+    from closet.export.bundle import load_bundle
+    from closet.export.runtime_openvino import check_record, cpu_support, openvino_version, record_key, records
+
+    ref = load_bundle(a["bundle"], threads=a["threads"], spinning=False)
+    n, rep = min(a["points"], ref.max_points), a["repeat"]
+    bodies = _poses(ref, 3)
+    base = [ref.clothe(v, A, n) for v, A in bodies]
+    rows = {"onnxruntime/fp32": {"s": timed(lambda: ref.clothe(*bodies[0], n), rep), "max_mm": 0.0, "mean_mm": 0.0}}
+    if openvino_version() is None:
+        return {"rows": rows, "skipped": "openvino is not installed"}
+    recs = records(ref.manifest)
+    for prec in ("fp32", "bf16", "int8"):
+        key = record_key("openvino", prec)
+        if prec != "fp32" and key not in recs:
+            rows[key] = {"skipped": "no accuracy record (closet calibrate)"}
+            continue
+        if prec == "bf16" and cpu_support("bf16"):
+            rows[key] = {"skipped": cpu_support("bf16"), "record": recs[key]}
+            continue
+        b = load_bundle(a["bundle"], verify=False, threads=a["threads"], runtime="openvino", precision="fp32")
+        b.precision, b._sessions = prec, {}  # as recorded, whether or not serving allows it
+        got = [b.clothe(v, A, n) for v, A in bodies]
+        d = [np.linalg.norm(g[0] - r[0], axis=-1) for g, r in zip(got, base)]
+        rows[key] = {"s": timed(lambda b=b: b.clothe(*bodies[0], n), rep), "max_mm": max(float(x.max()) for x in d) * 1e3,
+                     "mean_mm": float(np.mean([x.mean() for x in d])) * 1e3,
+                     "serving": "refused: " + r if (r := check_record(recs.get(key)) if prec != "fp32" else None) else "allowed",
+                     "cpu": cpu_support(prec)}
+    return {"rows": rows}
+
+
 def group_torch(a: dict) -> dict:
     """GEMM floor (FLOPs and the measured matmul rate), eager and TorchScript per frame."""
     import copy
@@ -254,9 +288,9 @@ def group_animation(a: dict) -> dict:
     """`closet animate` of a looped walk, npz out, one worker."""
     from bench_animate import timed_run
 
+    from closet.animation import AnimateOptions, MotionInput
     from closet.model.body.sequence import loop_motion
     from closet.model.data.motions import load_deepmimic
-    from closet.service.animation import AnimateOptions, MotionInput
 
     frames = a["anim_frames"]
     m = loop_motion(load_deepmimic("walk", fps=30), (frames - 1) / 30.0)
@@ -337,7 +371,7 @@ def group_backbones(a: dict) -> dict:
     return out
 
 
-GROUPS = {"onnxruntime": group_onnxruntime, "torch": group_torch, "http": group_http, "animation": group_animation,
+GROUPS = {"onnxruntime": group_onnxruntime, "runtimes": group_runtimes, "torch": group_torch, "http": group_http, "animation": group_animation,
           "poisson": group_poisson, "training": group_training, "backbones": group_backbones}
 
 
@@ -374,6 +408,20 @@ def table(res: dict, args: dict) -> str:
     if tor:
         frame_row("TorchScript", tor["torchscript"], "random weights, same network")
         frame_row("eager PyTorch", tor["eager"], "random weights, same network")
+    rt = res.get("runtimes")
+    if rt:
+        t0 = rt["rows"]["onnxruntime/fp32"]["s"]
+        for key, r in rt["rows"].items():
+            if "s" not in r:
+                rows.append((f"runtime {key}", "n/a", "", r["skipped"]))
+                continue
+            note = f"max deviation {r['max_mm']:.3f} mm, mean {r['mean_mm']:.4f} mm from onnxruntime fp32"
+            if r.get("serving") and r["serving"] != "allowed":
+                note += f"; serving {r['serving']}"
+            if r.get("cpu"):
+                note += f"; {r['cpu']}"
+            rows.append((f"runtime {key}", f"{r['s'] * 1e3:.1f} ms",
+                         f"{r['s'] / t0:.2f}x fp32 onnxruntime" + (f", {r['s'] / floor:.2f}x floor" if floor else ""), note))
     q = ort_.get("int8")
     if q:
         tot32 = q["decode_fp32"] + q["encode"]

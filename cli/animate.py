@@ -42,13 +42,31 @@ def animate(
                                                   "(metres; catches unit errors)."),
     threads: int = typer.Option(0, help="onnxruntime threads per worker (0: all cores for one worker, shared "
                                         "evenly between several)."),
+    runtime: str = typer.Option("onnxruntime", help="onnxruntime or openvino (the openvino extra)."),
+    precision: str = typer.Option("fp32", help="fp32, bf16, int8 or auto: as closet serve --precision (refused unless "
+                                               "the bundle's accuracy record is within 1 mm max / 0.1 mm mean)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar with frames/s and ETA."),
 ) -> None:
     """Clothe every frame of a motion and write the sequence: one file per frame while it runs (killed runs
     continue where they stopped), then the sequence outputs; a JSON summary is printed at the end."""
+    import os
+
+    from closet.animation import FORMATS, AnimateOptions, AnimationError, load_motion, render_preview
+    from closet.animation import animate as run
+    from closet.export.runtime_openvino import INSTALL_HINT, PRECISION_CHOICES, RUNTIMES, openvino_version
+
+    if runtime.lower() not in RUNTIMES:
+        raise typer.BadParameter(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}", param_hint="--runtime")
+    if precision.lower() not in PRECISION_CHOICES:
+        raise typer.BadParameter(f"precision must be one of {', '.join(PRECISION_CHOICES)}, got {precision!r}",
+                                 param_hint="--precision")
+    if runtime.lower() == "openvino" and openvino_version() is None:  # before any work
+        typer.echo(f"closet animate: --runtime openvino needs the openvino extra, which is not installed: {INSTALL_HINT}",
+                   err=True)
+        raise typer.Exit(2)
+    # worker processes load the bundle again: they read the runtime and precision from the environment
+    os.environ["CLOSET_RUNTIME"], os.environ["CLOSET_PRECISION"] = runtime.lower(), precision.lower()
     from closet.export.bundle import BundleError, load_bundle
-    from closet.service.animation import FORMATS, AnimateOptions, AnimationError, load_motion, render_preview
-    from closet.service.animation import animate as run
     from closet.service.settings import resolve_bundle_dirs
 
     for f in format:
@@ -110,7 +128,8 @@ def animate(
         raise fail(f"cannot write {exc.filename or out}: {exc.strerror or exc}") from None
     if bar is not None:
         bar.close()
-    summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "outputs": st.outputs,
+    summary = {"out": str(out), "frames": st.frames, "fps": st.fps, "outfit": b.name, "runtime": b.runtime,
+               "precision": b.precision, "precision_reason": b.precision_reason, "outputs": st.outputs,
                "placement": st.placement, "stats": st.stats}
     if preview is not None:
         try:

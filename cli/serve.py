@@ -30,6 +30,11 @@ def serve(
     onnx_spinning: bool = typer.Option(None, "--onnx-spinning/--no-onnx-spinning",
                                        help="Let onnxruntime's idle threads spin: faster on a dedicated machine, "
                                             "much slower when other work shares the cores (default: off)."),
+    runtime: str = typer.Option(None, help="onnxruntime or openvino (the openvino extra) (default: onnxruntime)."),
+    precision: str = typer.Option(None, help="fp32, bf16, int8 or auto (default: fp32). bf16/int8 run on OpenVINO and are "
+                                             "refused unless the bundle's accuracy record (closet calibrate) is within "
+                                             "1 mm max / 0.1 mm mean; auto picks the fastest such precision the CPU "
+                                             "has dot products for, and logs why."),
     blas_threads: int = typer.Option(None, help="numpy BLAS threads for the joint-transform recovery of vertex "
                                                 "inputs (default: 1; 0 = leave as is)."),
     poisson_depth: int = typer.Option(None, help="Default Poisson depth for output=mesh, 6..10 (default: 8)."),
@@ -61,17 +66,29 @@ def serve(
     from closet.service.settings import load_settings, parse_api_key
 
     keys = [parse_api_key(k, i) for i, k in enumerate(api_key)] if api_key else None
+    if runtime is not None and runtime.lower() == "openvino":  # before any work
+        from closet.export.runtime_openvino import INSTALL_HINT, openvino_version
+
+        if openvino_version() is None:
+            typer.echo(f"closet serve: --runtime openvino needs the openvino extra, which is not installed: {INSTALL_HINT}",
+                       err=True)
+            raise typer.Exit(2)
     try:
         settings = load_settings(
             config, host=host, port=port, bundles=list(bundle) if bundle else None, workers_threads=workers_threads,
             max_batch=max_batch, max_wait_ms=max_wait_ms, max_batch_points=max_batch_points, queue_size=queue_size, request_timeout_s=request_timeout_s,
             onnx_threads=onnx_threads, onnx_spinning=onnx_spinning, blas_threads=blas_threads,
+            runtime=runtime.lower() if runtime else None, precision=precision.lower() if precision else None,
             poisson_depth=poisson_depth, max_fit_residual_m=max_fit_residual_m, api_keys=keys, drain_delay_s=drain_delay_s,
             shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level, jobs_enabled=jobs,
             jobs_dir=jobs_dir, jobs_workers=jobs_workers, jobs_max_frames=jobs_max_frames,
             jobs_max_queued=jobs_max_queued)
     except ValueError as exc:  # pydantic.ValidationError is a ValueError
         raise typer.BadParameter(str(exc)) from None
+    import os
+
+    # the jobs' child processes load their bundles at the same runtime and precision (Bundle.set_runtime)
+    os.environ["CLOSET_RUNTIME"], os.environ["CLOSET_PRECISION"] = settings.runtime, settings.precision
     try:
         run(settings)
     except (FileNotFoundError, ValueError) as exc:  # missing bundles, corrupt bundle (BundleError)

@@ -1,4 +1,4 @@
-"""``closet train``, ``closet eval``, ``closet eval-compare``, ``closet export``, ``closet upgrade-bundle``, ``closet fit-outfit``, ``closet ablate`` and ``closet fit-eval``."""
+"""``closet train``, ``closet eval``, ``closet eval-compare``, ``closet export``, ``closet fit-outfit``, ``closet ablate`` and ``closet fit-eval``."""
 
 from __future__ import annotations
 
@@ -283,24 +283,6 @@ def export(
     path = export_bundle(model, body, out, outfit=name, outfit_idx=outfits.index(name), num_points=points, metrics=m,
                          training=training, program=not onnx_only, torchscript=torchscript, rest_reference=ref,
                          queries=queries)
-    typer.echo(str(path))
-
-
-def upgrade_bundle(
-    bundle: Path = typer.Argument(..., help="A closet-bundle/1 folder."),
-    out: Path = typer.Option(..., help="Bundle folder to write (replaced; may be the same folder)."),
-) -> None:
-    """Upgrade an old bundle to the current format without its checkpoint: the canonical frame (root
-    rotation and position removed before the network, put back after) is wrapped around its clothe
-    graph, network weights unchanged; torch twins are dropped (re-export to get them)."""
-    need_extra("train", "closet upgrade-bundle")
-    from closet.export.bundle import BundleError
-    from closet.export.upgrade import upgrade_bundle as upgrade
-
-    try:
-        path = upgrade(bundle, out)
-    except BundleError as exc:
-        raise typer.BadParameter(str(exc), param_hint="BUNDLE") from None
     typer.echo(str(path))
 
 

@@ -43,7 +43,7 @@ RUN --mount=type=secret,id=pip-cert . /usr/local/bin/pip-env && /opt/closet/bin/
  # onnxruntime's C API library (35 MB): the Python module links the runtime statically and never loads it
  && rm -f "$SP"/onnxruntime/capi/libonnxruntime.so.* \
  && /opt/closet/bin/pip uninstall -y -q pip setuptools wheel 2>/dev/null; \
-    /opt/closet/bin/python -c "import closet.service.app, closet.service.jobs, closet.service.animation, closet.cli.main, onnxruntime, importlib.util, sys; assert 'torch' not in sys.modules and importlib.util.find_spec('scipy') is None" \
+    /opt/closet/bin/python -c "import closet.service.app, closet.service.jobs, closet.animation, closet.cli.main, onnxruntime, importlib.util, sys; assert 'torch' not in sys.modules and importlib.util.find_spec('scipy') is None" \
  && /opt/closet/bin/closet serve --help > /dev/null
 
 # ---- build-mesh: open3d-cpu and scipy in /opt/closet-mesh (a separate folder, so serve-mesh adds one layer) --

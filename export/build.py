@@ -27,13 +27,11 @@ from __future__ import annotations
 import atexit
 import contextlib
 import hashlib
-import inspect
 import json
 import logging
 import platform
 import shutil
 import tempfile
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -337,88 +335,6 @@ def _quiet_exporter():
         log.setLevel(level)
 
 
-#: onnxscript's ATen-to-ONNX op registries built in this process, by the arguments of ``from_torchlib`` (opset)
-_OP_REGISTRIES: dict[tuple, object] = {}
-_OP_REGISTRY_LOCK = threading.RLock()
-_op_registry_shared = False
-
-
-def _copy_op_registry(registry):
-    """A copy of ``registry`` whose op table can be changed without changing the cached one (the functions
-    themselves are shared: they are not changed by an export)."""
-    import copy
-
-    out = copy.copy(registry)
-    out.functions = {k: list(v) for k, v in registry.functions.items()}
-    return out
-
-
-def _caching_from_torchlib():
-    """``(ONNXRegistry, its from_torchlib, a caching replacement)``, or None where the private API is not the
-    shape this was written for (torch 2.13: a classmethod ``from_torchlib(cls, opset_version=...)``)."""
-    try:
-        from torch.onnx._internal.exporter import _registration
-
-        cls = _registration.ONNXRegistry
-        original = cls.__dict__["from_torchlib"]
-        params = inspect.signature(original.__func__).parameters
-    except (ImportError, AttributeError, KeyError, TypeError, ValueError):
-        return None
-    if not isinstance(original, classmethod) or not params:
-        return None
-    build, sig, first = original.__func__, inspect.Signature(list(params.values())), next(iter(params))
-
-    def from_torchlib(klass, *args, **kwargs):
-        if klass is not cls:
-            return build(klass, *args, **kwargs)
-        try:
-            bound = sig.bind(klass, *args, **kwargs)
-            bound.apply_defaults()
-            key = tuple((k, v) for k, v in bound.arguments.items() if k != first)
-            hash(key)
-        except TypeError:
-            return build(klass, *args, **kwargs)
-        registry = _OP_REGISTRIES.get(key)
-        if registry is None:
-            registry = build(klass, *args, **kwargs)
-            if not isinstance(getattr(registry, "functions", None), dict):
-                return registry  # not the shape this was written for: no cache
-            _OP_REGISTRIES[key] = registry
-        return _copy_op_registry(registry)
-
-    return cls, original, classmethod(from_torchlib)
-
-
-@contextlib.contextmanager
-def _shared_op_registry():
-    """While an export of ours runs, ``torch.onnx.export`` gets onnxscript's op registry built once per process.
-
-    The dynamo exporter rebuilds the registry of torchlib functions on every call
-    (``torch.onnx._internal.exporter._registration.ONNXRegistry.from_torchlib``: it parses the source of
-    every torchlib function, seconds each time, several times per bundle), and ``torch.onnx.export`` has no
-    public parameter to pass one in (torch 2.13: ``registry`` is an argument of the private
-    ``_core.export`` only). The registry depends only on ``from_torchlib``'s arguments (the opset) and on
-    the installed torch and onnxscript, and an export only reads it; so ``from_torchlib`` is swapped, for
-    the duration of the export, for one that answers a copy of the first registry it built (a copy: a
-    caller that registers custom ops changes its own table, never the cached one). The written files are
-    byte for byte the same as without it (tests/test_export.py checks). This is private API: where it is
-    missing or has another shape, the export runs unchanged."""
-    global _op_registry_shared
-    with _OP_REGISTRY_LOCK:
-        patch = None if _op_registry_shared else _caching_from_torchlib()  # nested: already swapped
-        if patch is None:
-            yield
-            return
-        cls, original, replacement = patch
-        cls.from_torchlib = replacement
-        _op_registry_shared = True
-        try:
-            yield
-        finally:
-            cls.from_torchlib = original
-            _op_registry_shared = False
-
-
 def export_program(module: nn.Module, args: tuple, dynamic_shapes) -> torch.export.ExportedProgram:
     """``torch.export`` of one graph, with ``dynamic_shapes`` (``{dim: BATCH | POINTS}`` per input): the one
     trace that its ONNX file and its ``.pt2`` twin are written from. The example ``args`` must be distinct
@@ -437,7 +353,7 @@ def onnx_model(program: torch.export.ExportedProgram, input_names: list[str], ou
 
     ``fold_constants=False`` keeps subgraphs of constants as they are, for onnxruntime to fold when it opens
     the session (see :class:`DecodeGraph`); otherwise the exporter's optimiser folds them into the file."""
-    with _quiet_exporter(), _shared_op_registry():
+    with _quiet_exporter():
         onnx_program = torch.onnx.export(program, input_names=input_names, output_names=output_names,
                                          opset_version=OPSET, dynamo=True, optimize=fold_constants, verbose=False)
     proto = onnx_program.model_proto

@@ -15,8 +15,9 @@ A bundle is one folder per outfit::
                        recovering joint transforms from posed vertices
     template.ply       the garment template point cloud in rest space, with normals
 
-Format ``closet-bundle/2`` has one ``clothe.onnx`` (the body in, the points out) in place of the two halves;
-it still loads and runs the same way (:meth:`Bundle.clothe`).
+Only format ``closet-bundle/3`` loads: a bundle of an older format (1: one world-space ``clothe.onnx``; 2: one
+``clothe.onnx`` in the canonical frame) is refused with :class:`BundleError` code ``unsupported_bundle_format``;
+re-export it from its checkpoint with ``closet export``.
 
 The baked query points are stored in a seeded random order, so the first ``n`` of them are an evenly
 spread subset: ``num_points=n`` asks for ``point_index = arange(n)``.
@@ -41,11 +42,7 @@ from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
 
 BUNDLE_FORMAT = "closet-bundle/3"
 #: the network graphs of each format this loader runs (``body`` comes with every format)
-FORMAT_GRAPHS = {"closet-bundle/2": ("clothe",), BUNDLE_FORMAT: ("encode", "decode")}
-#: what the format numbers mean; /1 graphs fed world-space bodies to the network (no canonical frame)
-FORMAT_NOTES = {"closet-bundle/1": "its clothe graph feeds world-space bodies to the network, so clothing changes "
-                                   "shape when the body turns or travels; upgrade it with `closet upgrade-bundle "
-                                   "PATH --out NEW` (no retraining) or re-export from the checkpoint"}
+FORMAT_GRAPHS = {BUNDLE_FORMAT: ("encode", "decode")}
 #: the frame of every input and output array
 FRAME_NOTE = ("metres; the body model's axes (SMPL-X: Y up, +Z front); inputs and outputs in the caller's world "
               "frame, the network inside in the body's canonical frame (manifest 'canonical')")
@@ -56,7 +53,12 @@ BODY_INPUTS = BODY_FIELDS  #: the body graph's inputs for every body (plus FACE_
 
 
 class BundleError(ValueError):
-    """A bundle that must not be served: the message says which file and what is wrong."""
+    """A bundle that must not be served: the message says which file and what is wrong, ``code`` what kind of
+    problem it is (``unsupported_bundle_format`` for a bundle of another format, else ``invalid_bundle``)."""
+
+    def __init__(self, message: str, code: str = "invalid_bundle"):
+        super().__init__(message)
+        self.code = code
 
 
 def package_version() -> str:
@@ -95,7 +97,8 @@ class BodyInfo:
 class Bundle:
     """A verified bundle with onnxruntime sessions. Thread-safe for concurrent ``run`` calls (onnxruntime)."""
 
-    def __init__(self, path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None):
+    def __init__(self, path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None,
+                 runtime: str | None = None, precision: str | None = None):
         self.path = Path(path)
         mpath = self.path / "manifest.json"
         if not mpath.is_file():
@@ -106,8 +109,9 @@ class Bundle:
             raise BundleError(f"{mpath}: not valid JSON ({exc})") from None
         fmt = self.manifest.get("format")
         if fmt not in FORMAT_GRAPHS:
-            why = f": {FORMAT_NOTES[fmt]}" if fmt in FORMAT_NOTES else ""
-            raise BundleError(f"{mpath}: format {fmt!r}, expected one of {sorted(FORMAT_GRAPHS)}{why}")
+            raise BundleError(f"{mpath}: bundle format {fmt!r} is not supported (this release loads "
+                              f"{BUNDLE_FORMAT!r} only); re-export the outfit from its checkpoint with `closet export`",
+                              code="unsupported_bundle_format")
         self.format = fmt
         self.graphs = FORMAT_GRAPHS[fmt]
         files = self.manifest.get("files", {})
@@ -138,6 +142,8 @@ class Bundle:
         self.threads = threads
         self.spinning = spinning
         self._sessions: dict = {}
+        self.runtime, self.precision, self.precision_reason = "onnxruntime", "fp32", None
+        self.requested = ("onnxruntime", "fp32")
         self._bindings: dict = {}  # (thread, session) -> its onnxruntime IOBinding (decode writes into the result)
         self._arange = np.arange(self.max_points, dtype=np.int64)  # point_index(n) is a view of its first n
         self._arange.flags.writeable = False
@@ -146,16 +152,51 @@ class Bundle:
         self._template = None
         self._labels: np.ndarray | None = None
         self._recovery: JointRecovery | None = None
+        self.set_runtime(runtime, precision)  # refuses a precision the CPU or the accuracy record does not allow
 
     # ---- graphs --------------------------------------------------------------------------------
-    def configure(self, threads: int = 0, spinning: bool | None = None) -> None:
-        """Set the onnxruntime session options; sessions are re-created on their next use."""
+    def configure(self, threads: int = 0, spinning: bool | None = None, runtime: str | None = None,
+                  precision: str | None = None) -> None:
+        """Set the session options (and the runtime and precision, where given); sessions are re-created on
+        their next use."""
+        if runtime is not None or precision is not None:
+            self.set_runtime(runtime or self.requested[0], precision or self.requested[1])
         with self._lock:
             if (threads, spinning) != (self.threads, self.spinning):
                 self.threads, self.spinning, self._sessions, self._bindings = threads, spinning, {}, {}
                 if self._pool is not None:
                     self._pool.shutdown(wait=False)
                     self._pool = None
+
+    def set_runtime(self, runtime: str | None = None, precision: str | None = None) -> None:
+        """Choose the runtime (``onnxruntime``, ``openvino``) and precision (``fp32``, ``bf16``, ``int8``, ``auto``;
+        None: ``CLOSET_RUNTIME`` / ``CLOSET_PRECISION`` from the environment, else onnxruntime fp32). Raises
+        :class:`BundleError` for a precision this CPU, this runtime or the manifest's accuracy record does not
+        allow (``auto`` falls back to fp32 and says why in :attr:`precision_reason`), and
+        :class:`~closet.export.runtime_openvino.RuntimeUnavailable` where the openvino extra is missing."""
+        from .runtime_openvino import resolve_precision
+
+        runtime = runtime or os.environ.get("CLOSET_RUNTIME") or "onnxruntime"
+        precision = precision or os.environ.get("CLOSET_PRECISION") or "fp32"
+        try:
+            rt, prec, why = resolve_precision(self.manifest, runtime, precision)
+        except ValueError as exc:
+            raise BundleError(f"{self.path}: {exc}") from None
+        with self._lock:
+            if (rt, prec) != (self.runtime, self.precision):
+                self._sessions, self._bindings = {}, {}
+            self.requested = (runtime, precision)
+            self.runtime, self.precision, self.precision_reason = rt, prec, why
+
+    def runtime_info(self) -> dict:
+        """What runs this bundle: runtime, precision, what was asked for, why (auto), the accuracy record used."""
+        from .runtime_openvino import ACCURACY_BOUND, record_key
+
+        rec = dict((self.manifest.get("accuracy") or {}).get("records", {}).get(record_key(self.runtime, self.precision)) or {})
+        rec.pop("activation_ranges", None)
+        return {"runtime": self.runtime, "precision": self.precision,
+                "requested": {"runtime": self.requested[0], "precision": self.requested[1]},
+                "reason": self.precision_reason, "accuracy": rec or None, "bound": ACCURACY_BOUND}
 
     def open_sessions(self) -> None:
         """Create every onnxruntime session now (the service does so at load, before any request or warm-up)."""
@@ -169,6 +210,8 @@ class Bundle:
         if sess is not None:
             return sess
         with self._lock:
+            if graph not in self._sessions and self.runtime == "openvino":
+                self._sessions[graph] = self._openvino_session(graph)
             if graph not in self._sessions:
                 import onnxruntime as ort
 
@@ -185,6 +228,20 @@ class Bundle:
                 self._sessions[graph] = ort.InferenceSession(str(self.path / f"{graph}.onnx"), opts,
                                                              providers=["CPUExecutionProvider"])
             return self._sessions[graph]
+
+    def _openvino_session(self, graph: str):
+        """``graph`` compiled by OpenVINO at this bundle's precision: the reduced layers (decode only) as the
+        manifest's accuracy record lists them, so that what runs is what was measured."""
+        from .runtime_openvino import OpenVINOSession, record_key
+
+        bf16 = int8 = None
+        if graph == "decode" and self.precision != "fp32":
+            rec = self.manifest["accuracy"]["records"][record_key(self.runtime, self.precision)]
+            if self.precision == "bf16":
+                bf16 = list(rec["layers"])
+            else:
+                int8 = (list(rec["layers"]), rec["activation_ranges"])
+        return OpenVINOSession(self.path / f"{graph}.onnx", threads=self.threads, bf16=bf16, int8=int8)
 
     def pose_to_body(self, pose: SMPLXPose) -> tuple[np.ndarray, np.ndarray]:
         """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32).
@@ -236,8 +293,6 @@ class Bundle:
         """The sha256 of the network graphs (one digest over the format's graph files): what identifies
         the outfit's weights in versions and run fingerprints."""
         files = self.manifest["files"]
-        if len(self.graphs) == 1:
-            return files[f"{self.graphs[0]}.onnx"]
         return hashlib.sha256("".join(files[f"{g}.onnx"] for g in self.graphs).encode()).hexdigest()
 
     def clothe(self, vertices: np.ndarray, joint_transforms: np.ndarray, num_points: int | None = None,
@@ -251,10 +306,6 @@ class Bundle:
             raise ValueError(f"vertices must be (B,{self.body.num_vertices},3), got {v.shape}")
         A = np.ascontiguousarray(joint_transforms, np.float32)
         idx = self.point_index(num_points)
-        if self.graphs == ("clothe",):
-            feed = {"body_vertices": v, "joint_transforms": A, "point_index": idx}
-            pts, nrm = self.session("clothe").run(["points", "normals"], feed)
-            return pts, nrm
         feats, root = self.encode(v, A)
         return self.decode(feats, root, idx, chunk)
 
@@ -292,13 +343,16 @@ class Bundle:
         B, n = feats.shape[0], point_index.shape[0]
         pts, nrm = np.empty((B, n, 3), np.float32), np.empty((B, n, 3), np.float32)
         sess = session if session is not None else self.session("decode")
-        workers = self.decode_workers
+        # OpenVINO: one stream with its own threads, the chunks one after the other (its requests run side by side
+        # from several Python threads gave wrong points)
+        workers = self.decode_workers if hasattr(sess, "io_binding") else 1
         rounds = -(-n * B // (workers * chunk))  # chunks per worker, so that every chunk has <= chunk rows
         step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
 
         def run(i: int) -> None:
             j = min(n, i + step)
-            if B == 1:  # a chunk's rows are contiguous in the result: the graph writes them there (no copy)
+            if B == 1 and hasattr(sess, "io_binding"):  # onnxruntime, one pose: the rows are contiguous in the
+                # result, so the graph writes them there (no copy)
                 io = self._binding(sess)
                 io.bind_cpu_input("vertex_features", feats)
                 io.bind_cpu_input("root", root)
@@ -381,7 +435,9 @@ class Bundle:
                 "versions": m.get("versions", {}), "created": m.get("created")}
 
 
-def load_bundle(path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None) -> Bundle:
+def load_bundle(path: str | Path, verify: bool = True, threads: int = 0, spinning: bool | None = None,
+                runtime: str | None = None, precision: str | None = None) -> Bundle:
     """Open and verify a bundle folder (raises :class:`BundleError`). ``threads``/``spinning`` set the
-    onnxruntime sessions' intra-op thread count and spin policy (None: onnxruntime's default)."""
-    return Bundle(path, verify=verify, threads=threads, spinning=spinning)
+    onnxruntime sessions' intra-op thread count and spin policy (None: onnxruntime's default);
+    ``runtime``/``precision``: see :meth:`Bundle.set_runtime`."""
+    return Bundle(path, verify=verify, threads=threads, spinning=spinning, runtime=runtime, precision=precision)

@@ -440,7 +440,7 @@ class JobRunner:
         log.warning("job %s failed (%s): %s", job.id, code, message)
 
     async def _run(self, job: Job) -> None:
-        from .animation import read_state
+        from ..animation.files import read_state
 
         if job.outfit not in self.outfits:
             self._fail(job, "outfit_unavailable", f"outfit {job.outfit!r} is not served by this server")

@@ -1,6 +1,6 @@
 """A job's child process: ``python -m closet.service.jobs_child <job folder>/run.json``.
 
-It runs :func:`closet.service.animation.animate` exactly as ``closet animate`` does (the same loading, options
+It runs :func:`closet.animation.animate` exactly as ``closet animate`` does (the same loading, options
 and outputs, so the bytes are the same) and reports to the server through files in the run's folder, never
 through the wording of its messages:
 
@@ -61,7 +61,7 @@ def die_with_parent(parent: int) -> None:
 
 
 def _write_json(path: Path, obj: dict, durable: bool = True) -> None:
-    from .animation import atomic_write
+    from ..animation.files import atomic_write
 
     data = json.dumps(obj, sort_keys=True).encode()
     if durable:
@@ -129,8 +129,8 @@ def output_checks(out: Path) -> dict:
 
 def run(spec: dict) -> int:
     """Run one job from its ``run.json``; returns the exit status."""
+    from ..animation import AnimateOptions, AnimationError, animate, load_motion
     from ..export.bundle import BundleError, load_bundle
-    from .animation import AnimateOptions, AnimationError, animate, load_motion
     from .jobs_upload import NO_SPACE
 
     out = Path(spec["out"])
@@ -160,7 +160,7 @@ def run(spec: dict) -> int:
 
         animate(b, m, out, opts, progress=progress)
         _write_json(out / CHECKS_FILE, output_checks(out))
-        shutil.rmtree(out / "frames", ignore_errors=True)  # the frame files (and their body vertices) are spent
+        shutil.rmtree(out / "frames", ignore_errors=True)  # the frame files are spent once the outputs are assembled
     except AnimationError as exc:
         return fail(exc.code, exc.field, str(exc))
     except (BundleError, FileNotFoundError) as exc:

@@ -68,8 +68,8 @@ RESULT_FILES = {"npz": "sequence.npz", "pc2": "sequence.pc2", "pc2_base": "seque
 #: output bytes a job is assumed to need per frame and point per stored copy (points and normals, float32),
 #: for the disk quota before the job's folder can be measured
 BYTES_PER_POINT_FRAME = 24
-#: bytes a frame file holds whatever the point count (the body's vertices, until the run is done)
-BYTES_PER_BODY_FRAME = 13_718 * 12 + 4096
+#: bytes a frame file holds whatever the point count (the npz container's own members and headers)
+BYTES_PER_FRAME_FILE = 4096
 
 
 def new_job_id() -> str:
@@ -96,7 +96,7 @@ def parse_iso(text: str | None) -> float | None:
 
 
 def atomic_write_json(path: Path, obj: dict) -> None:
-    from .animation import atomic_write
+    from ..animation.files import atomic_write
 
     atomic_write(path, json.dumps(obj, indent=1, sort_keys=True).encode())
 
@@ -159,12 +159,12 @@ class Job:
 
     def estimated_bytes(self) -> int:
         """Bytes the job's folder is assumed to reach: the upload, plus for an unfinished job its frame files
-        (the points, normals and the body's vertices of every frame) and each output (points x frames x
+        (the points and normals of every frame) and each output (points x frames x
         :data:`BYTES_PER_POINT_FRAME` per copy)."""
         if self.state in FINAL_STATES:
             return int(self.disk_bytes)
         copies = 2 + len(self.options.get("formats", ())) + bool(self.options.get("mesh"))
-        per_frame = int(self.options.get("num_points", 0)) * BYTES_PER_POINT_FRAME * copies + BYTES_PER_BODY_FRAME
+        per_frame = int(self.options.get("num_points", 0)) * BYTES_PER_POINT_FRAME * copies + BYTES_PER_FRAME_FILE
         return int(self.input.get("bytes", 0)) + int(self.frames_total) * per_frame
 
 

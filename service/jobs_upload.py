@@ -10,7 +10,7 @@ becomes a job.
   frame count the way the loader will read it: sequence arrays must agree on their frame count (no
   broadcasting of a one-frame array against a long one), exactly one frame-rate member may be present, and
   it must hold one finite number in the accepted range.
-* :func:`validate` reads the motion exactly as the child will (:func:`closet.service.animation.load_motion`)
+* :func:`validate` reads the motion exactly as the child will (:func:`closet.animation.load_motion`)
   but at the file's own frame rate, so nothing is resampled in the server: validation memory follows the
   upload's size, never the requested output frame count, which comes from the headers
   (:func:`output_frames`) and is bounded (``jobs_max_frames``, ``jobs_max_points``) before the data is read.
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from starlette.requests import ClientDisconnect
 
-from .animation import MAX_FPS, MIN_FPS  # the accepted frame rates: the loader's own
+from ..animation.motion import MAX_FPS, MIN_FPS  # the accepted frame rates: the loader's own
 from .errors import ApiError
 from .settings import Settings
 
@@ -360,7 +360,7 @@ def _check_work(s: Settings, frames: int, fps: float, num_points: int) -> None:
 def validate(path: Path, container: str, bundle, options: dict, s: Settings) -> Validated:
     """(worker thread) The upload's headers, its frame count and work bounded, then the motion read as the
     child will read it, at the file's own rate; for vertex sequences the joint-transform fit of frame 0."""
-    from .animation import AnimationError, load_motion
+    from ..animation.motion import AnimationError, load_motion
 
     info = inspect_upload(path, container, s.body_limit("jobs"))
     fps = options["fps"]

@@ -32,6 +32,8 @@ class Metrics:
                                     buckets=tuple(float(s) for s in sizes), registry=r)
         self.queue_depth = Gauge("closet_queue_depth", "Jobs waiting for a batch", ["outfit"], registry=r)
         self.rejected = Counter("closet_rejected", "Requests refused before compute", ["outfit", "reason"], registry=r)
+        self.runtime = Gauge("closet_outfit_runtime", "1 for the runtime and precision each outfit runs at",
+                             ["outfit", "runtime", "precision"], registry=r)
         self.ready = Gauge("closet_ready", "1 when warm and not draining", registry=r)
         # pose streaming (routes_stream)
         self.stream_connections = Gauge("closet_stream_connections", "Open pose-stream sockets", registry=r)

@@ -50,7 +50,8 @@ class Outfit:
 
     def __init__(self, bundle: Bundle, settings: Settings, metrics: Metrics):
         self.bundle = bundle
-        bundle.configure(settings.onnx_threads, settings.onnx_spinning)  # for bundles opened elsewhere
+        # for bundles opened elsewhere; refuses (BundleError) a precision the CPU or the accuracy record does not allow
+        bundle.configure(settings.onnx_threads, settings.onnx_spinning, settings.runtime, settings.precision)
         # created now, before warm-up and requests run in their threads
         bundle.open_sessions()
         bundle.recovery()
@@ -65,6 +66,9 @@ class Outfit:
                                     observer=metrics.observer(self.name), name=f"outfit-{self.name}",
                                     max_batch_points=settings.max_batch_points)
         metrics.queue_depth.labels(self.name).set_function(lambda: self.batcher.qsize)
+        metrics.runtime.labels(self.name, bundle.runtime, bundle.precision).set(1)
+        if bundle.precision_reason:
+            log.info("outfit %s: %s %s (%s)", self.name, bundle.runtime, bundle.precision, bundle.precision_reason)
 
     @property
     def body(self):
@@ -239,6 +243,7 @@ class Outfit:
                         "points": ["application/x-npz", "application/x-ply", "model/gltf-binary", "application/json"],
                         "mesh": ["application/x-ply", "model/gltf-binary", "model/obj", "application/x-npz"]}
         d["mesh_available"] = meshing.available()
+        d["runtime"] = self.bundle.runtime_info()
         return d
 
 

@@ -13,8 +13,8 @@ from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 
+from ..animation.formats import FORMATS
 from . import codecs, meshing
-from .animation import FORMATS
 from .auth import Caller, caller
 from .body import check_declared_length
 from .deps import get_state

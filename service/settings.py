@@ -22,7 +22,7 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
@@ -108,6 +108,12 @@ class Settings(BaseModel):
     onnx_threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: its default)")
     onnx_spinning: bool = Field(False, description="let onnxruntime's idle threads spin (fast on a dedicated "
                                 "machine, costly when other work shares the cores)")
+    runtime: Literal["onnxruntime", "openvino"] = Field("onnxruntime", description="what runs the bundles' graphs: "
+                                                        "onnxruntime, or OpenVINO (the openvino extra)")
+    precision: Literal["fp32", "bf16", "int8", "auto"] = Field("fp32", description="fp32; bf16 or int8 (OpenVINO, "
+                                                              "the decoder's hidden layers; refused unless the bundle's "
+                                                              "accuracy record is within 1 mm max / 0.1 mm mean); auto: "
+                                                              "the fastest allowed on this CPU (docs/api.md, Runtime options)")
     blas_threads: int = Field(1, ge=0, le=256, description="numpy BLAS threads (joint-transform recovery is many "
                               "small solves; 0: leave as is)")
     # inputs and outputs

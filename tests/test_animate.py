@@ -20,20 +20,21 @@ import pytest
 from conftest import gltf_validator
 from test_service_http import service_bundle_dir
 
-from closet.export.bundle import load_bundle
-from closet.model.body.pose import SMPLXPose
-from closet.model.body.sequence import Motion, load_amass, loop_motion, save_amass
-from closet.model.data.ply import read_ply_points
-from closet.service.animation import (
+from closet.animation import (
     AnimateOptions,
     AnimationError,
     animate,
+    body_vertices,
     decode_pc2,
     load_motion,
     read_state,
     render_preview,
     sequence_stats,
 )
+from closet.export.bundle import load_bundle
+from closet.model.body.pose import SMPLXPose
+from closet.model.body.sequence import Motion, load_amass, loop_motion, save_amass
+from closet.model.data.ply import read_ply_points
 
 SEED = 7
 REPO = Path(__file__).resolve().parents[1]
@@ -234,7 +235,7 @@ def test_animated_glb_is_one_object_that_steps_through_every_frame(run_dir):
 
 
 def test_animated_glb_grows_linearly_with_frames():
-    from closet.service.animation import encode_animated_glb
+    from closet.animation import encode_animated_glb
 
     rng = np.random.default_rng(SEED)
 
@@ -373,22 +374,27 @@ def test_clothing_follows_the_travelling_root(run_dir, bundle):
     np.testing.assert_allclose(p8, _z_up((p0[0] - j0) @ R.T + j0 + tr), atol=1e-4)  # outputs in the file's Z-up
 
 
-def test_temporal_statistics_against_a_direct_computation(run_dir):
+def test_temporal_statistics_against_a_direct_computation(run_dir, bundle):
     _, out, st = run_dir
     with np.load(out / "sequence.npz") as z:
         pts = z["points"].astype(np.float64)
     m, _, _ = run_dir
     acc = np.linalg.norm(pts[2:] - 2 * pts[1:-1] + pts[:-2], axis=-1) * 30.0**2
     assert st.stats["accel_clothed_mean"] == pytest.approx(acc.mean(), rel=1e-9)
-    assert st.stats["accel_clothed_p95"] == pytest.approx(np.percentile(acc, 95), rel=1e-9)
+    # quantiles come from a log-spaced histogram (bins 0.1 % wide), so they are that close, not exact
+    assert st.stats["accel_clothed_p95"] == pytest.approx(np.percentile(acc, 95), rel=1e-3)
     from closet.model.body import load_body_model
 
     # the body from the pose by the torch body model, independently of the run's frames
     body = load_body_model("anny-10pc").forward_pose(m.pose).vertices.detach().numpy().astype(np.float64)
     acc_b = np.linalg.norm(body[2:] - 2 * body[1:-1] + body[:-2], axis=-1) * 30.0**2
     assert st.stats["accel_body_mean"] == pytest.approx(acc_b.mean(), rel=1e-6)
+    assert st.stats["accel_body_p95"] == pytest.approx(np.percentile(acc_b, 95), rel=2e-3)
     assert st.stats["accel_ratio"] == pytest.approx(acc.mean() / acc_b.mean(), rel=1e-6)
-    assert sequence_stats(out, 9, 30.0)["accel_ratio"] == st.stats["accel_ratio"]
+    # the body is recomputed from the motion: the frame files hold the clothed points and normals only
+    with np.load(out / "frames" / "000004.npz") as z:
+        assert sorted(z.files) == ["normals", "points"]
+    assert sequence_stats(out, 9, 30.0, lambda t: body_vertices(bundle, m, t))["accel_ratio"] == st.stats["accel_ratio"]
     assert 0 < st.stats["accel_ratio"] < 10
 
 

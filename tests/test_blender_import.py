@@ -16,8 +16,8 @@ import pytest
 from test_animate import _amass
 from test_service_http import service_bundle_dir
 
+from closet.animation import AnimateOptions, animate, load_motion
 from closet.export.bundle import load_bundle
-from closet.service.animation import AnimateOptions, animate, load_motion
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,6 @@ import io
 import json
 import os
 import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -17,9 +16,8 @@ from bundle_fixtures import SEED, random_pose
 from scipy.spatial.transform import Rotation
 from test_service_http import LiveServer
 
-from closet.export.build import ClotheGraph, query_points
+from closet.export.build import query_points
 from closet.export.bundle import BundleError, load_bundle
-from closet.export.upgrade import upgrade_bundle
 from closet.model.ops.canonical import canonical_body, root_frame, to_canonical, to_world
 from closet.model.ops.lbs import vertex_rotations
 from closet.service.settings import Settings
@@ -191,76 +189,21 @@ def test_export_matches_the_network_in_the_canonical_frame(exported):
     assert np.abs(pts - pts_ref).max() < 1e-4 and np.abs(nrm - nrm_ref).max() < 1e-3
 
 
-# ---- upgrading an old bundle -------------------------------------------------------------------------
-class _WorldFrameGraph(torch.nn.Module):
-    """What closet-bundle/1 exported: the network fed the world-space body (no canonical frame)."""
-
-    def __init__(self, graph: ClotheGraph):
-        super().__init__()
-        self.g = graph
-
-    def forward(self, body_vertices, joint_transforms, point_index):
-        g = self.g
-        out = g.model.pose_branch(body_vertices, vertex_rotations(g.weights, joint_transforms),
-                                  g.phi_g.index_select(1, point_index), g.r_g.index_select(1, point_index),
-                                  g.n_g.index_select(1, point_index), g.face_idx.index_select(0, point_index),
-                                  g.bary.index_select(0, point_index))
-        return out["points"], out["normals"]
-
-
-def _format1_bundle(path, eager: ClotheGraph, dst):
-    """A format-1 copy of the bundle at ``path``: world-frame clothe graph, old manifest."""
-    from closet.export.bundle import sha256_file
-
-    shutil.copytree(path, dst)
-    v = torch.zeros(1, eager.weights.shape[0], 3)
-    A = torch.eye(4).repeat(1, eager.weights.shape[1], 1, 1)
-    with torch.no_grad(), warnings.catch_warnings():  # format 1 came from the legacy exporter, deprecated now
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(_WorldFrameGraph(eager).eval(), (v, A, torch.arange(7)), str(dst / "clothe.onnx"),
-                          input_names=["body_vertices", "joint_transforms", "point_index"], output_names=["points", "normals"],
-                          dynamic_axes={"body_vertices": {0: "batch"}, "joint_transforms": {0: "batch"},
-                                        "point_index": {0: "points"}, "points": {0: "batch", 1: "points"},
-                                        "normals": {0: "batch", 1: "points"}}, opset_version=17, dynamo=False)
-    m = json.loads((dst / "manifest.json").read_text())
-    m["format"] = "closet-bundle/1"
-    m.pop("canonical")
-    m["graphs"]["body"].pop("program", None)  # format 1 had no torch.export twins
-    (dst / "body.pt2").unlink(missing_ok=True)
-    for graph in ("encode", "decode"):  # format 1 had one clothe graph
-        m["graphs"].pop(graph)
-        for f in dst.glob(f"{graph}.*"):
-            f.unlink()
-    m["graphs"]["clothe"] = {"onnx": "clothe.onnx", "torchscript": None, "opset": 17,
-                             "inputs": ["body_vertices", "joint_transforms", "point_index"], "outputs": ["points", "normals"]}
-    m["files"] = {f.name: sha256_file(f) for f in sorted(dst.iterdir()) if f.name != "manifest.json"}
-    (dst / "manifest.json").write_text(json.dumps(m))
-    return dst
-
-
-def test_format1_bundles_are_refused_and_upgrade_to_the_exported_function(exported, tmp_path):
-    _, _, path, eager = exported
-    old = _format1_bundle(path, eager, tmp_path / "old")
-    with pytest.raises(BundleError, match="upgrade-bundle"):
+# ---- bundles of older formats --------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", ["closet-bundle/1", "closet-bundle/2"])
+def test_bundles_of_older_formats_are_refused_with_a_code(exported, tmp_path, fmt):
+    """Formats 1 (world-space network input) and 2 (one clothe graph) no longer load: the error says so, names
+    the way out (a re-export) and carries a code, before any file is read."""
+    _, _, path, _ = exported
+    old = tmp_path / "old"
+    shutil.copytree(path, old)
+    m = json.loads((old / "manifest.json").read_text())
+    m["format"] = fmt
+    (old / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="closet export") as info:
         load_bundle(old)
-    new = upgrade_bundle(old, tmp_path / "new")
-    a, b = load_bundle(path), load_bundle(new)
-    assert b.manifest["upgraded"]["from"] == "closet-bundle/1" and b.manifest["canonical"] == a.manifest["canonical"]
-    assert "clothe.pt" not in b.manifest["files"]
-    rng = np.random.default_rng(SEED + 4)
-    v, A = a.pose_to_body(_pose(rng, batch=2))
-    pa, na = a.clothe(v, A)
-    pb, nb = b.clothe(v, A)
-    assert np.abs(pa - pb).max() < 1e-5 and np.abs(na - nb).max() < 1e-4
-    with pytest.raises(BundleError, match="nothing to upgrade"):
-        upgrade_bundle(new, tmp_path / "again")
-    inplace = _format1_bundle(path, eager, tmp_path / "inplace")  # upgraded over itself, by renames
-    assert upgrade_bundle(inplace, inplace) == inplace
-    assert load_bundle(inplace).manifest["format"] == "closet-bundle/2"
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no leftovers
-    (old / "template.ply").write_bytes(b"x")
-    with pytest.raises(BundleError, match="sha256 mismatch"):
-        upgrade_bundle(old, tmp_path / "bad")
+    assert info.value.code == "unsupported_bundle_format" and repr(fmt) in str(info.value)
+    assert BundleError("x").code == "invalid_bundle"
 
 
 # ---- the committed default bundle (trained) ---------------------------------------------------------

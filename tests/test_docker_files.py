@@ -117,7 +117,7 @@ def test_serving_path_runs_without_scipy_or_torch(tmp_path):
                 if name.split(".")[0] in ("scipy", "torch"):
                     raise ImportError("blocked: " + name)
         sys.meta_path.insert(0, Block())
-        import closet.service.app, closet.service.jobs, closet.service.animation, closet.cli.main, onnxruntime
+        import closet.service.app, closet.service.jobs, closet.animation, closet.cli.main, onnxruntime
         from closet.model.body.sequence import load_amass
         m = load_amass({str(motion)!r}, fps=30)
         assert m.num_frames == 20, m.num_frames

@@ -280,39 +280,3 @@ def test_encode_decode_halves_equal_the_whole_network(overrides):
             idx = torch.randperm(700)[:300]
             p, n = dec(feats, root, idx)
             assert torch.allclose(p, ref[0][:, idx], atol=2e-6) and torch.allclose(n, ref[1][:, idx], atol=2e-5)
-
-
-def test_the_op_registry_is_shared_and_changes_nothing(monkeypatch):
-    """``onnx_model`` builds onnxscript's op registry once per process (private API: ``_shared_op_registry``).
-    The copies it hands out are independent, the exporter's own ``from_torchlib`` is back after each export,
-    and a graph exported with the shared registry is byte for byte the one exported without it."""
-    import contextlib
-
-    from closet.export import build
-
-    class Tiny(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.a, self.b, self.act = torch.nn.Linear(4, 8), torch.nn.Linear(8, 3), build.GraphSoftplus()
-
-        def forward(self, x):
-            return self.b(self.act(self.a(x))).softmax(-1)
-
-    torch.manual_seed(SEED)
-    ep = build.export_program(Tiny().eval(), (torch.randn(2, 4),), ({0: build.BATCH},))
-    shared = [build.onnx_model(ep, ["x"], ["y"]).SerializeToString() for _ in range(2)]
-    try:
-        from torch.onnx._internal.exporter._registration import ONNXRegistry
-    except ImportError:  # the private API is gone: exports run unshared (the bytes are compared below)
-        ONNXRegistry = None
-    if ONNXRegistry is not None and "from_torchlib" in ONNXRegistry.__dict__:
-        original = ONNXRegistry.__dict__["from_torchlib"]
-        assert build._OP_REGISTRIES, "the registry was not shared"
-        with build._shared_op_registry():
-            r1, r2 = ONNXRegistry.from_torchlib(opset_version=OPSET), ONNXRegistry().from_torchlib(OPSET)
-            assert r1 is not r2 and r1.functions is not r2.functions and r1.functions == r2.functions
-            assert r1.opset_version == OPSET
-        assert ONNXRegistry.__dict__["from_torchlib"] is original
-    monkeypatch.setattr(build, "_shared_op_registry", contextlib.nullcontext)
-    alone = build.onnx_model(ep, ["x"], ["y"]).SerializeToString()
-    assert shared[0] == shared[1] == alone

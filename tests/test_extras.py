@@ -40,7 +40,7 @@ def test_commands_that_need_training_refuse_before_any_work(monkeypatch, tmp_pat
 
 
 def test_the_serving_and_animation_modules_import_no_torch():
-    code = ("import sys; import closet.cli.main, closet.service.server, closet.service.app, closet.service.animation, "
+    code = ("import sys; import closet.cli.main, closet.service.server, closet.service.app, closet.animation, "
             "closet.export.bundle; bad = [m for m in ('torch', 'onnxscript', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)

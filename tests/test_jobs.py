@@ -1,6 +1,6 @@
 """The jobs API (``/v1/jobs``) end to end: a real uvicorn server on loopback (``LiveServer``) serving the small
 test bundle, jobs run by real ``closet animate`` child processes, results compared byte for byte with a direct
-:func:`closet.service.animation.animate` run of the same motion and options."""
+:func:`closet.animation.animate` run of the same motion and options."""
 
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from test_service_http import OUTFIT, LiveServer, service_bundle_dir
 
+from closet.animation import AnimateOptions, animate, decode_pc2, load_motion
 from closet.export.bundle import load_bundle
 from closet.model.body.pose import SMPLXPose
 from closet.model.body.sequence import Motion, save_amass
-from closet.service.animation import AnimateOptions, animate, decode_pc2, load_motion
 from closet.service.settings import ApiKey, Settings
 
 POINTS = 300

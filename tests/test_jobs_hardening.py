@@ -39,8 +39,8 @@ from test_jobs import (  # noqa: F401  (fixtures)
 )
 from test_service_http import OUTFIT, LiveServer
 
+from closet.animation import encode_animated_glb
 from closet.service import jobs_child, jobs_upload
-from closet.service.animation import encode_animated_glb
 from closet.service.jobs import Job, child_env, new_job_id
 from closet.service.settings import ApiKey, Settings
 
@@ -204,8 +204,8 @@ def test_frame_count_from_headers_refuses_broadcast_and_ambiguous_rates(keyed, b
 
 def test_validation_never_resamples(bundle, motions, tmp_path, monkeypatch):
     """Validation memory follows the upload, not the output frame count: nothing is resampled (item 3)."""
+    from closet.animation import motion as animation
     from closet.model.body import sequence
-    from closet.service import animation
 
     def boom(*a, **k):
         raise AssertionError("resampled during validation")
@@ -341,7 +341,7 @@ def test_disk_full_gives_507_and_a_short_error(srv_open, motions, tmp_path, monk
         (out_ / ".sequence.npz.123.tmp").write_bytes(b"partial")
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    from closet.service import animation
+    import closet.animation as animation
 
     monkeypatch.setattr(animation, "animate", animate)
     spec = {"out": str(out), "bundle": str(srv_open.state.outfits[OUTFIT].bundle.path), "threads": 1,

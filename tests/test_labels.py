@@ -15,10 +15,10 @@ from conftest import gltf_validator
 from test_animate import _amass, _gltf
 from test_service_http import service_bundle_dir
 
+from closet.animation import AnimateOptions, animate, encode_animated_glb, load_motion, run_fingerprint
 from closet.export.bundle import load_bundle
 from closet.model.data.ply import read_ply_labels, read_ply_points, write_ply_points
 from closet.model.ops.labels import GARMENT_THRESHOLD_M, point_labels, surface_distance
-from closet.service.animation import AnimateOptions, animate, encode_animated_glb, load_motion, run_fingerprint
 
 SEED = 11
 REPO = Path(__file__).resolve().parents[1]

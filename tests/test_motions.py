@@ -343,8 +343,8 @@ def test_motion_errors_carry_field_and_code_to_the_jobs_api(tmp_path):
     import numpy as np
     import pytest
 
+    from closet.animation import AnimationError
     from closet.model.body.sequence import MotionError, load_amass
-    from closet.service.animation import AnimationError
     from closet.service.jobs_upload import _motion_error
 
     no_rate = tmp_path / "clip.npz"

@@ -87,7 +87,7 @@ def test_every_command_has_plain_help():
     from closet.cli.main import app
 
     runner = CliRunner()
-    cmds = [[], ["serve"], ["animate"], ["train"], ["eval"], ["export"], ["upgrade-bundle"], ["body", "info"],
+    cmds = [[], ["serve"], ["animate"], ["train"], ["eval"], ["export"], ["body", "info"],
             ["body", "render"], ["data", "synth"], ["data", "motion"], ["data", "render"], ["data", "info"]]
     for cmd in cmds:
         res = runner.invoke(app, cmd + ["--help"], env={"COLUMNS": "160"})

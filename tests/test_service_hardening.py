@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import logging
 import socket
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -233,32 +234,34 @@ def test_large_requests_run_in_chunks_and_small_ones_overtake(bundle_dir, bundle
     bundle = load_bundle(bundle_dir)
     real = bundle.clothe
     calls: list[int] = []
+    computing = threading.Event()
 
     def slow(v, t, n):
         calls.append(v.shape[0] * n)
+        computing.set()
         time.sleep(0.15 * v.shape[0])
         return real(v, t, n)
 
     bundle.clothe = slow
     settings = base_settings(bundle_dir, max_batch_points=2000, max_request_batch=8, max_wait_ms=0, warmup=False)
-    done: dict[str, float] = {}
+    done: list[str] = []
     with LiveServer(settings, bundles=[bundle]) as s, s.client() as c1, s.client() as c2:
         def big():
             r = c1.post(CLOTHE, params={"num_points": 2000, "batch": 6}, content=verts.tobytes(),
                         headers={"content-type": "application/octet-stream"})
-            done["big"] = time.perf_counter()
+            done.append("big")
             return r
 
         with ThreadPoolExecutor(1) as ex:
             fut = ex.submit(big)
-            t0 = time.time()
-            while not calls and time.time() - t0 < 10:
-                time.sleep(0.01)
+            assert computing.wait(30), "the large request never reached the model"
             small = c2.post(CLOTHE, params={"num_points": 100}, json={"pose": {}})
-            done["small"] = time.perf_counter()
+            done.append("small")
             rb = fut.result()
     assert small.status_code == 200 and rb.status_code == 200, (small.text, rb.text)
-    assert done["small"] < done["big"]  # it waited for one chunk, not for the whole 6-pose request
+    # it waited for one chunk, not for the whole 6-pose request: its model call came between the large one's
+    # chunks, and it was answered first
+    assert done == ["small", "big"] and 1 <= calls.index(100) < len(calls) - 1, (done, calls)
     assert max(calls) <= 2000 and calls.count(2000) == 6  # one pose per model call: no call above the cap
     with np.load(io.BytesIO(rb.content)) as z:
         pts, fit = z["points"], z["fit_residual_m"]

@@ -127,7 +127,8 @@ def test_cli_help_and_bad_bundle(tmp_path):
 
 def test_sigterm_not_ready_then_drains_and_exits(bundle_dir):
     """SIGTERM: /readyz turns 503 at once, a request still computing when the server stops accepting
-    connections completes, and the process exits 0."""
+    connections completes, and the process exits 0. The order of events is what is checked (the server refused a
+    new connection before the computing request was answered), not how long anything took."""
     import io
 
     import numpy as np
@@ -139,26 +140,33 @@ def test_sigterm_not_ready_then_drains_and_exits(bundle_dir):
         verts = np.load(io.BytesIO(r.content))["body_vertices"].astype("<f4")  # (64,V,3)
         result = {}
 
+        events: list[str] = []
+
         def slow():  # 64 vertex inputs: 64 joint-transform recoveries, well over the drain delay
-            t = time.time()
             rr = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"batch": 64}, content=verts.tobytes(),
                             headers={"content-type": "application/octet-stream"}, timeout=30)
-            result["slow"] = (rr.status_code, time.time() - t)
+            result["slow"] = rr.status_code
+            events.append("answered")
 
         th = threading.Thread(target=slow)
         th.start()
         time.sleep(0.1)
         proc.send_signal(signal.SIGTERM)
-        t0 = time.time()
         r = httpx.get(url + "/readyz", timeout=5)
         assert r.status_code == 503 and r.json()["reason"] == "draining"
         assert httpx.get(url + "/v2/health/ready", timeout=5).status_code == 503
         assert httpx.get(url + "/healthz", timeout=5).status_code == 200  # still live during the drain delay
+        while th.is_alive() and proc.poll() is None:  # until the listener closes (after the drain delay)
+            try:
+                httpx.get(url + "/healthz", timeout=5)
+            except (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError):
+                events.append("refused")
+                break
+            time.sleep(0.05)
         th.join(30)
-        assert result["slow"][0] == 200
+        assert result["slow"] == 200
         assert proc.wait(30) == 0
-        assert time.time() - t0 < 20
-        assert result["slow"][1] > 0.8 + 0.1  # so the server really had stopped accepting while it computed
+        assert events == ["refused", "answered"], events  # the server stopped accepting while it computed
     finally:
         if proc.poll() is None:
             proc.kill()

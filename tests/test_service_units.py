@@ -219,18 +219,38 @@ def test_batcher_collects_concurrent_jobs():
     assert all(job.batch_size >= 1 for _, job in results)
 
 
-def test_batcher_lone_request_does_not_wait():
+def test_batcher_lone_request_does_not_wait(monkeypatch):
+    """With no announced arrivals the worker never waits for more jobs (it does not sit out ``max_wait_s``, here
+    an hour); with one announced, it does: counted by the worker's waits for the queue, not by the clock."""
+    from closet.service import batcher
+
+    waits: list[float] = []
+    real_wait_for = asyncio.wait_for
+
+    def counting_wait_for(aw, timeout):
+        if getattr(aw, "__qualname__", "") == "Queue.get":  # the worker waiting for more jobs (not a deadline)
+            waits.append(timeout)
+        return real_wait_for(aw, timeout)
+
+    monkeypatch.setattr(batcher.asyncio, "wait_for", counting_wait_for)
+
     async def main():
-        b = _batcher([], max_batch=8, max_wait_s=0.5, queue_size=4)
+        b = _batcher([], max_batch=8, max_wait_s=3600.0, queue_size=4)
         await b.start()
         loop = asyncio.get_running_loop()
-        t0 = time.perf_counter()
-        await b.submit(1, 1, loop.time() + 5)
-        dt = time.perf_counter() - t0
+        result, _ = await b.submit(1, 1, loop.time() + 30)  # were it to wait, this would be DeadlineExceeded
+        lone = list(waits)
+        arriving = b.arrival()  # a second request announced: the worker waits for it (and it comes)
+        first = asyncio.create_task(b.submit(2, 1, loop.time() + 7200))
+        while not waits:
+            await asyncio.sleep(0)
+        second = await b.submit(3, 1, loop.time() + 7200, arriving)
         await b.close()
-        return dt
+        return result, lone, [(await first)[0], second[0]]
 
-    assert asyncio.run(main()) < 0.25  # no announced arrivals: it does not sit out max_wait
+    result, lone, batched = asyncio.run(main())
+    assert result == 10 and lone == []
+    assert batched == [20, 30] and waits and all(0 < w <= 3600.0 for w in waits)
 
 
 def test_batcher_overload_deadline_errors_and_drain():

@@ -184,37 +184,11 @@ def uv_face_adjacency(uv_faces):
 
 
 def _closest_on_triangles(p, a, b, c):
-    """Closest points on triangles ``(N,3)`` each (Ericson, Real-Time Collision Detection 5.1.5):
-    barycentrics ``(N,3)`` and distances ``(N,)``."""
-    ab, ac = b - a, c - a
-    ap, bp, cp = p - a, p - b, p - c
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    n = len(p)
-    bary = np.zeros((n, 3))
-    todo = np.ones(n, bool)
-    one, zero = np.ones(n), np.zeros(n)
+    """Closest points on triangles ``(N,3)`` each (trimesh's kernel, through
+    :func:`closet.model.data.proximity.closest_point_on_triangles`): barycentrics ``(N,3)`` and distances ``(N,)``."""
+    from ..data.proximity import closest_point_on_triangles
 
-    def put(mask, b0, b1, b2):
-        m = mask & todo
-        bary[m] = np.stack([b0, b1, b2], -1)[m]
-        todo[m] = False
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        put((d1 <= 0) & (d2 <= 0), one, zero, zero)  # vertex regions
-        put((d3 >= 0) & (d4 <= d3), zero, one, zero)
-        put((d6 >= 0) & (d5 <= d6), zero, zero, one)
-        t = d1 / (d1 - d3)  # edge regions
-        put((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1 - t, t, zero)
-        t = d2 / (d2 - d6)
-        put((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1 - t, zero, t)
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        put((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), zero, 1 - t, t)
-        den = va + vb + vc  # face region
-        put(todo.copy(), 1 - (vb + vc) / den, vb / den, vc / den)
-    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    q, bary = closest_point_on_triangles(p, a, b, c)
     return bary, np.linalg.norm(p - q, axis=-1)
 
 

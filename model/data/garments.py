@@ -23,6 +23,9 @@ Construction:
 
 Everything is deterministic (no RNG). The target vertex count is met approximately by bisection on the
 refinement edge length; a region that already has more vertices than the target keeps its own.
+
+The mesh helpers live in :mod:`closet.model.data.mesh`, the closest points on the body in
+:mod:`closet.model.data.proximity` (both importable from here too, as before).
 """
 
 from __future__ import annotations
@@ -33,7 +36,24 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
+
+from .mesh import (
+    adjacency,
+    boundary_loops,
+    compact,
+    diffuse_weights,
+    face_normals_np,
+    largest_component,
+    mesh_area,
+    order_loop,
+    refine_to_count,
+    relax,
+    smooth_loop,
+    taubin,
+    unique_edges,
+    vertex_normals_np,
+)
+from .proximity import MeshProximity
 
 GARMENT_NAMES: tuple[str, ...] = ("skirt", "tshirt", "trousers")
 #: each garment's friction release in the cloth solve (``ClothConfig.friction_release``): a tube's vertex
@@ -164,311 +184,6 @@ class Garment:
 
 
 # =====================================================================================================
-# mesh helpers (numpy)
-# =====================================================================================================
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """``(F,3)`` -> unique undirected edges ``(E,2)``, each row sorted, rows sorted."""
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
-
-
-def mesh_area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    v = np.asarray(vertices, np.float64)
-    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-
-
-def face_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit face normals through the shared torch op (float64)."""
-    import torch
-
-    from ..ops.mesh import face_normals
-
-    return face_normals(torch.as_tensor(np.asarray(vertices, np.float64)), torch.as_tensor(np.asarray(faces, np.int64))).numpy()
-
-
-def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals through the shared torch op (one concept, one place)."""
-    import torch
-
-    from ..ops.mesh import vertex_normals
-
-    return vertex_normals(torch.as_tensor(np.asarray(vertices, np.float64)), torch.as_tensor(np.asarray(faces, np.int64))).numpy()
-
-
-def adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """Symmetric 0/1 vertex adjacency ``(n,n)``."""
-    e = unique_edges(faces)
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    return A.tocsr()
-
-
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Vertex indices of each boundary loop (edges used by one face), as connected components."""
-    f = np.asarray(faces, np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    b = uniq[counts == 1]
-    if len(b) == 0:
-        return []
-    verts = np.unique(b)
-    remap = -np.ones(int(f.max()) + 1, np.int64)
-    remap[verts] = np.arange(len(verts))
-    g = sp.coo_matrix((np.ones(len(b)), (remap[b[:, 0]], remap[b[:, 1]])), shape=(len(verts), len(verts)))
-    ncomp, lab = sp.csgraph.connected_components(g, directed=False)
-    return [verts[lab == k] for k in range(ncomp)]
-
-
-def largest_component(faces: np.ndarray) -> np.ndarray:
-    """Boolean mask over faces of the largest face-connected (through shared vertices) component."""
-    f = np.asarray(faces, np.int64)
-    n = int(f.max()) + 1
-    A = adjacency(f, n)
-    _, lab = sp.csgraph.connected_components(A, directed=False)
-    counts = np.bincount(lab[f[:, 0]], minlength=lab.max() + 1)
-    return lab[f[:, 0]] == int(np.argmax(counts))
-
-
-def compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Drop unreferenced vertices: returns (vertices, faces, kept original indices)."""
-    used = np.unique(faces)
-    remap = -np.ones(len(vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces], used
-
-
-def refine(vertices: np.ndarray, faces: np.ndarray, max_edge: float, max_rounds: int = 12) -> tuple[np.ndarray, np.ndarray]:
-    """Split every edge longer than ``max_edge`` at its midpoint until none is left (conforming: a face
-    with 1, 2 or 3 split edges becomes 2, 3 or 4 faces, so no T-junctions). Orientation is kept."""
-    V = np.asarray(vertices, np.float64)
-    F = np.asarray(faces, np.int64)
-    for _ in range(max_rounds):
-        e = np.sort(np.stack([F, np.roll(F, -1, axis=1)], -1).reshape(-1, 2), axis=1)  # (3F,2): (v_k, v_k+1)
-        uniq, inv = np.unique(e, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        L = np.linalg.norm(V[uniq[:, 0]] - V[uniq[:, 1]], axis=1)
-        split = L > max_edge
-        if not split.any():
-            break
-        mid_id = -np.ones(len(uniq), np.int64)
-        mid_id[split] = len(V) + np.arange(int(split.sum()))
-        V = np.concatenate([V, 0.5 * (V[uniq[split, 0]] + V[uniq[split, 1]])])
-        M = mid_id[inv].reshape(-1, 3)  # midpoint of edge k (v_k -> v_k+1) or -1
-        marks = M >= 0
-        nm = marks.sum(1)
-        out = [F[nm == 0]]
-        # one split edge: roll so it is edge 0
-        sel = np.nonzero(nm == 1)[0]
-        if len(sel):
-            s = np.argmax(marks[sel], 1)
-            idx = (s[:, None] + np.arange(3)[None]) % 3
-            f = np.take_along_axis(F[sel], idx, 1)
-            m0 = np.take_along_axis(M[sel], idx, 1)[:, 0]
-            out += [np.stack([f[:, 0], m0, f[:, 2]], 1), np.stack([m0, f[:, 1], f[:, 2]], 1)]
-        # two split edges: roll so the unsplit one is edge 2
-        sel = np.nonzero(nm == 2)[0]
-        if len(sel):
-            u = np.argmin(marks[sel], 1)
-            s = (u + 1) % 3
-            idx = (s[:, None] + np.arange(3)[None]) % 3
-            f = np.take_along_axis(F[sel], idx, 1)
-            m = np.take_along_axis(M[sel], idx, 1)
-            a, b, c, m0, m1 = f[:, 0], f[:, 1], f[:, 2], m[:, 0], m[:, 1]
-            # split the quad (a, m0, m1, c) along its shorter diagonal
-            d1 = np.linalg.norm(V[a] - V[m1], axis=1)
-            d2 = np.linalg.norm(V[m0] - V[c], axis=1)
-            q = d1 <= d2
-            t1 = np.where(q[:, None], np.stack([a, m0, m1], 1), np.stack([a, m0, c], 1))
-            t2 = np.where(q[:, None], np.stack([a, m1, c], 1), np.stack([m0, m1, c], 1))
-            out += [np.stack([m0, b, m1], 1), t1, t2]
-        sel = np.nonzero(nm == 3)[0]
-        if len(sel):
-            f, m = F[sel], M[sel]
-            out += [
-                np.stack([f[:, 0], m[:, 0], m[:, 2]], 1),
-                np.stack([m[:, 0], f[:, 1], m[:, 1]], 1),
-                np.stack([m[:, 2], m[:, 1], f[:, 2]], 1),
-                np.stack([m[:, 0], m[:, 1], m[:, 2]], 1),
-            ]
-        F = np.concatenate(out)
-    return V, F
-
-
-def relax(vertices: np.ndarray, faces: np.ndarray, iterations: int = 5, step: float = 0.5, fixed: np.ndarray | None = None) -> np.ndarray:
-    """Tangential Laplacian relaxation: evens out the triangles without shrinking the surface."""
-    V = np.asarray(vertices, np.float64).copy()
-    n = len(V)
-    A = adjacency(faces, n)
-    deg = np.asarray(A.sum(1)).reshape(-1)
-    W = sp.diags(1.0 / np.maximum(deg, 1)) @ A
-    keep = np.zeros(n, bool)
-    if fixed is not None:
-        keep[fixed] = True
-    for loop in boundary_loops(faces):
-        keep[loop] = True
-    for _ in range(iterations):
-        nrm = vertex_normals_np(V, faces)
-        d = W @ V - V
-        d -= (d * nrm).sum(1, keepdims=True) * nrm
-        d[keep] = 0.0
-        V += step * d
-    return V
-
-
-def taubin(vertices: np.ndarray, faces: np.ndarray, iterations: int = 10, lamb: float = 0.5, mu: float = -0.53,
-           fixed: np.ndarray | None = None) -> np.ndarray:
-    """Taubin (lambda|mu) smoothing with uniform weights; ``fixed`` vertices do not move."""
-    V = np.asarray(vertices, np.float64).copy()
-    n = len(V)
-    A = adjacency(faces, n)
-    deg = np.asarray(A.sum(1)).reshape(-1)
-    W = sp.diags(1.0 / np.maximum(deg, 1)) @ A
-    mask = np.ones((n, 1))
-    if fixed is not None:
-        mask[fixed] = 0.0
-    for _ in range(iterations):
-        V += lamb * mask * (W @ V - V)
-        V += mu * mask * (W @ V - V)
-    return V
-
-
-def smooth_loop(vertices: np.ndarray, loop_order: np.ndarray, iterations: int = 5) -> np.ndarray:
-    """Smooth the positions of an ordered closed loop of vertices along the loop (1-2-1 filter)."""
-    V = np.asarray(vertices, np.float64).copy()
-    p = V[loop_order]
-    for _ in range(iterations):
-        p = 0.25 * np.roll(p, 1, 0) + 0.5 * p + 0.25 * np.roll(p, -1, 0)
-    V[loop_order] = p
-    return V
-
-
-def order_loop(faces: np.ndarray, loop: np.ndarray) -> np.ndarray:
-    """Order the vertices of one boundary loop by walking its boundary edges."""
-    f = np.asarray(faces, np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    b = uniq[counts == 1]
-    inloop = np.isin(b[:, 0], loop) & np.isin(b[:, 1], loop)
-    b = b[inloop]
-    nbr: dict[int, list[int]] = {}
-    for a, c in b.tolist():
-        nbr.setdefault(a, []).append(c)
-        nbr.setdefault(c, []).append(a)
-    start = int(min(nbr))
-    order, prev, cur = [start], -1, start
-    while True:
-        nxt = [x for x in nbr[cur] if x != prev]
-        if not nxt or nxt[0] == start or len(order) > len(nbr):
-            break
-        prev, cur = cur, nxt[0]
-        order.append(cur)
-    return np.asarray(order, np.int64)
-
-
-# =====================================================================================================
-# closest points on a triangle mesh (numpy, vectorised; no rtree needed)
-# =====================================================================================================
-def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest points of ``p (...,3)`` on triangles ``a, b, c (...,3)`` (Ericson, Real-Time Collision
-    Detection 5.1.5). Returns points ``(...,3)`` and barycentric coordinates ``(...,3)``."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    eps = 1e-30
-    # default: inside the face
-    denom = 1.0 / np.maximum(va + vb + vc, eps)
-    v = vb * denom
-    w = vc * denom
-    u = 1.0 - v - w
-    bary = np.stack([u, v, w], -1)
-
-    def put(mask, uu, vv, ww):
-        if np.any(mask):
-            bary[mask] = np.stack([uu, vv, ww], -1)[mask]
-
-    one, zero = np.ones_like(d1), np.zeros_like(d1)
-    # edge regions (checked before vertex regions so that vertex regions override)
-    t_bc = (d4 - d3) / np.maximum((d4 - d3) + (d5 - d6), eps)
-    put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), zero, 1 - t_bc, t_bc)
-    t_ac = d2 / np.maximum(d2 - d6, eps)
-    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), 1 - t_ac, zero, t_ac)
-    t_ab = d1 / np.maximum(d1 - d3, eps)
-    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), 1 - t_ab, t_ab, zero)
-    # vertex regions
-    put((d6 >= 0) & (d5 <= d6), zero, zero, one)
-    put((d3 >= 0) & (d4 <= d3), zero, one, zero)
-    put((d1 <= 0) & (d2 <= 0), one, zero, zero)
-    q = bary[..., :1] * a + bary[..., 1:2] * b + bary[..., 2:3] * c
-    return q, bary
-
-
-class MeshProximity:
-    """Closest points on a fixed triangle mesh: candidates from a KD-tree over vertices and face
-    centroids, exact point-triangle distances over those candidates."""
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 12):
-        self.V = np.asarray(vertices, np.float64)
-        self.F = np.asarray(faces, np.int64)
-        self.k = int(k)
-        self.centroids = self.V[self.F].mean(1)
-        self.tree_c = cKDTree(self.centroids)
-        self.tree_v = cKDTree(self.V)
-        # vertex -> incident faces, padded with -1
-        vf = np.concatenate([np.stack([self.F[:, i], np.arange(len(self.F))], 1) for i in range(3)])
-        vf = vf[np.argsort(vf[:, 0], kind="stable")]
-        cnt = np.bincount(vf[:, 0], minlength=len(self.V))
-        width = int(cnt.max())
-        start = np.r_[0, np.cumsum(cnt)[:-1]]
-        self.vface = -np.ones((len(self.V), width), np.int64)
-        col = np.arange(len(vf)) - start[vf[:, 0]]
-        self.vface[vf[:, 0], col] = vf[:, 1]
-        self.fnormals = face_normals_np(self.V, self.F)
-
-    def query(self, points: np.ndarray, chunk: int = 20000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``points (n,3)`` -> (face_idx (n,), bary (n,3), closest (n,3), signed distance (n,)).
-
-        The sign is negative inside: the face whose normal is most aligned with ``p - q`` among the
-        faces sharing the closest point decides (a pseudo-normal test that is right at edges and
-        vertices of a closed, consistently oriented mesh)."""
-        P = np.asarray(points, np.float64)
-        out_f = np.empty(len(P), np.int64)
-        out_b = np.empty((len(P), 3))
-        out_q = np.empty((len(P), 3))
-        out_s = np.empty(len(P))
-        for s in range(0, len(P), chunk):
-            p = P[s : s + chunk]
-            _, ic = self.tree_c.query(p, k=min(self.k, len(self.F)))
-            ic = ic.reshape(len(p), -1)
-            _, iv = self.tree_v.query(p, k=1)
-            cand = np.concatenate([ic, self.vface[iv]], 1)
-            cand = np.where(cand < 0, ic[:, :1], cand)
-            tri = self.V[self.F[cand]]  # (m, K, 3, 3)
-            q, b = closest_point_on_triangles(p[:, None], tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
-            d = np.linalg.norm(q - p[:, None], axis=-1)  # (m, K)
-            dmin = d.min(1, keepdims=True)
-            # among (near-)ties, take the face whose normal best explains the offset
-            diff = p[:, None] - q
-            cosv = (diff * self.fnormals[cand]).sum(-1) / np.maximum(d, 1e-12)
-            tie = d <= dmin + 1e-7
-            score = np.where(tie, np.abs(cosv), -1.0)
-            j = np.argmax(score, 1)
-            r = np.arange(len(p))
-            out_f[s : s + chunk] = cand[r, j]
-            out_b[s : s + chunk] = b[r, j]
-            out_q[s : s + chunk] = q[r, j]
-            sign = np.where(cosv[r, j] < 0, -1.0, 1.0)
-            out_s[s : s + chunk] = sign * d[r, j]
-        return out_f, out_b, out_q, out_s
-
-
-# =====================================================================================================
 # body helpers
 # =====================================================================================================
 def _body_np(body) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], np.ndarray]:
@@ -525,26 +240,6 @@ def borrow_weights(points: np.ndarray, body_vertices: np.ndarray, body_faces: np
     return w / np.maximum(w.sum(1, keepdims=True), 1e-12)
 
 
-def diffuse_weights(weights: np.ndarray, vertices: np.ndarray, faces: np.ndarray, sigma: float,
-                    fixed: np.ndarray | None = None) -> np.ndarray:
-    """Heat-diffuse per-vertex weights over the garment by about ``sigma`` metres (Jacobi averaging;
-    the iteration count follows from the mean edge length, so the result barely depends on resolution)."""
-    if sigma <= 0:
-        return weights
-    e = unique_edges(faces)
-    h = float(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1).mean())
-    iters = int(np.ceil(2.0 * (sigma / max(h, 1e-6)) ** 2))
-    A = adjacency(faces, len(vertices))
-    deg = np.asarray(A.sum(1)).reshape(-1)
-    Wm = sp.diags(1.0 / np.maximum(deg, 1)) @ A
-    w = np.asarray(weights, np.float64).copy()
-    w0 = w.copy()
-    for _ in range(iters):
-        w = 0.5 * w + 0.5 * (Wm @ w)
-        if fixed is not None:
-            w[fixed] = w0[fixed]
-    return w / np.maximum(w.sum(1, keepdims=True), 1e-12)
-
 
 def _orient_outward(vertices: np.ndarray, faces: np.ndarray, prox: MeshProximity) -> np.ndarray:
     """Flip the winding if most face normals point towards the body."""
@@ -567,28 +262,6 @@ def _push_out(vertices: np.ndarray, prox: MeshProximity, min_clearance: float, f
     V[bad] = q[bad] + min_clearance * prox.fnormals[f[bad]]
     return V
 
-
-def _fit_to_target(V: np.ndarray, F: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """Refine by bisection on the edge length so the vertex count lands near ``target``."""
-    if target <= len(V):
-        return V, F
-    e = unique_edges(F)
-    L = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
-    lo, hi = np.log(L.max() * 0.05), np.log(L.max() * 1.0001)
-    best = (abs(len(V) - target), V, F)
-    for _ in range(14):
-        mid = 0.5 * (lo + hi)
-        V2, F2 = refine(V, F, float(np.exp(mid)))
-        err = abs(len(V2) - target)
-        if err < best[0]:
-            best = (err, V2, F2)
-        if len(V2) > target:
-            lo = mid
-        else:
-            hi = mid
-        if err <= 0.01 * target:
-            break
-    return best[1], best[2]
 
 
 # =====================================================================================================
@@ -714,7 +387,7 @@ def _region_garment(name: str, body, select: np.ndarray, offset: np.ndarray, tar
         verts = smooth_loop(verts, order_loop(faces, loop), iterations=4)
     min_clear = float(0.5 * offset[used].min())
     verts = _push_out(verts, prox, min_clear)
-    verts, faces = _fit_to_target(verts, faces, target_vertices)
+    verts, faces = refine_to_count(verts, faces, target_vertices)
     verts = relax(verts, faces, iterations=6)
     verts = taubin(verts, faces, iterations=3)
     verts = _push_out(verts, prox, min_clear)

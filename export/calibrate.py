@@ -1,0 +1,309 @@
+"""``closet calibrate``: the accuracy record of every runtime and precision of a bundle, written into its manifest.
+
+Each record is measured against onnxruntime fp32 (the reference) over real test poses: frames of the held-out
+DeepMimic clips (:data:`closet.model.data.motions.DEFAULT_TEST_CLIPS`, where pybullet is installed) or else
+the preset poses; at the bundle's full point count. ``max_mm``/``mean_mm``: the largest and the mean point
+deviation over all poses and points; ``normal_max_deg``/``normal_mean_deg``: the angle between the normals.
+
+* ``openvino/fp32`` and ``openvino/int8`` are measured by running them.
+* ``openvino/bf16`` is measured by running it where the CPU has bf16 dot products; elsewhere (OpenVINO then
+  runs fp32) by exact emulation in onnxruntime: the same layers with their inputs rounded to bf16 (round to
+  nearest even) and fp32 accumulation, as AVX512-BF16 and AMX compute, and their outputs rounded to bf16 too
+  (a conservative bound). ``method`` says which.
+* ``bf16_study`` (``--study``): where bf16 error comes from, by emulation: each graph with every tensor in
+  bf16, then the decoder's layer groups and each hidden layer alone.
+
+The ONNX files do not change; the manifest is rewritten atomically, its other keys untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bundle import Bundle, load_bundle
+from .runtime_openvino import ACCURACY_BOUND, cpu_flags, cpu_support, isa_flags, openvino_version, record_key
+
+#: calibration frames per test clip (evenly spread over the clip)
+FRAMES_PER_CLIP = 3
+
+
+@dataclass
+class Poses:
+    source: str
+    names: list[str]
+    bodies: list[tuple[np.ndarray, np.ndarray]]  #: (vertices (1,V,3), joint transforms (1,J,4,4)) per pose
+    poses: list = None  #: the SMPL-X poses the bodies were posed from
+
+
+def calibration_poses(bundle: Bundle, frames_per_clip: int = FRAMES_PER_CLIP, max_poses: int | None = None) -> Poses:
+    """Posed bodies of the held-out test clips (pybullet installed), else of the preset poses."""
+    names, poses = [], []
+    source = None
+    try:
+        import pybullet_data  # noqa: F401  (the clips ship inside pybullet)
+
+        from ..model.data.motions import DEFAULT_TEST_CLIPS, load_deepmimic
+
+        for clip in DEFAULT_TEST_CLIPS:
+            m = load_deepmimic(clip, fps=30)
+            T = m.pose.batch_size
+            for t in np.linspace(0, T - 1, frames_per_clip + 2)[1:-1].round().astype(int):
+                names.append(f"{clip}@{t}")
+                poses.append(m.pose[int(t) : int(t) + 1])
+        source = f"DeepMimic test clips {', '.join(DEFAULT_TEST_CLIPS)}, {frames_per_clip} frames each"
+    except ImportError:
+        from ..model.body.pose import preset_poses
+
+        for k, p in preset_poses().items():
+            names.append(k)
+            poses.append(p)
+        source = "preset poses (pybullet not installed)"
+    if max_poses:
+        names, poses = names[:max_poses], poses[:max_poses]
+    poses = [p for p in poses if p.body_pose.shape[1] == bundle.body.body_joints]
+    return Poses(source, names[: len(poses)], [bundle.pose_to_body(p) for p in poses], poses)
+
+
+def deviation(ref: list[tuple[np.ndarray, np.ndarray]], out: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Point deviation (mm) and normal deviation (degrees), max and mean over every pose and point."""
+    d, a = [], []
+    for (p0, n0), (p1, n1) in zip(ref, out):
+        d.append(np.linalg.norm(p1.astype(np.float64) - p0, axis=-1).ravel())
+        c = np.sum(n0.astype(np.float64) * n1, axis=-1) / np.maximum(
+            np.linalg.norm(n0, axis=-1) * np.linalg.norm(n1, axis=-1), 1e-12)
+        a.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))).ravel())
+    d, a = np.concatenate(d) * 1e3, np.concatenate(a)
+    return {"max_mm": round(float(d.max()), 5), "mean_mm": round(float(d.mean()), 6),
+            "normal_max_deg": round(float(a.max()), 4), "normal_mean_deg": round(float(a.mean()), 5)}
+
+
+def clothe_all(b: Bundle, poses: Poses, n: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [b.clothe(v, A, n) for v, A in poses.bodies]
+
+
+# ---- bf16 emulation (onnxruntime, graph rewriting with Cast nodes) ------------------------------------------
+def emulate_bf16(onnx_path: str | Path, nodes: set[str] | None = None) -> bytes:
+    """``onnx_path`` with bf16 rounding: ``nodes=None`` every float tensor that a node outputs (bf16 everywhere);
+    else the float inputs 0 and 1 (activation, weight) and the outputs of the named nodes (a bf16 MatMul)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    m = onnx.load(str(onnx_path))
+    m = onnx.shape_inference.infer_shapes(m)
+    g = m.graph
+    types = {vi.name: vi.type.tensor_type.elem_type for vi in [*g.value_info, *g.input, *g.output]}
+    types.update({i.name: i.data_type for i in g.initializer})
+    for nd in g.node:
+        if nd.op_type == "Constant":
+            for at in nd.attribute:
+                if at.name == "value":
+                    types[nd.output[0]] = at.t.data_type
+    F = TensorProto.FLOAT
+    new, k = [], [0]
+
+    def rounded(src: str, dst: str) -> list:
+        k[0] += 1
+        mid = f"{dst}__bf16_{k[0]}"
+        return [helper.make_node("Cast", [src], [mid], to=TensorProto.BFLOAT16, name=f"bf16_round_{k[0]}a"),
+                helper.make_node("Cast", [mid], [dst], to=F, name=f"bf16_round_{k[0]}b")]
+
+    for nd in g.node:
+        sel = nodes is None or nd.name in nodes
+        if sel and nodes is not None:
+            for i in range(min(2, len(nd.input))):
+                x = nd.input[i]
+                if types.get(x) == F:
+                    r = f"{x}__in_{nd.name}_{i}"
+                    new += rounded(x, r)
+                    nd.input[i] = r
+        post = []
+        if sel and nd.op_type != "Cast":
+            for i, o in enumerate(nd.output):
+                if types.get(o) == F:
+                    pre = f"{o}__f32"
+                    nd.output[i] = pre
+                    post += rounded(pre, o)
+        new.append(nd)
+        new += post
+    del g.node[:]
+    g.node.extend(new)
+    return m.SerializeToString()
+
+
+def emulated_bundle(path: Path, graphs: dict[str, set[str] | None], threads: int = 0) -> Bundle:
+    """A bundle whose listed graphs run bf16-emulated in onnxruntime (the others as exported)."""
+    import onnxruntime as ort
+
+    b = load_bundle(path, verify=False, threads=threads, spinning=False, runtime="onnxruntime", precision="fp32")
+    for graph, nodes in graphs.items():
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1 if graph == "decode" else threads
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        b._sessions[graph] = ort.InferenceSession(emulate_bf16(path / f"{graph}.onnx", nodes), opts,
+                                                  providers=["CPUExecutionProvider"])
+    return b
+
+
+# ---- int8 activation ranges --------------------------------------------------------------------------------
+def activation_ranges(path: Path, layers: list[str], b: Bundle, poses: Poses) -> dict[str, list[float]]:
+    """``[min, max]`` of the activation input of each of ``layers`` (ONNX node names) over the poses' decoder
+    runs at every point."""
+    import onnx
+    import onnxruntime as ort
+
+    m = onnx.load(str(path / "decode.onnx"))
+    by_name = {nd.name: nd for nd in m.graph.node}
+    tensors = {layer: by_name[layer].input[0] for layer in layers}
+    have = {o.name for o in m.graph.output}
+    for t in dict.fromkeys(tensors.values()):
+        if t not in have:
+            m.graph.output.append(onnx.helper.make_tensor_value_info(t, onnx.TensorProto.FLOAT, None))
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    names = list(dict.fromkeys(tensors.values()))
+    lo = {t: np.inf for t in names}
+    hi = {t: -np.inf for t in names}
+    for v, A in poses.bodies:
+        f, root = b.encode(v, A)
+        for i in range(0, b.max_points, 16384):
+            idx = np.arange(i, min(b.max_points, i + 16384), dtype=np.int64)
+            for t, x in zip(names, sess.run(names, {"vertex_features": f, "root": root, "point_index": idx})):
+                lo[t], hi[t] = min(lo[t], float(x.min())), max(hi[t], float(x.max()))
+    return {layer: [round(lo[t], 6), round(hi[t], 6)] for layer, t in tensors.items()}
+
+
+# ---- the command ---------------------------------------------------------------------------------------------
+def calibrate(path: str | Path, study: bool = False, write: bool = True, threads: int = 0,
+              frames_per_clip: int = FRAMES_PER_CLIP, log=print) -> dict:
+    """Measure the accuracy records of ``path`` and write them into its manifest (``write``); returns the
+    manifest's new ``accuracy`` section."""
+    path = Path(path)
+    ref_b = load_bundle(path, threads=threads, spinning=False)
+    poses = calibration_poses(ref_b, frames_per_clip)
+    log(f"{ref_b.name}: {len(poses.bodies)} poses ({poses.source}), {ref_b.max_points} points")
+    t0 = time.perf_counter()
+    ref = clothe_all(ref_b, poses)
+    hidden = int(ref_b.manifest["network"]["config"].get("decoder_hidden", 256))
+    flags = cpu_flags()
+    recs: dict[str, dict] = {record_key("onnxruntime", "fp32"): {"max_mm": 0.0, "mean_mm": 0.0, "normal_max_deg": 0.0,
+                                                                 "normal_mean_deg": 0.0, "method": "the reference"}}
+    out = {"bound": dict(ACCURACY_BOUND), "reference": "onnxruntime fp32",
+           "poses": {"source": poses.source, "count": len(poses.bodies), "points": ref_b.max_points},
+           "measured": {"date": time.strftime("%Y-%m-%d"), "cpu": _cpu_model(), "isa": isa_flags(flags),
+                        "onnxruntime": _version("onnxruntime"), "openvino": openvino_version(),
+                        "machine": platform.machine()},
+           "records": recs}
+    if openvino_version() is None:
+        log("  openvino is not installed: only the onnxruntime fp32 reference is recorded "
+            "(pip install 'closet-cloth[openvino]')")
+    else:
+        from .runtime_openvino import bf16_layers
+
+        layers = bf16_layers(path / "decode.onnx", hidden)
+        ov = load_bundle(path, verify=False, threads=threads, runtime="openvino", precision="fp32")
+        recs["openvino/fp32"] = {**deviation(ref, clothe_all(ov, poses)), "method": "measured"}
+        log(f"  openvino/fp32 {_fmt(recs['openvino/fp32'])}")
+        # bf16: the decoder's hidden layers
+        if cpu_support("bf16", flags) is None:
+            ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/bf16": {"layers": layers}}}}
+            ov.precision, ov._sessions = "bf16", {}
+            got, method = clothe_all(ov, poses), "measured (OpenVINO, bf16 dot products)"
+        else:
+            em = emulated_bundle(path, {"decode": set(layers)}, threads)
+            got = clothe_all(em, poses)
+            method = ("emulated in onnxruntime (this CPU has no bf16 dot products): inputs and outputs of the layers "
+                      "rounded to bf16, fp32 accumulation")
+        recs["openvino/bf16"] = {**deviation(ref, got), "method": method, "layers": layers}
+        log(f"  openvino/bf16 {_fmt(recs['openvino/bf16'])} ({len(layers)} hidden decoder layers; {method.split(' (')[0]})")
+        # int8: the same layers, activations calibrated on these poses
+        from .runtime_openvino import constant_weight_layers
+
+        q_layers = constant_weight_layers(path / "decode.onnx", layers)
+        ranges = activation_ranges(path, q_layers, ref_b, poses)
+        ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/int8": {"layers": q_layers, "activation_ranges": ranges}}}}
+        ov.precision, ov._sessions = "int8", {}
+        why = cpu_support("int8", flags)
+        recs["openvino/int8"] = {**deviation(ref, clothe_all(ov, poses)), "layers": q_layers, "activation_ranges": ranges,
+                                 "method": "measured (OpenVINO int8: per-channel symmetric weights, per-tensor "
+                                           "activation ranges over the calibration poses)" +
+                                           (f"; {why}: int8 kernels without VNNI" if why else "")}
+        log(f"  openvino/int8 {_fmt(recs['openvino/int8'])}")
+        if study:
+            out["bf16_study"] = bf16_study(path, ref, poses, layers, threads, log)
+    log(f"  ({time.perf_counter() - t0:.0f} s)")
+    if write:
+        write_accuracy(path, out)
+    return out
+
+
+def bf16_study(path: Path, ref, poses: Poses, hidden: list[str], threads: int, log=print) -> list[dict]:
+    """Where bf16 error comes from (emulated): every tensor of each graph in bf16, then the decoder's layer
+    groups (input, hidden, output layers; the root transform), then each hidden layer alone."""
+    import onnx
+
+    m = onnx.load(str(path / "decode.onnx"), load_external_data=False)
+    mm = [nd.name for nd in m.graph.node if nd.op_type in ("MatMul", "Gemm")]
+    gemm = [nd.name for nd in m.graph.node if nd.op_type == "Gemm"]
+    first = [x for x in gemm if x not in hidden and gemm.index(x) < gemm.index(hidden[0])]
+    last = [x for x in gemm if x not in hidden and x not in first]
+    root = [x for x in mm if x not in gemm and mm.index(x) > mm.index(gemm[-1])]
+    garment = [x for x in mm if x not in gemm and x not in root]
+    rows = [("body graph, every tensor", {"body": None}), ("encode graph, every tensor", {"encode": None}),
+            ("decode graph, every tensor", {"decode": None}),
+            ("decode: every MatMul/Gemm", {"decode": set(mm)}),
+            ("decode: garment-branch MatMuls", {"decode": set(garment)}),
+            (f"decode: input layers ({', '.join(first)})", {"decode": set(first)}),
+            (f"decode: output layers ({', '.join(last)})", {"decode": set(last)}),
+            ("decode: root transform of points and normals", {"decode": set(root)}),
+            (f"decode: the {len(hidden)} hidden layers", {"decode": set(hidden)})]
+    rows += [(f"decode: {x} alone", {"decode": {x}}) for x in hidden]
+    out = []
+    for what, graphs in rows:
+        em = emulated_bundle(path, graphs, threads)
+        if "body" in graphs:  # the bodies posed again through the bf16 body graph
+            got = [em.clothe(*em.pose_to_body(p)) for p in poses.poses]
+        else:
+            got = clothe_all(em, poses)
+        dev = deviation(ref, got)
+        out.append({"bf16": what, **dev})
+        log(f"    bf16 {what}: {_fmt(dev)}")
+    return out
+
+
+def write_accuracy(path: Path, accuracy: dict) -> None:
+    """The manifest with ``accuracy`` replaced, written atomically (key order kept)."""
+    from ..animation.files import atomic_write
+
+    mpath = Path(path) / "manifest.json"
+    manifest = json.loads(mpath.read_text())
+    manifest["accuracy"] = accuracy
+    atomic_write(mpath, json.dumps(manifest, indent=2).encode())  # as closet export writes it
+
+
+def _fmt(r: dict) -> str:
+    return (f"max {r['max_mm']:.4f} mm, mean {r['mean_mm']:.5f} mm, normals max {r['normal_max_deg']:.3f} deg, "
+            f"mean {r['normal_mean_deg']:.4f} deg")
+
+
+def _version(dist: str) -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version(dist)
+    except Exception:
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

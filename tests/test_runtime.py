@@ -1,0 +1,204 @@
+"""Runtimes and precisions (issue 33): the choice and its refusals, OpenVINO parity with onnxruntime fp32 for
+every precision this machine supports, the accuracy records of ``closet calibrate`` and what the service reports.
+OpenVINO tests skip where the openvino extra is not installed; none of them is timed."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from closet.export.bundle import BundleError, load_bundle
+from closet.export.runtime_openvino import (
+    ACCURACY_BOUND,
+    RuntimeUnavailable,
+    check_record,
+    cpu_flags,
+    cpu_support,
+    openvino_version,
+    resolve_precision,
+)
+
+HAS_OV = openvino_version() is not None
+needs_ov = pytest.mark.skipif(not HAS_OV, reason="the openvino extra is not installed")
+GOOD = {"max_mm": 0.5, "mean_mm": 0.02}
+BAD = {"max_mm": 8.1, "mean_mm": 0.5}
+BF16_CPU, INT8_CPU, PLAIN_CPU = {"avx2", "avx512_bf16"}, {"avx2", "avx512_vnni"}, {"avx2", "fma"}
+
+
+def manifest(**recs) -> dict:
+    return {"accuracy": {"records": {f"openvino/{k}": v for k, v in recs.items()}}}
+
+
+def test_cpu_flags_and_support(tmp_path):
+    f = tmp_path / "cpuinfo"
+    f.write_text("processor : 0\nflags\t\t: fpu avx2 fma amx_bf16 amx_int8\n")
+    flags = cpu_flags(f)
+    assert {"avx2", "amx_bf16", "amx_int8"} <= flags
+    assert cpu_support("bf16", flags) is None and cpu_support("int8", flags) is None
+    assert "no bf16 dot products" in cpu_support("bf16", PLAIN_CPU)
+    assert cpu_support("fp32", set()) is None
+    assert cpu_flags(tmp_path / "missing") == set()
+
+
+def test_onnxruntime_runs_fp32_only():
+    assert resolve_precision({}, "onnxruntime", "fp32") == ("onnxruntime", "fp32", None)
+    rt, prec, why = resolve_precision(manifest(bf16=GOOD), "onnxruntime", "auto", BF16_CPU)
+    assert (rt, prec) == ("onnxruntime", "fp32") and "fp32 only" in why
+    with pytest.raises(ValueError, match="needs --runtime openvino"):
+        resolve_precision({}, "onnxruntime", "bf16")
+    with pytest.raises(ValueError, match="unknown precision"):
+        resolve_precision({}, "onnxruntime", "fp8")
+
+
+def test_auto_picks_the_fastest_allowed_precision():
+    m = manifest(bf16=GOOD, int8=GOOD)
+    assert resolve_precision(m, "openvino", "auto", BF16_CPU | INT8_CPU, True)[:2] == ("openvino", "bf16")
+    rt, prec, why = resolve_precision(m, "openvino", "auto", INT8_CPU, True)
+    assert prec == "int8" and "not bf16: this CPU has no bf16" in why
+    rt, prec, why = resolve_precision(manifest(bf16=BAD, int8=GOOD), "openvino", "auto", BF16_CPU | INT8_CPU, True)
+    assert prec == "int8" and "exceeds the bound" in why
+    rt, prec, why = resolve_precision(m, "openvino", "auto", PLAIN_CPU, True)
+    assert prec == "fp32" and why.startswith("auto stays fp32") and "no int8 dot products" in why
+    rt, prec, why = resolve_precision({}, "openvino", "auto", BF16_CPU | INT8_CPU, True)
+    assert prec == "fp32" and "no accuracy record" in why
+
+
+def test_explicit_precision_is_refused_over_the_bound_or_without_the_cpu():
+    with pytest.raises(ValueError, match="exceeds the bound"):
+        resolve_precision(manifest(bf16=BAD), "openvino", "bf16", BF16_CPU, True)
+    with pytest.raises(ValueError, match="no accuracy record"):
+        resolve_precision({}, "openvino", "int8", INT8_CPU, True)
+    with pytest.raises(ValueError, match="no bf16 dot products"):
+        resolve_precision(manifest(bf16=GOOD), "openvino", "bf16", PLAIN_CPU, True)
+    # int8 without VNNI runs (OpenVINO's AVX2 kernels), and says so
+    rt, prec, why = resolve_precision(manifest(int8=GOOD), "openvino", "int8", PLAIN_CPU, True)
+    assert prec == "int8" and "no int8 dot products" in why
+    with pytest.raises(RuntimeUnavailable, match="openvino extra"):
+        resolve_precision({}, "openvino", "fp32", PLAIN_CPU, False)
+    assert check_record(GOOD) is None and check_record({"max_mm": 1.0, "mean_mm": 0.1}) is None
+    assert ACCURACY_BOUND == {"max_mm": 1.0, "mean_mm": 0.1}
+
+
+def test_settings_fields():
+    from closet.service.settings import Settings, load_settings
+
+    s = Settings()
+    assert (s.runtime, s.precision) == ("onnxruntime", "fp32")
+    s = load_settings(env={"CLOSET_RUNTIME": "openvino", "CLOSET_PRECISION": "auto"})
+    assert (s.runtime, s.precision) == ("openvino", "auto")
+    with pytest.raises(ValueError):
+        Settings(precision="fp16")
+
+
+def test_the_default_bundle_refuses_a_precision_over_its_record(tmp_path):
+    """A manifest whose bf16 record exceeds the bound: serving at bf16 is refused at load, fp32 serves."""
+    from closet.service.settings import default_bundle_root
+
+    src = default_bundle_root() / "skirt"
+    dst = tmp_path / "skirt"
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["accuracy"] = manifest(bf16=BAD, int8=BAD)["accuracy"]
+    (dst / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises((BundleError, RuntimeUnavailable)):
+        load_bundle(dst, runtime="openvino", precision="int8")
+    b = load_bundle(dst, precision="auto")
+    assert (b.runtime, b.precision) == ("onnxruntime", "fp32") and b.runtime_info()["reason"]
+
+
+@pytest.fixture(scope="module")
+def calibrated(shared_bundle, tmp_path_factory):
+    """A copy of the session's test bundle with its accuracy records measured (one frame per test clip)."""
+    if not HAS_OV:
+        pytest.skip("the openvino extra is not installed")
+    from closet.export.calibrate import calibrate
+
+    dst = tmp_path_factory.mktemp("calibrated") / "bundle"
+    shutil.copytree(shared_bundle.path, dst)
+    acc = calibrate(dst, frames_per_clip=1, log=lambda m: None)
+    return dst, acc
+
+
+@needs_ov
+def test_calibrate_writes_the_records_and_leaves_the_graphs(calibrated, shared_bundle):
+    dst, acc = calibrated
+    m = json.loads((dst / "manifest.json").read_text())
+    assert m["accuracy"] == acc
+    recs = acc["records"]
+    assert set(recs) >= {"onnxruntime/fp32", "openvino/fp32", "openvino/bf16", "openvino/int8"}
+    for r in recs.values():
+        assert {"max_mm", "mean_mm", "normal_max_deg", "normal_mean_deg"} <= set(r)
+    assert recs["openvino/fp32"]["max_mm"] < 0.01
+    assert acc["poses"]["count"] >= 4 and acc["bound"] == ACCURACY_BOUND
+    for f in ("body.onnx", "encode.onnx", "decode.onnx"):
+        assert (dst / f).read_bytes() == (shared_bundle.path / f).read_bytes()
+    load_bundle(dst)  # every file's sha256 still matches
+
+
+def _deviation_mm(a, b) -> float:
+    return float(np.linalg.norm(a - b, axis=-1).max()) * 1e3
+
+
+@needs_ov
+@pytest.mark.parametrize("precision", ["fp32", "int8", "bf16"])
+def test_openvino_parity(calibrated, precision):
+    """Every precision this CPU runs stays within its record (plus a margin for other poses) of onnxruntime fp32."""
+    from closet.model.body.pose import preset_poses
+
+    dst, acc = calibrated
+    if precision == "bf16" and cpu_support("bf16"):
+        pytest.skip(cpu_support("bf16"))
+    rec = acc["records"][f"openvino/{precision}"]
+    if check_record(rec):
+        with pytest.raises(BundleError, match="exceeds the bound"):
+            load_bundle(dst, runtime="openvino", precision=precision)
+        pytest.skip(f"openvino/{precision} is over the bound on this test bundle: refused ({rec['max_mm']:.3g} mm)")
+    ref = load_bundle(dst)
+    ov = load_bundle(dst, runtime="openvino", precision=precision)
+    assert (ov.runtime, ov.precision) == ("openvino", precision)
+    pose = preset_poses()["walk"]
+    v, A = ref.pose_to_body(pose)
+    v2, A2 = ov.pose_to_body(pose)
+    assert _deviation_mm(v, v2) < 1e-3  # the body graph is fp32 at every precision
+    p0, n0 = ref.clothe(v, A)
+    p1, n1 = ov.clothe(v, A)
+    bound = 1e-2 if precision == "fp32" else 3 * ACCURACY_BOUND["max_mm"]
+    assert _deviation_mm(p0, p1) < bound
+    assert np.isfinite(n1).all()
+    assert ov.runtime_info()["accuracy"]["max_mm"] == rec["max_mm"]
+
+
+@needs_ov
+def test_the_service_reports_the_runtime(calibrated):
+    from closet.service.metrics import Metrics
+    from closet.service.outfit import Outfit
+    from closet.service.settings import Settings
+
+    dst, acc = calibrated
+    settings = Settings(runtime="openvino", precision="auto", warmup=False, jobs_enabled=False)
+    metrics = Metrics()
+    o = Outfit(load_bundle(dst), settings, metrics)
+    info = o.detail()["runtime"]
+    assert info["runtime"] == "openvino" and info["requested"] == {"runtime": "openvino", "precision": "auto"}
+    assert info["precision"] in ("fp32", "bf16", "int8") and info["reason"]
+    text = metrics.render()[0].decode()
+    assert f'closet_outfit_runtime{{outfit="{o.name}",precision="{info["precision"]}",runtime="openvino"}} 1.0' in text
+    o.warm_up()
+
+
+def test_commands_that_need_openvino_say_so_first(monkeypatch, tmp_path):
+    from typer.testing import CliRunner
+
+    import closet.export.runtime_openvino as rov
+    from closet.cli.main import app
+
+    monkeypatch.setattr(rov, "openvino_version", lambda: None)
+    r = CliRunner().invoke(app, ["calibrate", str(tmp_path)])
+    assert r.exit_code == 2 and "openvino extra" in r.output
+    r = CliRunner().invoke(app, ["serve", "--runtime", "openvino", "--bundle", str(tmp_path)])
+    assert r.exit_code == 2 and "openvino extra" in r.output
+    r = CliRunner().invoke(app, ["animate", "walk", "--out", str(tmp_path / "o"), "--runtime", "openvino"])
+    assert r.exit_code == 2 and "openvino extra" in r.output
