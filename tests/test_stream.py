@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from server_process import free_port, stop, wait_ready
 from starlette.websockets import WebSocketDisconnect
 
 from closet.export.bundle import load_bundle
@@ -200,12 +200,6 @@ def test_connection_limit_and_rate_limit(skirt):
 
 
 # ---- a real server: a client that stops reading -------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -218,23 +212,14 @@ def test_a_client_that_stops_reading_does_not_grow_the_server():
     websockets = pytest.importorskip("websockets.sync.client")
     import httpx
 
-    port = _free_port()
+    port = free_port()
     env = dict(os.environ, CLOSET_STREAM_SEND_TIMEOUT_S="4", CLOSET_STREAM_MAX_MESSAGES_PER_S="10000")
     proc = subprocess.Popen([sys.executable, "-m", "closet.cli.serve", "--bundle", str(SKIRT), "--port", str(port),
                              "--log-level", "warning", "--no-jobs", "--no-warmup"], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        t0 = time.time()
-        while True:
-            assert proc.poll() is None, proc.stderr.read()[-2000:]
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.time() - t0 < 300
-            time.sleep(0.2)
+        wait_ready(url, proc, timeout=300)
         ws_url = f"ws://127.0.0.1:{port}{URL}"
         with websockets.connect(ws_url, max_size=None) as ws:  # warm: a few frames of 50,000 points
             json.loads(ws.recv())
@@ -260,11 +245,7 @@ def test_a_client_that_stops_reading_does_not_grow_the_server():
         print(f"stalled client: {sent} poses sent, server RSS {rss0:.0f} -> peak {peak:.0f} MB, "
               f"{dropped[0]:.0f} dropped")
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop(proc)
 
 
 def _stall(proc, url, ws, rss0):
