@@ -45,15 +45,17 @@ class TemplateOnly:
 
     @torch.no_grad()
     def __call__(self, frames: dict, i: int):
-        from closet.model.ops.sampling import interpolate
+        from closet.model.ops.sampling import blend
 
         m, fi, b = self.model, self.face_idx, self.bary
         sl = slice(i, i + 1)
         g = m.garment_branch(frames["outfit"][sl], fi, b)
         v = frames["verts"][sl]
+        place = m.placement(fi, b, g["r_g"])
         prior_v = m.posed_prior_vertices(v)
-        prior = None if prior_v is None else interpolate(prior_v, m.faces, fi, b)
-        T, p_u = m.query_frames(v, frames["vtransf"][sl], frames["joint_transforms"][sl], m.rest_points(fi, b), fi, b)
+        prior = None if prior_v is None else blend(prior_v, *place)
+        T, p_u = m.query_frames(v, frames["vtransf"][sl], frames["joint_transforms"][sl], m.rest_points(fi, b), fi, b,
+                                placement=place)
         x, n = m.place(T, p_u, g["r_g"], g["n_g"], prior)
         return x[0].numpy(), n[0].numpy()
 

@@ -44,7 +44,7 @@ from ..model.body.frozen_format import save_frozen
 from ..model.data.ply import write_ply_points
 from ..model.ops.canonical import WORLD_UP, canonical_body, gravity_direction, points_to_world
 from ..model.ops.lbs import vertex_rotations
-from ..model.ops.sampling import interpolate, sample_fixed
+from ..model.ops.sampling import blend, interpolate, sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
 
 #: the dynamo exporter's lowest opset (onnxruntime has run it since 1.14)
@@ -120,13 +120,15 @@ def _placement(model, weights, v, A):
     return vertex_rotations(weights, A), v
 
 
-def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, phi_g, r_g, n_g, face_idx, bary):
+def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, phi_g, r_g, n_g, face_idx, bary,
+                  placement):
     """The network on a posed world-space body: canonicalise (:mod:`closet.model.ops.canonical`), run the
-    pose branch, and move the canonical points and normals back to the body's world frame."""
+    pose branch at the points' constant ``placement`` (:meth:`ClosetModel.placement`), and move the canonical
+    points and normals back to the body's world frame."""
     v, A, R, o = canonical_body(body_vertices, joint_transforms, rest_root)
     learned = getattr(model, "learned_skinning", False)
     out = model.pose_branch(v, None if learned else vertex_rotations(weights, A), phi_g, r_g, n_g, face_idx, bary,
-                            _gravity(model, R), A, weights if learned else None)
+                            _gravity(model, R), A, weights if learned else None, placement)
     return points_to_world(out["points"], out["normals"], R, o)
 
 
@@ -145,14 +147,34 @@ class ClotheGraph(nn.Module):
         self.register_buffer("phi_g", baked["phi_g"].float().clone())
         self.register_buffer("r_g", baked["r_g"].float().clone())
         self.register_buffer("n_g", baked["n_g"].float().clone())
+        _register_placement(self, model, self.face_idx, self.bary, self.r_g)
 
     def forward(self, body_vertices: torch.Tensor, joint_transforms: torch.Tensor, point_index: torch.Tensor):
         return _clothe_world(
             self.model, self.weights, self.rest_root, body_vertices, joint_transforms,
             self.phi_g.index_select(1, point_index), self.r_g.index_select(1, point_index),
             self.n_g.index_select(1, point_index), self.face_idx.index_select(0, point_index),
-            self.bary.index_select(0, point_index),
+            self.bary.index_select(0, point_index), _placement_at(self, point_index),
         )
+
+
+def _register_placement(graph: nn.Module, model, face_idx: torch.Tensor, bary: torch.Tensor, r_g: torch.Tensor) -> None:
+    """With template placement, store the points' :meth:`ClosetModel.placement` (the rest vertices nearest their
+    baked template points) as the graph's constants ``place_corners (M, 3)``, ``place_weights (M, 3)``. A body
+    placement is the points' face corners, which the graph gathers from its faces and query points instead."""
+    if model.config.query_placement != "template":
+        return
+    corners, weights = model.placement(face_idx, bary, r_g.reshape(-1, 3) if r_g.dim() == 3 else r_g)
+    graph.register_buffer("place_corners", corners.long().clone())
+    graph.register_buffer("place_weights", weights.float().clone())
+
+
+def _placement_at(graph: nn.Module, point_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The placement of the points ``point_index``: stored (template placement), or their face corners and
+    barycentric coordinates."""
+    if hasattr(graph, "place_corners"):
+        return graph.place_corners.index_select(0, point_index), graph.place_weights.index_select(0, point_index)
+    return graph.model.faces[graph.face_idx.index_select(0, point_index)], graph.bary.index_select(0, point_index)
 
 
 class EncodeGraph(nn.Module):
@@ -164,8 +186,9 @@ class EncodeGraph(nn.Module):
     ``root (B,3,4) = [R | o]`` (``x_world = R x_can + o``). The feature channels are
     :func:`vertex_feature_layout`: the pose features ``phi_p``, the vertex frames ``T`` (9), the canonical
     posed vertices (3; with learned query skinning, the origins of :meth:`ClosetModel.vertex_placement`) and,
-    with the posed normal prior, the posed vertex normals (3); every one of them is blended barycentrically at
-    the points, so one gather serves them all."""
+    with the posed normal prior, the posed vertex normals (3); every one of them is blended at the points'
+    placement (:meth:`ClosetModel.placement`: their face corners, or the vertices nearest their template points),
+    so one gather serves them all."""
 
     def __init__(self, model, weights: torch.Tensor, rest_root: torch.Tensor):
         super().__init__()
@@ -222,6 +245,7 @@ class DecodeGraph(nn.Module):
             g = model.garment_branch(None, self.face_idx, self.bary, code=self.garment_code[None])
         self.register_buffer("r_g", g["r_g"][0].float().clone())
         self.register_buffer("n_g", g["n_g"][0].float().clone())
+        _register_placement(self, model, self.face_idx, self.bary, self.r_g)
         if not self.fold_at_load:
             with torch.no_grad():
                 consts = self.garment_constants()
@@ -244,7 +268,7 @@ class DecodeGraph(nn.Module):
     def forward(self, vertex_features: torch.Tensor, root: torch.Tensor, point_index: torch.Tensor):
         m, lay = self.model, self.layout
         fi, b = self.face_idx.index_select(0, point_index), self.bary.index_select(0, point_index)
-        f = interpolate(vertex_features, m.faces, fi, b)  # (B, n, F): the one gather
+        f = blend(vertex_features, *_placement_at(self, point_index))  # (B, n, F): the one gather
         B, n = f.shape[0], f.shape[1]
         if self.fold_at_load:
             r_g, n_g, c1, cs = self.garment_constants()
@@ -274,12 +298,15 @@ class UnbakedGraph(nn.Module):
         self.register_buffer("face_idx", face_idx.long().clone())
         self.register_buffer("bary", bary.float().clone())
         self.outfit = int(outfit_idx)
+        with torch.no_grad():  # the placement is constant for a fixed outfit, like the face corners it replaces
+            _register_placement(self, model, self.face_idx, self.bary,
+                                model.garment_branch(torch.tensor([self.outfit]), self.face_idx, self.bary)["r_g"][0])
 
     def forward(self, body_vertices, joint_transforms, point_index):
         fi, b = self.face_idx.index_select(0, point_index), self.bary.index_select(0, point_index)
         g = self.model.garment_branch(torch.tensor([self.outfit]), fi, b)
         return _clothe_world(self.model, self.weights, self.rest_root, body_vertices, joint_transforms,
-                             g["phi_g"], g["r_g"], g["n_g"], fi, b)
+                             g["phi_g"], g["r_g"], g["n_g"], fi, b, _placement_at(self, point_index))
 
 
 def body_inputs(body) -> list[str]:

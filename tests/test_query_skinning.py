@@ -104,16 +104,66 @@ def test_recovered_frame_transforms_are_the_posing_transforms(body):
     assert torch.allclose(body.vertex_frames(rec), body.vertex_frames(A.float()), atol=1e-5)
 
 
-def test_export_parity_with_a_learned_table(body, tmp_path):
-    """The ONNX bundle (encode/decode halves, the frozen table in place of the body's weights, a chosen subset of
-    query points) against the eager network on the same world-space poses at the same points."""
-    from closet.export.build import ClotheGraph, export_bundle, query_points
-    from closet.export.bundle import load_bundle
-
-    m = _learned(body, logit_scale=2.0, normal_prior=True, normal_prior_space="posed")
+def _moved_template(body, **cfg) -> ClosetModel:
+    """A learned-skinning network with template placement whose garment decoder moves the template far from the
+    body (a large output bias), so that the nearest vertices of many template points are not their face's."""
+    m = _learned(body, logit_scale=2.0, query_placement="template", **cfg)
     with torch.no_grad():
         for p in m.network_parameters():
             p.add_(torch.randn_like(p) * 0.05)
+        m.garment_decoder.out_r.bias.copy_(torch.tensor([2.0, -1.5, 3.0]))  # 4-6 cm in rest space
+    return m
+
+
+def test_template_placement_blends_at_the_vertices_nearest_the_template_point(body):
+    """Corners and weights against a brute-force search; frames and anchors against the rest point skinned by
+    :func:`closet.model.ops.lbs.skin` with the table's weights blended at those vertices; pose features blended
+    there too; and the body placement is the face's (so the template one is not vacuous)."""
+    m = _moved_template(body)
+    fi, b = m.fixed_queries(400)
+    with torch.no_grad():
+        g = m.garment_branch(torch.tensor([0]), fi, b)
+    tp = (m.rest_points(fi, b) + 0.02 * g["r_g"][0]).double().numpy()
+    corners, w = m.placement(fi, b, g["r_g"])
+    assert corners.shape == (400, 3) and w.shape == (400, 3)
+    d = np.linalg.norm(tp[:, None, :] - body.rest_vertices.double().numpy()[None], axis=-1)
+    order = np.argsort(d, 1)[:, :3]
+    np.testing.assert_array_equal(np.sort(corners.numpy(), 1), np.sort(order, 1))
+    dn = np.take_along_axis(d, corners.numpy(), 1)
+    np.testing.assert_allclose(w.numpy(), (1 / dn) / (1 / dn).sum(1, keepdims=True), rtol=1e-5)
+    face_corners = m.faces[fi]
+    assert (np.sort(corners.numpy(), 1) != np.sort(face_corners.numpy(), 1)).any(1).mean() > 0.5
+    out = _posed(body, 2, SEED + 4)
+    v, A, _, _ = canonical_body(out.vertices, out.joint_transforms, body.rest_joints[0])
+    p_t = m.rest_points(fi, b)
+    with torch.no_grad():
+        T, anchor = m.query_frames(v, None, A, p_t, fi, b, placement=(corners, w))
+        wq = (m.vertex_skin_weights()[corners] * w[..., None]).sum(1)
+        ref = torch.stack([skin(p_t, wq, A[i:i + 1])[0] for i in range(2)])
+        res = m.pose_branch(v, None, g["phi_g"], g["r_g"], g["n_g"], fi, b, joint_transforms=A)
+        x_ref = ref + torch.einsum("mj,bjxy->bmxy", wq, A[:, :, :3, :3]).mul(
+            res["r"].unsqueeze(-2)).sum(-1) * 0.02
+    assert torch.allclose(anchor, ref, atol=1e-5)
+    assert torch.allclose(res["points"], x_ref, atol=1e-5) and torch.allclose(res["body_points"], ref, atol=1e-5)
+    with pytest.raises(ValueError, match="query_placement"):
+        ClosetModel(ClosetConfig.small(query_placement="template"), body.rest_vertices, body.faces)
+
+
+@pytest.mark.parametrize("placement", ["body", "template"])
+def test_export_parity_with_a_learned_table(body, tmp_path, placement):
+    """The ONNX bundle (encode/decode halves, the frozen table in place of the body's weights, a chosen subset of
+    query points; with template placement, the baked nearest vertices) against the eager network on the same
+    world-space poses at the same points."""
+    from closet.export.build import ClotheGraph, export_bundle, query_points
+    from closet.export.bundle import load_bundle
+
+    if placement == "template":
+        m = _moved_template(body, normal_prior=True, normal_prior_space="posed")
+    else:
+        m = _learned(body, logit_scale=2.0, normal_prior=True, normal_prior_space="posed")
+        with torch.no_grad():
+            for p in m.network_parameters():
+                p.add_(torch.randn_like(p) * 0.05)
     # a chosen subset of a larger seeded set (as closet export --reliable-queries bakes): every 3rd candidate dropped
     cfi, cb = query_points(m.template, m.faces, 900, seed=3)
     keep = torch.as_tensor([i for i in range(900) if i % 3 != 1])
@@ -138,9 +188,11 @@ def test_export_parity_with_a_learned_table(body, tmp_path):
                                                                                          atol=1e-2)
 
 
-def test_a_learned_table_trains_and_resumes_exactly(tmp_path, small_body):
+@pytest.mark.parametrize("placement", ["body", "template"])
+def test_a_learned_table_trains_and_resumes_exactly(tmp_path, small_body, placement):
     """The table has its own optimiser group and rate, moves away from the body's weights under the frame loss,
-    is pulled back by its regulariser (logged as ``skin``), and a run stopped midway continues exactly."""
+    is pulled back by its regulariser (logged as ``skin``), and a run stopped midway continues exactly (with
+    template placement too, whose neighbours are searched again at every step)."""
     import dataclasses
 
     from closet.model.data.synth import offset_frames
@@ -149,7 +201,7 @@ def test_a_learned_table_trains_and_resumes_exactly(tmp_path, small_body):
     frames = offset_frames(small_body)
     cfg = TrainConfig(out_dir=str(tmp_path / "a"), network="small", epochs=4, batch_size=2, lr=3e-3, lr_codes=3e-3,
                       lr_skin=0.05, query_points=800, scan_points=800, save_every=2, seed=0, body="anny-10pc", threads=1,
-                      network_overrides={"query_skinning": "learned"})
+                      network_overrides={"query_skinning": "learned", "query_placement": placement})
     a = Trainer(cfg, frames=frames, body=small_body, progress=False)
     assert [g["lr"] for g in a.optim.param_groups] == [3e-3, 3e-3, 0.05]
     hist = a.fit()

@@ -271,6 +271,9 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     free = cfgs["stage_term_skin_free"]  # a freer table: a higher rate, a weaker pull towards the body
     assert free.loss.lambda_skin == 0.1 and free.lr_skin == 0.1
     assert dataclasses.replace(free, loss=skin.loss, lr_skin=skin.lr_skin, out_dir=skin.out_dir) == skin
+    placed = cfgs["stage_term_skin_free_template"]  # and template placement: features and frames at the template
+    assert placed.network_overrides["query_placement"] == "template"
+    assert dataclasses.replace(placed, network_overrides=free.network_overrides, out_dir=free.out_dir) == free
     # the learned-skinning product run continues the freer-table variant as the product run continues stage+term
     prod_skin = cfgs["product_skin"]
     assert prod_skin.init_from.endswith(f"{free.out_dir}/epoch_{free.epochs:04d}.pt")

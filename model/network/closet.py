@@ -21,6 +21,14 @@ come from a per-vertex skinning weight table that starts at the body's weights a
 the thighs) need not be carried there by the pose residual. Pose independent: an exported graph holds the
 final table in place of the body's weights. docs/method.md, "Learned query skinning".
 
+Template placement (``query_placement="template"``, ours, with learned skinning; the paper: ``"body"``): a query
+point's pose features, frame, skinning origin and posed normal prior are blended at its template point
+``p^t + s r_g`` instead of at its body face: over the three rest vertices nearest the template point, with
+PointNet++'s inverse-distance weights (:meth:`ClosetModel.placement`). A skirt point rooted on an inner thigh
+then sees and moves with the body where its garment hangs, not where it was sampled. The neighbours follow the
+template without gradient; an exported graph holds them as constants, like the face corners they replace.
+docs/method.md, "Template placement".
+
 Normals: the paper predicts a normal "together with r_i from D" (Sec. 3.2). With ETD we predict one
 unnormalised local normal per decoder and use ``n_local = n_g + n_p``, ``n = normalize(T n_local)``:
 the same additive decomposition as the displacement, so the garment branch (which is baked for a fixed
@@ -79,7 +87,7 @@ from torch import nn
 from ..config import check_fields
 from ..ops.lbs import blend_transforms, relaxed_weights
 from ..ops.mesh import vertex_face_incidence, vertex_normals
-from ..ops.sampling import interpolate, interpolate_matrices, sample_fixed, sample_random
+from ..ops.sampling import blend, interpolate, sample_fixed, sample_random, three_nn
 from ..ops.uv import points_uv, position_map, rasterize_uv, sample_uv_map
 from .decoder import PopDecoder, fuse_batchnorm_
 from .pointnet2 import (
@@ -135,6 +143,9 @@ class ClosetConfig:
     #: the query points' skinning: "body" (the paper: the body's frames at the point and the posed body point)
     #: or "learned" (a per-vertex weight table started at the body's weights; see the module docstring)
     query_skinning: str = "body"
+    #: where a query point's pose features, frame and anchor are blended: "body" (the paper: its body face) or
+    #: "template" (the rest vertices nearest its template point; needs learned query skinning)
+    query_placement: str = "body"
     encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation) | "uv" (the POP baseline)
     pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
     gravity_input: bool = False  #: also feed F_p the world's down direction in the canonical frame (ours; paper: off)
@@ -260,6 +271,11 @@ class ClosetModel(nn.Module):
                 raise ValueError("query_skinning='learned' needs the body's skinning weights (V, J) as skin_weights")
             self.register_buffer("body_weights", torch.as_tensor(skin_weights).detach().float().clone())
             self.skin_logits = nn.Parameter(torch.zeros_like(self.body_weights))
+        if c.query_placement not in ("body", "template"):
+            raise ValueError(f"query_placement must be 'body' or 'template', got {c.query_placement!r}")
+        if c.query_placement == "template" and (c.query_skinning != "learned" or c.encoder == "uv"):
+            raise ValueError("query_placement='template' needs query_skinning='learned' and vertex features "
+                             "(encoder 'pointnet2' or 'pointnet')")
         if c.normal_prior_space not in ("rest", "posed"):
             raise ValueError(f"normal_prior_space must be 'rest' or 'posed', got {c.normal_prior_space!r}")
         if c.normal_prior:
@@ -459,6 +475,7 @@ class ClosetModel(nn.Module):
         gravity: torch.Tensor | None = None,
         joint_transforms: torch.Tensor | None = None,
         vertex_weights: torch.Tensor | None = None,
+        placement: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-pose part, given the garment branch's outputs at the same query points.
 
@@ -473,6 +490,8 @@ class ClosetModel(nn.Module):
                 required with learned query skinning (:meth:`query_frames`).
             vertex_weights: ``(V, J)`` a frozen copy of :meth:`vertex_skin_weights` (an exported graph's
                 constant); None computes them from the learned table.
+            placement: ``(corners, weights)`` of :meth:`placement` for these points (an exported graph's
+                constants); None computes them.
         Returns:
             ``points (B, M, 3)``, ``normals (B, M, 3)`` unit, ``r_g``, ``r_p``, ``r = r_g + r_p`` (local
             units), ``n_local``, ``offset = x - p^u`` and ``offset_p = T s r_p`` (metres, world axes; the
@@ -483,16 +502,20 @@ class ClosetModel(nn.Module):
         B = posed_verts.shape[0]
         s = self.config.frame_scale
         p_t = self.rest_points(face_idx, bary)
-        phi_p = self.features_at(self.encode_pose(posed_verts, gravity), face_idx, bary)
+        corners, weights = self.placement(face_idx, bary, r_g) if placement is None else placement
+        pose_features = self.encode_pose(posed_verts, gravity)
+        phi_p = (self.features_at(pose_features, face_idx, bary) if self.uv_features
+                 else blend(pose_features, corners, weights))
         phi_g = phi_g.expand(B, -1, -1)
         r_g = r_g.expand(B, -1, -1)
         n_g = n_g.expand(B, -1, -1)
         r_p, n_p = self.decode_pose(phi_g, phi_p, p_t)
         r = r_g + r_p
         n_local = n_g + n_p
-        T, p_u = self.query_frames(posed_verts, vtransf, joint_transforms, p_t, face_idx, bary, vertex_weights)
+        T, p_u = self.query_frames(posed_verts, vtransf, joint_transforms, p_t, face_idx, bary, vertex_weights,
+                                   (corners, weights))
         prior_v = self.posed_prior_vertices(posed_verts)
-        prior = None if prior_v is None else interpolate(prior_v, self.faces, face_idx, bary)
+        prior = None if prior_v is None else blend(prior_v, corners, weights)
         points, n = self.place(T, p_u, r, n_local, prior)
         offset = points - p_u
         offset_p = apply_frames(T, r_p) * s
@@ -576,14 +599,41 @@ class ClosetModel(nn.Module):
 
     def query_frames(self, posed_verts: torch.Tensor, vtransf: torch.Tensor | None, joint_transforms: torch.Tensor | None,
                      p_t: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor,
-                     vertex_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     vertex_weights: torch.Tensor | None = None,
+                     placement: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The query points' frames ``T (B, M, 3, 3)`` (not re-orthonormalised) and anchors ``p^u (B, M, 3)``
-        (step 5): :meth:`vertex_placement` blended at the points, then :meth:`anchor`. A garment point with
-        learned weights may follow other joints than its body point (a skirt between the thighs follows
-        neither thigh alone)."""
+        (step 5): :meth:`vertex_placement` blended at the points' :meth:`placement` (their faces, or with
+        template placement the vertices nearest their template points; pass it, else the body faces are
+        used), then :meth:`anchor`. A garment point with learned weights may follow other joints than its body
+        point (a skirt between the thighs follows neither thigh alone)."""
+        corners, weights = (self.faces[face_idx], bary) if placement is None else placement
         Fv, Ov = self.vertex_placement(posed_verts, vtransf, joint_transforms, vertex_weights)
-        T = interpolate_matrices(Fv, self.faces, face_idx, bary)
-        return T, self.anchor(T, interpolate(Ov, self.faces, face_idx, bary), p_t)
+        T = blend(Fv.flatten(-2), corners, weights).unflatten(-1, (3, 3))
+        return T, self.anchor(T, blend(Ov, corners, weights), p_t)
+
+    @torch.no_grad()
+    def placement(self, face_idx: torch.Tensor, bary: torch.Tensor, r_g: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the query points' pose features, frames and anchors are blended: ``(corners, weights)``, the
+        vertex indices and weights of :func:`closet.model.ops.sampling.blend`.
+
+        ``query_placement="body"``: the points' face corners and barycentric coordinates, ``(M, 3)`` each.
+        ``"template"``: the three rest vertices nearest each template point ``p^t + s r_g`` and their
+        inverse-distance weights (:func:`closet.model.ops.sampling.three_nn`), ``(M, 3)`` for ``r_g (M, 3)`` or
+        ``(1, M, 3)``, ``(B, M, 3)`` for ``r_g (B, M, 3)``; no gradient flows into the choice."""
+        if self.config.query_placement != "template":
+            return self.faces[face_idx], bary
+        if r_g is None:
+            raise ValueError("template placement needs the garment branch's r_g at the points")
+        pts = (self.rest_points(face_idx, bary) + self.config.frame_scale * r_g).detach().double().cpu().numpy()
+        tv = self.template.detach().double().cpu().numpy()
+        flat = pts.reshape(-1, 3)
+        idx, w = three_nn(tv, flat)
+        corners = torch.as_tensor(idx, device=self.faces.device).reshape(pts.shape)
+        weights = torch.as_tensor(w, dtype=torch.float32, device=self.template.device).reshape(pts.shape)
+        if corners.dim() == 3 and corners.shape[0] == 1:
+            corners, weights = corners[0], weights[0]
+        return corners, weights
 
     # ---- utilities -------------------------------------------------------------------------------------
     def garment_template_normals(self, n_g: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:

@@ -45,6 +45,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
+from ..ops.sampling import three_nn
 from .decoder import LinearBlock, fold_batchnorm, make_norm
 
 __all__ = [
@@ -171,7 +172,7 @@ class TemplateIndex(nn.Module):
             xyz = v[fps[:n]]
             nbr = self._group(prev_xyz, xyz, r, k, ball_order)
             rel = prev_xyz[nbr] - xyz[:, None, :]
-            fidx, fw = self._three_nn(xyz, prev_xyz)
+            fidx, fw = three_nn(xyz, prev_xyz)
             self.register_buffer(f"sa{lvl}_nbr", torch.from_numpy(nbr))
             self.register_buffer(f"sa{lvl}_rel", torch.from_numpy(rel).float())
             self.register_buffer(f"fp{lvl}_idx", torch.from_numpy(fidx))
@@ -202,20 +203,6 @@ class TemplateIndex(nn.Module):
             out[i, : len(row)] = row
             out[i, len(row) :] = row[0]
         return out
-
-    @staticmethod
-    def _three_nn(coarse: np.ndarray, fine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """3 nearest coarse points of every fine point and weights ``1/(d+1e-8)``, normalised."""
-        k = min(3, coarse.shape[0])
-        d, idx = cKDTree(coarse).query(fine, k=k)
-        d = d.reshape(len(fine), k)
-        idx = idx.reshape(len(fine), k)
-        w = 1.0 / (d + 1e-8)
-        w = w / w.sum(1, keepdims=True)
-        if k < 3:
-            idx = np.concatenate([idx, np.repeat(idx[:, :1], 3 - k, 1)], 1)
-            w = np.concatenate([w, np.zeros((len(fine), 3 - k))], 1)
-        return idx.astype(np.int64), w
 
     # ---- accessors -------------------------------------------------------------------------------
     def sa(self, lvl: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -64,6 +64,28 @@ def sample_fixed(vertices: torch.Tensor, faces: torch.Tensor, n: int) -> tuple[t
     return fidx, _fold_to_triangle(r1, r2).float()
 
 
+def blend(values: torch.Tensor, corners: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """A weighted sum of three per-vertex values per point: the one gather behind every evaluation at points.
+
+    Args:
+        values: ``(..., V, C)``.
+        corners: ``(M, 3)`` vertex indices per point (a face's corners, or a point's nearest vertices), or
+            ``(B, M, 3)`` with ``values (B, V, C)`` for a different set per batch item.
+        weights: ``(M, 3)`` or ``(B, M, 3)``, matching ``corners``.
+    Returns:
+        ``(..., M, C)``.
+    """
+    w = weights.to(values.dtype)[..., None]  # (..., M, 3, 1)
+    if corners.dim() == 2:
+        out = values.index_select(-2, corners[:, 0]) * w[:, 0]
+        out = out + values.index_select(-2, corners[:, 1]) * w[:, 1]
+        return out + values.index_select(-2, corners[:, 2]) * w[:, 2]
+    B, M = corners.shape[:2]
+    idx = corners.reshape(B, M * 3, 1).expand(-1, -1, values.shape[-1])
+    picked = torch.gather(values.expand(B, -1, -1), 1, idx).reshape(B, M, 3, -1)
+    return (picked * w).sum(2)
+
+
 def interpolate(values: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
     """Barycentric interpolation of per-vertex values.
 
@@ -74,12 +96,27 @@ def interpolate(values: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tenso
     Returns:
         ``(..., M, C...)``.
     """
-    corners = faces[face_idx]  # (M, 3)
-    b = bary.to(values.dtype)[..., None]  # (M, 3, 1)
-    out = values.index_select(-2, corners[:, 0]) * b[:, 0]
-    out = out + values.index_select(-2, corners[:, 1]) * b[:, 1]
-    out = out + values.index_select(-2, corners[:, 2]) * b[:, 2]
-    return out
+    return blend(values, faces[face_idx], bary)
+
+
+def three_nn(coarse, fine):
+    """The 3 nearest ``coarse`` points of every ``fine`` point and their inverse-distance weights
+    ``1/(d + 1e-8)``, normalised (PointNet++'s feature propagation): numpy ``coarse (N, 3)``, ``fine (M, 3)``
+    -> indices ``(M, 3)`` int64, weights ``(M, 3)`` float64. With fewer than 3 coarse points the nearest
+    repeats with weight 0."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    k = min(3, coarse.shape[0])
+    d, idx = cKDTree(coarse).query(fine, k=k)
+    d = d.reshape(len(fine), k)
+    idx = idx.reshape(len(fine), k)
+    w = 1.0 / (d + 1e-8)
+    w = w / w.sum(1, keepdims=True)
+    if k < 3:
+        idx = np.concatenate([idx, np.repeat(idx[:, :1], 3 - k, 1)], 1)
+        w = np.concatenate([w, np.zeros((len(fine), 3 - k))], 1)
+    return idx.astype(np.int64), w
 
 
 def interpolate_matrices(values: torch.Tensor, faces: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
