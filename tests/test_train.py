@@ -274,6 +274,10 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     placed = cfgs["stage_term_skin_free_template"]  # and template placement: features and frames at the template
     assert placed.network_overrides["query_placement"] == "template"
     assert dataclasses.replace(placed, network_overrides=free.network_overrides, out_dir=free.out_dir) == free
+    prod_placed = cfgs["product_skin_template"]  # its 30-epoch continuation, as product_skin continues the freer table
+    assert prod_placed.init_from.endswith(f"{placed.out_dir}/epoch_{placed.epochs:04d}.pt")
+    assert dataclasses.replace(prod_placed, network_overrides=free.network_overrides, out_dir=cfgs["product_skin"].out_dir,
+                               init_from=cfgs["product_skin"].init_from) == cfgs["product_skin"]
     # the learned-skinning product run continues the freer-table variant as the product run continues stage+term
     prod_skin = cfgs["product_skin"]
     assert prod_skin.init_from.endswith(f"{free.out_dir}/epoch_{free.epochs:04d}.pt")
