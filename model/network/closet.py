@@ -78,41 +78,19 @@ tracing/exporting (a traced loop would bake the point count in); set ``decode_ch
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-
 import torch
 from torch import nn
 
-from ..config import check_fields
-from ..ops.lbs import blend_transforms, relaxed_weights
 from ..ops.mesh import vertex_face_incidence, vertex_normals
-from ..ops.sampling import blend, interpolate, sample_fixed, sample_random, three_nn
+from ..ops.sampling import blend, interpolate, sample_fixed, sample_random
 from ..ops.uv import points_uv, position_map, rasterize_uv, sample_uv_map
+from .config import ClosetConfig
 from .decoder import PopDecoder, fuse_batchnorm_
-from .pointnet2 import (
-    DEFAULT_RADII,
-    PAPER_GARMENT_FP,
-    PAPER_GARMENT_SA,
-    PAPER_LEVEL_POINTS,
-    PAPER_POSE_FP,
-    PAPER_POSE_SA,
-    PointNet2,
-    PointNetEncoder,
-    TemplateIndex,
-    Widths,
-    count_parameters,
-)
-from .unet import PAPER_UNET, SMALL_UNET, CodeSmoother, UNet
+from .placement import QueryPlacement, apply_frames
+from .pointnet2 import PointNet2, PointNetEncoder, TemplateIndex, count_parameters
+from .unet import CodeSmoother, UNet
 
 __all__ = ["ClosetConfig", "ClosetModel", "apply_frames"]
-
-
-def apply_frames(frames: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``T v`` for a frame per point: ``frames (..., 3, 3)``, ``v (..., 3)`` -> ``(..., 3)``. Written as a
-    product and a sum over the last axis, which every runtime runs as two vectorised passes (a batched
-    3x3 matmul or einsum is a slow loop in onnxruntime)."""
-    return (frames * v.unsqueeze(-2)).sum(-1)
 
 
 def _tracing() -> bool:
@@ -127,93 +105,7 @@ def _tracing() -> bool:
     return False
 
 
-@dataclass
-class ClosetConfig:
-    """Network hyper-parameters; defaults are the paper's (Supp. "Architecture" / "Garment Code")."""
-
-    pose_dim: int = 64  #: C_p
-    garment_dim: int = 64  #: C_g
-    code_dim: int = 64  #: garment code channels per vertex (N x 64 per outfit)
-    num_outfits: int = 1
-    code_init_std: float = 0.01  #: garment codes ~ N(0, 0.01^2), as POP's geometric feature map
-    etd: bool = True  #: explicit template decomposition (garment + pose decoders)
-    normal_prior: bool = False  #: normals as a residual on the body normal (see module docstring)
-    normal_prior_space: str = "rest"  #: "rest": skinned rest normal (baked); "posed": the posed mesh's normal
-    pose_decoder_garment: bool = True  #: feed phi_g to the pose decoder (Supp. ablation: False)
-    #: the query points' skinning: "body" (the paper: the body's frames at the point and the posed body point)
-    #: or "learned" (a per-vertex weight table started at the body's weights; see the module docstring)
-    query_skinning: str = "body"
-    #: where a query point's pose features, frame and anchor are blended: "body" (the paper: its body face) or
-    #: "template" (the rest vertices nearest its template point; needs learned query skinning)
-    query_placement: str = "body"
-    encoder: str = "pointnet2"  #: "pointnet2" | "pointnet" (global-feature ablation) | "uv" (the POP baseline)
-    pose_input_rest: bool = False  #: also feed the rest positions to F_p (Eq. 1 feeds only V^u)
-    gravity_input: bool = False  #: also feed F_p the world's down direction in the canonical frame (ours; paper: off)
-    frame_scale: float = 0.02  #: POP's local-displacement scale (metres per unit)
-    level_points: tuple[int, ...] = PAPER_LEVEL_POINTS
-    level_policy: str = "clamp"  #: how level sizes adapt to a small template: "clamp" | "scale"
-    radii: tuple[float, ...] = DEFAULT_RADII
-    nsample: int = 32
-    ball_order: str = "nearest"  #: "nearest" | "index" (reference ball-query order)
-    pose_sa: Widths = PAPER_POSE_SA
-    pose_fp: Widths = PAPER_POSE_FP
-    garment_sa: Widths = PAPER_GARMENT_SA
-    garment_fp: Widths = PAPER_GARMENT_FP
-    norm: str = "bn"  #: encoder norm: "bn" | "gn" | "none"
-    decoder_hidden: int = 256
-    decoder_norm: str = "bn"
-    decoder_activation: str = "softplus"  #: POP's Softplus; "relu" | "leaky_relu" | "silu" (decoder.ACTIVATIONS)
-    pointnet_widths: dict = field(default_factory=lambda: {"local": (64, 64), "global": (64, 128, 1024), "head": (512, 256, 128)})
-    # the POP baseline (encoder="uv"): feature maps of uv_size^2, queries at the valid pixels of query_uv_size^2
-    uv_size: int = 128  #: POP's pose map and garment code resolution
-    query_uv_size: int = 256  #: POP's query map: one point per valid pixel (about 50K)
-    unet_widths: tuple[int, ...] = PAPER_UNET
-    code_smooth_layers: int = 3  #: POP smooths the UV garment code by three 5x5 convolutions
-    code_smooth_kernel: int = 5
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> ClosetConfig:
-        check_fields(cls, d, "ClosetConfig fields")
-        kw = {}
-        for k, v in d.items():
-            if k in ("pose_sa", "pose_fp", "garment_sa", "garment_fp"):
-                v = tuple(tuple(int(x) for x in row) for row in v)
-            elif k in ("level_points", "unet_widths"):
-                v = tuple(int(x) for x in v)
-            elif k == "radii":
-                v = tuple(float(x) for x in v)
-            elif k == "pointnet_widths":
-                v = {kk: tuple(int(x) for x in vv) for kk, vv in v.items()}
-            kw[k] = v
-        return cls(**kw)
-
-    @classmethod
-    def small(cls, **overrides) -> ClosetConfig:
-        """A reduced network (about 0.6M parameters) for tests and quick CPU experiments: same structure,
-        levels 512..16, narrow encoders, 128-wide decoders."""
-        kw = dict(
-            level_points=(512, 256, 128, 64, 32, 16),
-            nsample=16,
-            pose_sa=((32, 32), (32, 64), (64, 64), (64, 128), (128, 128), (128, 128)),
-            pose_fp=((128,), (128,), (64,), (64,), (64,), (64, 64)),
-            garment_sa=((16, 32), (32, 32), (32, 64), (64, 64), (64, 64), (64, 64)),
-            garment_fp=((64,), (64,), (64,), (32,), (32,), (32, 64)),
-            decoder_hidden=128,
-            pointnet_widths={"local": (32, 32), "global": (64, 128), "head": (64,)},
-            uv_size=32,
-            query_uv_size=64,
-            unet_widths=SMALL_UNET,
-            code_smooth_layers=2,
-            code_smooth_kernel=3,
-        )
-        kw.update(overrides)
-        return cls(**kw)
-
-
-class ClosetModel(nn.Module):
+class ClosetModel(QueryPlacement, nn.Module):
     """CloSET. ``ClosetModel(config, template_vertices (V,3), faces (F,3))``.
 
     Parameters: ``garment_codes (num_outfits, V, code_dim)`` (``(num_outfits, uv_size^2, code_dim)`` for
@@ -549,91 +441,6 @@ class ClosetModel(nn.Module):
         g = self.garment_branch(outfit_idx, face_idx, bary)
         return self.pose_branch(posed_verts, vtransf, g["phi_g"], g["r_g"], g["n_g"], face_idx, bary, gravity,
                                 joint_transforms)
-
-    # ---- the query points' skinning --------------------------------------------------------------------
-    @property
-    def learned_skinning(self) -> bool:
-        """Whether the query points are skinned by a learned weight table (``query_skinning="learned"``)."""
-        return self.config.query_skinning == "learned"
-
-    def vertex_skin_weights(self) -> torch.Tensor:
-        """The learned per-vertex skinning weights ``(V, J)``: the body's, moved by ``skin_logits``
-        (:func:`closet.model.ops.lbs.relaxed_weights`)."""
-        return relaxed_weights(self.body_weights, self.skin_logits)
-
-    def skin_regulariser(self) -> torch.Tensor:
-        """How far the learned weights are from the body's: the mean over vertices of ``sum_j (w'_vj - w_vj)^2``
-        (0 without learned skinning)."""
-        if not self.learned_skinning:
-            return self.template.new_zeros(())
-        return ((self.vertex_skin_weights() - self.body_weights) ** 2).sum(-1).mean()
-
-    def vertex_placement(self, posed_verts: torch.Tensor, vtransf: torch.Tensor | None,
-                         joint_transforms: torch.Tensor | None, vertex_weights: torch.Tensor | None = None
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-vertex frames ``(B, V, 3, 3)`` and origins ``(B, V, 3)``, both blended barycentrically at the
-        query points (by :meth:`query_frames`, or by an exported graph's one gather) and turned into anchors
-        by :meth:`anchor`.
-
-        ``query_skinning="body"`` (the paper): the body's frames ``vtransf`` and the posed vertices.
-        ``"learned"``: the blended transforms ``G_v = sum_j w'_vj A_j`` of the learned weights ``w'``
-        (``vertex_weights``, else :meth:`vertex_skin_weights`), split into rotation part and translation part;
-        ``G`` is linear in the weights, so its blend at a point is the transform of the point's blended weights."""
-        if not self.learned_skinning:
-            if vtransf is None:
-                raise ValueError("this network's query points are placed by the body's frames: pass vtransf")
-            return vtransf, posed_verts
-        if joint_transforms is None:
-            raise ValueError("this network skins its query points with learned weights: pass joint_transforms")
-        G = blend_transforms(self.vertex_skin_weights() if vertex_weights is None else vertex_weights, joint_transforms)
-        return G[..., :3], G[..., 3]
-
-    def anchor(self, frames: torch.Tensor, origins: torch.Tensor, p_t: torch.Tensor) -> torch.Tensor:
-        """The query points' anchors ``p^u (B, M, 3)`` from their blended frames and origins and their rest
-        positions ``p_t (M, 3)`` or ``(B, M, 3)``: the posed body point (``"body"``), or the rest point skinned
-        with the learned weights, ``G [p^t; 1]`` (``"learned"``; with the table at its start, the body's
-        weights, this is the posed body point to within the barycentric blend's second-order term)."""
-        if not self.learned_skinning:
-            return origins
-        return apply_frames(frames, p_t.expand(frames.shape[0], -1, -1)) + origins
-
-    def query_frames(self, posed_verts: torch.Tensor, vtransf: torch.Tensor | None, joint_transforms: torch.Tensor | None,
-                     p_t: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor,
-                     vertex_weights: torch.Tensor | None = None,
-                     placement: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The query points' frames ``T (B, M, 3, 3)`` (not re-orthonormalised) and anchors ``p^u (B, M, 3)``
-        (step 5): :meth:`vertex_placement` blended at the points' :meth:`placement` (their faces, or with
-        template placement the vertices nearest their template points; pass it, else the body faces are
-        used), then :meth:`anchor`. A garment point with learned weights may follow other joints than its body
-        point (a skirt between the thighs follows neither thigh alone)."""
-        corners, weights = (self.faces[face_idx], bary) if placement is None else placement
-        Fv, Ov = self.vertex_placement(posed_verts, vtransf, joint_transforms, vertex_weights)
-        T = blend(Fv.flatten(-2), corners, weights).unflatten(-1, (3, 3))
-        return T, self.anchor(T, blend(Ov, corners, weights), p_t)
-
-    @torch.no_grad()
-    def placement(self, face_idx: torch.Tensor, bary: torch.Tensor, r_g: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Where the query points' pose features, frames and anchors are blended: ``(corners, weights)``, the
-        vertex indices and weights of :func:`closet.model.ops.sampling.blend`.
-
-        ``query_placement="body"``: the points' face corners and barycentric coordinates, ``(M, 3)`` each.
-        ``"template"``: the three rest vertices nearest each template point ``p^t + s r_g`` and their
-        inverse-distance weights (:func:`closet.model.ops.sampling.three_nn`), ``(M, 3)`` for ``r_g (M, 3)`` or
-        ``(1, M, 3)``, ``(B, M, 3)`` for ``r_g (B, M, 3)``; no gradient flows into the choice."""
-        if self.config.query_placement != "template":
-            return self.faces[face_idx], bary
-        if r_g is None:
-            raise ValueError("template placement needs the garment branch's r_g at the points")
-        pts = (self.rest_points(face_idx, bary) + self.config.frame_scale * r_g).detach().double().cpu().numpy()
-        tv = self.template.detach().double().cpu().numpy()
-        flat = pts.reshape(-1, 3)
-        idx, w = three_nn(tv, flat)
-        corners = torch.as_tensor(idx, device=self.faces.device).reshape(pts.shape)
-        weights = torch.as_tensor(w, dtype=torch.float32, device=self.template.device).reshape(pts.shape)
-        if corners.dim() == 3 and corners.shape[0] == 1:
-            corners, weights = corners[0], weights[0]
-        return corners, weights
 
     # ---- utilities -------------------------------------------------------------------------------------
     def garment_template_normals(self, n_g: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
