@@ -27,8 +27,9 @@ def main(argv: list[str] | None = None) -> None:
 
     from closet.model.ops.mesh import vertex_normals
     from closet.model.ops.sampling import interpolate
+    from closet.model.train.frames import load_frames
     from closet.model.train.queries import outlier_rates
-    from closet.model.train.trainer import load_checkpoint_model, load_frames
+    from closet.model.train.trainer import load_checkpoint_model
 
     torch.set_num_threads(2)
     model, ck, body = load_checkpoint_model(args.checkpoint)

@@ -68,8 +68,8 @@ def template_scores(runs: dict, data: Path, outfit: str, stride: int) -> None:
     test frame, as a markdown table."""
     from closet.model.data.packed import load_garment
     from closet.model.train.evaluate import garment_meshes
+    from closet.model.train.frames import load_frames
     from closet.model.train.metrics import chamfer_pop, garment_thickness, summarize
-    from closet.model.train.trainer import load_frames
 
     body = next(iter(runs.values()))[1]
     frames = load_frames(data, [outfit], "test", body, stride=stride)
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from closet.model.data.packed import frame_path, load_garment, read_frame
     from closet.model.data.scan import rest_scan
-    from closet.model.train.trainer import frame_joint_transforms
+    from closet.model.train.frames import frame_joint_transforms
     from closet.model.viz.render import frame_bounds, render_points, save_png
 
     torch.set_num_threads(2)

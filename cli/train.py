@@ -99,6 +99,9 @@ def evaluate(
                                                  "stays on the wrong side of the limb)."),
     poisson: bool = typer.Option(True, help="Also measure Poisson meshes of the predictions against the scan's own "
                                             "(output=mesh's reconstruction; needs the mesh extra, pip install -e '.[mesh]')."),
+    record: bool = typer.Option(False, help="With --bundle: write each outfit's results into its bundle's manifest "
+                                            "('metrics', and 'evaluation': the data, split, stride and frame count), "
+                                            "as closet export --metrics does; the graph files do not change."),
 ) -> None:
     """Evaluate a checkpoint or exported bundles on the test split (unseen motions; --split train: the training
     motions): JSON, markdown table, PNG renders; with baselines, and where the data has its garments, also without the frames whose ground truth
@@ -116,7 +119,7 @@ def evaluate(
         write_results,
     )
     from closet.model.train.evaluate import evaluate as run_eval
-    from closet.model.train.trainer import load_frames
+    from closet.model.train.frames import load_frames
 
     if (checkpoint is None) == (not bundle):
         raise typer.BadParameter("give either --checkpoint or --bundle (one or more)")
@@ -124,6 +127,8 @@ def evaluate(
         raise typer.BadParameter("--bundle needs --out (the bundle folders stay as they are)", param_hint="--out")
     if split not in SPLITS:
         raise typer.BadParameter(f"one of {' | '.join(SPLITS)}, not {split!r}", param_hint="--split")
+    if record and not bundle:
+        raise typer.BadParameter("--record writes into bundles' manifests: it needs --bundle", param_hint="--record")
     if poisson:
         from closet.service import meshing
 
@@ -146,6 +151,8 @@ def evaluate(
                    flagged=flagged, flag_rule=rule, split=split, meshes=meshes, poisson=poisson)
     out = out or checkpoint.parent / ("eval" if split == "test" else "eval_train")
     write_results(res, out)
+    if record:
+        _record(bundle, res, data, split, frame_stride, max_frames, points)
     if renders:
         render_predictions(model, body, frames, out / "predictions.png", n_frames=renders, n_points=points)
         if garments:
@@ -187,6 +194,24 @@ def eval_compare(
     compare.plot(cmp, out / "compare.png")
     typer.echo(table)
     typer.echo(f"written to {out}")
+
+
+def _record(bundles: list[Path], res: dict, data: Path, split: str, stride: int,
+            max_frames: int | None, points: int) -> None:
+    """``closet eval --record``: each bundle's own results into its manifest (``metrics`` and ``evaluation``)."""
+    import time
+
+    from closet.export.bundle import load_bundle, update_manifest
+    from closet.model.train.evaluate import manifest_metrics
+
+    for path in bundles:
+        name = load_bundle(path, verify=False).name
+        metrics = manifest_metrics(res, name)
+        n = metrics.get("closet", {}).get("n_frames")
+        update_manifest(path, {"metrics": metrics, "evaluation": {
+            "command": "closet eval --bundle --record", "data": str(data), "split": split, "frame_stride": stride,
+            "max_frames": max_frames, "frames": n, "points": points, "date": time.strftime("%Y-%m-%d")}})
+        typer.echo(f"recorded in {Path(path) / 'manifest.json'}")
 
 
 def _eval_model(checkpoint: Path | None, bundles: list[Path] | None, points: int):
@@ -244,9 +269,9 @@ def export(
         raise typer.BadParameter(f"outfit {name!r} not in this model: {outfits}", param_hint="--outfit")
     m = {}
     if metrics:  # this outfit's own summaries where the evaluation has them (multi-outfit models)
-        res = json.loads(metrics.read_text())
-        own = res.get("outfits", {}).get(name)
-        m = dict(own["methods"]) if own else {k: v["summary"] for k, v in res["methods"].items()}
+        from closet.model.train.evaluate import manifest_metrics
+
+        m = manifest_metrics(json.loads(metrics.read_text()), name)
     tc = ck["train_config"]
     training = {k: tc[k] for k in ("data_root", "epochs", "batch_size", "lr", "query_points", "scan_points", "max_frames",
                                     "seed", "network") if k in tc}
@@ -266,8 +291,8 @@ def export(
         import torch
 
         from closet.export.build import query_points
+        from closet.model.train.frames import load_frames
         from closet.model.train.queries import reliable_queries as choose
-        from closet.model.train.trainer import load_frames
 
         root = data or Path(tc.get("data_root", ""))
         try:

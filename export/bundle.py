@@ -74,6 +74,19 @@ def package_version() -> str:
         return "unknown"
 
 
+def update_manifest(path: str | Path, updates: dict) -> dict:
+    """Replace top-level keys of a bundle's ``manifest.json`` (``closet calibrate``'s accuracy records,
+    ``closet eval --record``'s metrics), written atomically with its other keys and their order kept; the graph
+    files, which the manifest's hashes cover, do not change. Returns the new manifest."""
+    from ..animation.files import atomic_write
+
+    mpath = Path(path) / "manifest.json"
+    manifest = json.loads(mpath.read_text())
+    manifest.update(updates)
+    atomic_write(mpath, json.dumps(manifest, indent=2).encode())  # as closet export writes it
+    return manifest
+
+
 def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -98,7 +98,8 @@ def shared_bundle(tmp_path_factory) -> SharedBundle:
     if key not in _BUILT:
         from filelock import FileLock
 
-        from closet.export.build import ClotheGraph, export_bundle, query_points
+        from closet.export.build import export_bundle, query_points
+        from closet.export.graphs import ClotheGraph
         from closet.model.body import load_body_model
         from closet.model.network.closet import ClosetConfig, ClosetModel
 

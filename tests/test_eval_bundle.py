@@ -134,3 +134,24 @@ def test_eval_cli_scores_a_bundle_on_packed_frames(shared_bundle, frames, tmp_pa
                                  str(tmp_path / "eval_bad"), "--split", "val"])
     assert r.exit_code == 2 and "one of test | train, not 'val'" in r.output, r.output
     assert not (tmp_path / "eval_bad").exists()
+
+    # --record writes the bundle's own results into a copy's manifest; its graphs (hashed there) stay as they were
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(shared_bundle.path, copy)
+    before = json.loads((copy / "manifest.json").read_text())
+    r = CliRunner().invoke(app, ["eval", "--bundle", str(copy), "--data", str(root), "--out", str(tmp_path / "eval_rec"),
+                                 "--points", "1000", "--renders", "0", "--record"])
+    assert r.exit_code == 0, r.output
+    after = json.loads((copy / "manifest.json").read_text())
+    rec = json.loads((tmp_path / "eval_rec" / "eval.json").read_text())
+    assert after["metrics"]["closet"] == rec["methods"]["closet"]["summary"]
+    assert np.isclose(after["metrics"]["closet"]["mean"]["chamfer"], 1e4 * np.mean(got), rtol=1e-5)  # 1e-4 m^2
+    assert after["evaluation"]["split"] == "test" and after["evaluation"]["frames"] == len(frames["names"])
+    assert {k: v for k, v in after.items() if k not in ("metrics", "evaluation")} == \
+        {k: v for k, v in before.items() if k not in ("metrics", "evaluation")}
+    assert list(after)[:len(before)] == list(before)  # key order kept
+    load_bundle(copy)  # verifies the graphs against the manifest's hashes
+    r = CliRunner().invoke(app, ["eval", "--checkpoint", str(tmp_path / "x.pt"), "--record"])
+    assert r.exit_code == 2 and "--record" in r.output, r.output

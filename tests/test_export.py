@@ -166,7 +166,8 @@ def test_mismatched_body_refused_at_export(exported, tmp_path):
 def test_smplx_body_graph_drives_jaw_and_eyes(smplx_file, tmp_path):
     import onnxruntime as ort
 
-    from closet.export.build import body_example, body_inputs, export_body_graph
+    from closet.export.build import body_example, export_body_graph
+    from closet.export.graphs import body_inputs
 
     body = load_body_model(f"smplx:{smplx_file}")
     assert body.face_joints and {"jaw_pose", "leye_pose", "reye_pose"} <= set(body_inputs(body))
@@ -216,7 +217,8 @@ def test_decoder_activations_export_with_parity(act, small_body, tmp_path):
     outputs (the whole bundle, with the default Softplus, is checked by ``test_eager_onnx_twins_parity``)."""
     import onnxruntime as ort
 
-    from closet.export.build import DecodeGraph, EncodeGraph, export_copy, write_decode_onnx
+    from closet.export.build import export_copy, write_decode_onnx
+    from closet.export.graphs import DecodeGraph, EncodeGraph
     from closet.model.network.decoder import make_activation
 
     body = small_body
@@ -259,7 +261,7 @@ def test_encode_decode_halves_equal_the_whole_network(overrides):
     on the concatenated decoder input (``ClotheGraph``), for every decoder input layout."""
     import copy
 
-    from closet.export.build import ClotheGraph, DecodeGraph, EncodeGraph, graph_activations_
+    from closet.export.graphs import ClotheGraph, DecodeGraph, EncodeGraph, graph_activations_
 
     torch.manual_seed(SEED)
     body = load_body_model("anny-10pc")

@@ -10,12 +10,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from closet.export.build import DecodeGraph, EncodeGraph
+from closet.export.graphs import DecodeGraph, EncodeGraph
 from closet.model.network.closet import ClosetConfig, ClosetModel
 from closet.model.ops.canonical import gravity_direction, root_frame
 from closet.model.ops.sampling import sample_fixed
 from closet.model.train.evaluate import by_motion, markdown_table, motion_of
-from closet.model.train.trainer import TrainConfig, Trainer, frame_gravity, gravity_of
+from closet.model.train.frames import frame_gravity, gravity_of
+from closet.model.train.trainer import TrainConfig, Trainer
 
 SEED = 11
 

@@ -94,7 +94,7 @@ def test_learned_skinning_needs_the_joint_transforms_and_the_weights(body):
 
 def test_recovered_frame_transforms_are_the_posing_transforms(body):
     """The trainer's joint transforms, recovered from canonical vertices alone, against the ones that posed them."""
-    from closet.model.train.trainer import frame_joint_transforms
+    from closet.model.train.frames import frame_joint_transforms
 
     out = _posed(body, 5, SEED + 2)
     v, A, _, _ = canonical_body(out.vertices, out.joint_transforms, body.rest_joints[0])
@@ -154,8 +154,9 @@ def test_export_parity_with_a_learned_table(body, tmp_path, placement):
     """The ONNX bundle (encode/decode halves, the frozen table in place of the body's weights, a chosen subset of
     query points; with template placement, the baked nearest vertices) against the eager network on the same
     world-space poses at the same points."""
-    from closet.export.build import ClotheGraph, export_bundle, query_points
+    from closet.export.build import export_bundle, query_points
     from closet.export.bundle import load_bundle
+    from closet.export.graphs import ClotheGraph
 
     if placement == "template":
         m = _moved_template(body, normal_prior=True, normal_prior_space="posed")

@@ -11,7 +11,8 @@ from PIL import Image
 
 from closet.model.data.synth import offset_frames as tiny_frames
 from closet.model.train.evaluate import evaluate, markdown_table, render_predictions, write_results
-from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model, load_frames
+from closet.model.train.frames import load_frames
+from closet.model.train.trainer import TrainConfig, Trainer, load_checkpoint_model
 
 
 def _cfg(tmp_path, **kw):

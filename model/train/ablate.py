@@ -28,7 +28,8 @@ from pathlib import Path
 import torch
 
 from ..config import check_fields
-from .trainer import TrainConfig, load_checkpoint_model, load_frames, train_resumable
+from .frames import load_frames
+from .trainer import TrainConfig, load_checkpoint_model, train_resumable
 
 __all__ = ["VARIANTS", "AblationConfig", "run_ablation", "ablation_table"]
 

@@ -31,8 +31,8 @@ import torch
 
 from ..ops.lbs import skin
 from ..ops.sampling import sample_fixed, surface_points
+from .frames import gravity_of, transforms_of
 from .metrics import chamfer_pop, garment_thickness, mesh_distance, summarize, template_coverage
-from .trainer import gravity_of, transforms_of
 
 #: the Poisson settings the mesh measure uses: the service's default depth, and the density trim that removes the caps
 #: Poisson invents over holes (docs/api.md, "Output")
@@ -438,6 +438,13 @@ def markdown_table(result: dict) -> str:
                      "outliers > 3 cm in %):", "", *per_motion]
     kind = SPLITS[split]
     return "\n".join(rows) + f"\n\n{len(result['frames'])} {kind} frames, {result['n_points']} predicted points.\n"
+
+
+def manifest_metrics(result: dict, outfit: str) -> dict:
+    """One outfit's summaries of an evaluation, as a bundle manifest's ``metrics`` holds them: method -> summary
+    (``closet export --metrics``, ``closet eval --record``)."""
+    own = result.get("outfits", {}).get(outfit)
+    return dict(own["methods"]) if own else {k: v["summary"] for k, v in result["methods"].items()}
 
 
 def write_results(result: dict, out_dir: str | Path) -> tuple[Path, Path]:

@@ -20,8 +20,9 @@ import torch
 
 from ..config import check_fields
 from ..ops.canonical import canonical_body, gravity_direction, to_canonical
+from .frames import common_scan_subset, frame_gravity, frame_joint_transforms, gravity_of, transforms_of
 from .losses import LossWeights, closet_loss, subsample_scan
-from .trainer import common_scan_subset, frame_gravity, frame_joint_transforms, gravity_of, plot_curves, transforms_of
+from .trainer import plot_curves
 
 __all__ = ["FitConfig", "fit_garment_code", "load_scans", "with_garment_code"]
 

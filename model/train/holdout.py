@@ -28,7 +28,8 @@ import torch
 
 from ..config import check_fields
 from .fit import FitConfig, fit_garment_code, with_garment_code, write_report
-from .trainer import TrainConfig, load_checkpoint_model, load_frames, train_resumable
+from .frames import load_frames
+from .trainer import TrainConfig, load_checkpoint_model, train_resumable
 
 __all__ = ["HoldoutConfig", "run_holdout", "holdout_table"]
 

@@ -20,7 +20,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from .evaluate import predict
-from .trainer import gravity_of, transforms_of
+from .frames import gravity_of, transforms_of
 
 #: a point farther than this from the frame's scan is an outlier (the evaluation's outlier radius)
 OUTLIER_RADIUS = 0.03
