@@ -20,7 +20,8 @@ from threadpoolctl import threadpool_limits
 
 from closet.export.bundle import load_bundle
 from closet.model.body.pose import SMPLXPose, preset_poses
-from closet.model.ops.frames import FitResidual, JointRecovery, _skew, _so3_exp, lbs_residual
+from closet.model.ops.frames import FitResidual, JointRecovery, _skew, lbs_residual
+from closet.model.ops.rotation import axis_angle_to_matrix_np
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +92,7 @@ def reference_recover(
             g = Jm.T @ e.reshape(-1)
             lam = damping * max(np.trace(H) / (6 * J), 1e-12)
             step = np.linalg.solve(H + lam * np.eye(6 * J), g).reshape(J, 6)
-            R = _so3_exp(step[:, :3]) @ R
+            R = axis_angle_to_matrix_np(step[:, :3]) @ R
             t = t + step[:, 3:]
             if np.abs(step).max() < tol:  # converged (radians / metres): one more residual would not move
                 break

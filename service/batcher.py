@@ -1,18 +1,18 @@
 """Micro-batching: concurrent requests are collected into one model call.
 
-A worker takes the first waiting job, then whatever else is already queued, and -- while the batch holds
+A worker takes the first waiting item, then whatever else is already queued, and -- while the batch holds
 fewer than ``max_batch`` poses and more requests are on their way (announced with :meth:`MicroBatcher.arrival`
 when they start being received) -- waits up to ``max_wait_s`` for more; then it runs the batch in a thread
 (``run_in_executor``), so the event loop keeps accepting and validating requests meanwhile. The queue is
-bounded: a full queue is :class:`Overloaded` (HTTP 429 with ``Retry-After``). Every job carries a deadline
-counted from its arrival: a job whose deadline passes while it waits is dropped without being computed,
+bounded: a full queue is :class:`Overloaded` (HTTP 429 with ``Retry-After``). Every item carries a deadline
+counted from its arrival: an item whose deadline passes while it waits is dropped without being computed,
 and a caller whose deadline passes during the computation gets :class:`DeadlineExceeded` (HTTP 504) while
 the computation finishes -- a running batch is not interruptible, and the worker stays busy until it is
 done, so the concurrency bound holds. :meth:`MicroBatcher.close` refuses new jobs, finishes the queued
 ones and stops the workers.
 
-Work cap: a job also carries its ``points`` (poses x output points) and a batch stops growing at
-``max_batch_points`` (0: no cap; a larger job still runs, alone). On a CPU the model's cost is linear in
+Work cap: an item also carries its ``points`` (poses x output points) and a batch stops growing at
+``max_batch_points`` (0: no cap; a larger item still runs, alone). On a CPU the model's cost is linear in
 poses x points with a small fixed cost per call: batching pays for small requests and not for large ones,
 where it only multiplies the latency (measured by ``bench/bench_service.py --sweep``; numbers in
 ``docs/api.md``).
@@ -52,7 +52,10 @@ class DeadlineExceeded(Exception):
 
 
 @dataclass(eq=False)
-class Job:
+class BatchItem:
+    """One submission waiting in (or taken from) the queue: its payload and size in poses, its deadline and
+    future, and the timings of its run (enqueued, started, ended; the poses of the batch it ran in)."""
+
     payload: Any
     size: int
     deadline: float  # loop.time() seconds
@@ -61,7 +64,7 @@ class Job:
     t_enqueue: float = field(default_factory=time.perf_counter)
     t_start: float = 0.0
     t_end: float = 0.0
-    batch_size: int = 0  # poses in the batch this job ran in
+    batch_size: int = 0  # poses in the batch this item ran in
     abandoned: bool = False
 
     @property
@@ -71,6 +74,11 @@ class Job:
     @property
     def compute_s(self) -> float:
         return max(0.0, self.t_end - self.t_start)
+
+    @property
+    def result(self) -> Any:
+        """What ``run_batch`` returned for this item (once its future is done)."""
+        return self.future.result()
 
 
 _STOP = object()
@@ -103,7 +111,7 @@ class Arrival:
 
 class MicroBatcher:
     """Collects jobs into batches of at most ``max_batch`` poses and runs ``run_batch(payloads) -> results``
-    in worker threads. ``results[i]`` may be an exception instance, which is raised to job ``i``'s caller."""
+    in worker threads. ``results[i]`` may be an exception instance, which is raised to item ``i``'s caller."""
 
     def __init__(self, run_batch: Callable[[list[Any]], list[Any]], *, max_batch: int = 8, max_wait_s: float = 0.005,
                  queue_size: int = 64, workers: int = 1, observer: Observer | None = None, name: str = "batcher",
@@ -123,7 +131,7 @@ class MicroBatcher:
         self._running = 0  # batches being computed
         self._arriving = 0  # announced requests not yet queued (see Arrival)
         self._ewma_s = 0.0  # smoothed seconds per batch, for Retry-After
-        self._pending: set[Job] = set()  # submitted jobs whose caller still waits (see abort)
+        self._pending: set[BatchItem] = set()  # submitted jobs whose caller still waits (see abort)
 
     # ---- lifecycle -----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -142,17 +150,17 @@ class MicroBatcher:
         try:
             async with asyncio.timeout(timeout):
                 for _ in self._tasks:
-                    await self._queue.put(_STOP)  # behind every queued job: FIFO drains them first
+                    await self._queue.put(_STOP)  # behind every queued item: FIFO drains them first
                 await asyncio.gather(*self._tasks, return_exceptions=True)
         except TimeoutError:
-            log.error("%s: %d job(s) still queued after %.0f s; dropping them", self.name, self.qsize, timeout)
+            log.error("%s: %d item(s) still queued after %.0f s; dropping them", self.name, self.qsize, timeout)
             for t in self._tasks:
                 t.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
         while self._queue is not None and not self._queue.empty():
-            job = self._queue.get_nowait()
-            if job is not _STOP and not job.future.done():
-                job.future.set_exception(Draining("shutting down"))
+            item = self._queue.get_nowait()
+            if item is not _STOP and not item.future.done():
+                item.future.set_exception(Draining("shutting down"))
         self._tasks = []
         if self._executor is not None:
             self._executor.shutdown(wait=False)
@@ -182,67 +190,67 @@ class MicroBatcher:
         return Arrival(self)
 
     async def submit(self, payload: Any, size: int, deadline: float, arrival: Arrival | None = None,
-                     points: int = 0, continuation: bool = False) -> tuple[Any, Job]:
-        """Queue one job of ``size`` poses (``points``: poses x output points, for the work cap); returns
-        ``(result, job)`` (``job`` has the timings). A ``continuation`` (a later chunk of a request that was
-        already admitted) is queued even when the queue is full: only new requests get :class:`Overloaded`."""
+                     points: int = 0, continuation: bool = False) -> BatchItem:
+        """Queue one item of ``size`` poses (``points``: poses x output points, for the work cap) and return
+        it once it ran: its ``result`` and its timings. A ``continuation`` (a later chunk of a request that
+        was already admitted) is queued even when the queue is full: only new requests get :class:`Overloaded`."""
         try:
             if self._closed or self._queue is None:
                 raise Draining("not accepting work")
             loop = asyncio.get_running_loop()
             if not continuation and self._queue.qsize() >= self.queue_size:
                 raise Overloaded(self.retry_after())
-            job = Job(payload, size, deadline, loop.create_future(), points)
-            self._queue.put_nowait(job)
+            item = BatchItem(payload, size, deadline, loop.create_future(), points)
+            self._queue.put_nowait(item)
         finally:
             if arrival is not None:
                 arrival.close()
-        self._pending.add(job)
+        self._pending.add(item)
         try:
-            result = await asyncio.wait_for(asyncio.shield(job.future), max(0.0, deadline - loop.time()))
+            await asyncio.wait_for(asyncio.shield(item.future), max(0.0, deadline - loop.time()))
         except TimeoutError:
-            job.abandoned = True
-            if job.future.done() and not job.future.cancelled():
-                job.future.exception()  # mark retrieved
+            item.abandoned = True
+            if item.future.done() and not item.future.cancelled():
+                item.future.exception()  # mark retrieved
             raise DeadlineExceeded() from None
         except asyncio.CancelledError:  # the client went away: skip it if it has not started
-            job.abandoned = True
+            item.abandoned = True
             raise
         finally:
-            self._pending.discard(job)
-        return result, job
+            self._pending.discard(item)
+        return item
 
     def abort(self) -> int:
         """Answer every waiting caller now with :class:`Draining` (the server's shutdown timeout is nearly
         over): queued jobs are then skipped, running ones finish unobserved. Returns how many were waiting."""
         n = 0
-        for job in list(self._pending):
-            if not job.future.done():
-                job.abandoned = True
-                job.future.set_exception(Draining("shutdown timeout", timed_out=True))
+        for item in list(self._pending):
+            if not item.future.done():
+                item.abandoned = True
+                item.future.set_exception(Draining("shutdown timeout", timed_out=True))
                 n += 1
         return n
 
     # ---- workers -------------------------------------------------------------------------------
-    def _expire(self, job: Job, now: float) -> bool:
-        if job.abandoned or job.future.done():
+    def _expire(self, item: BatchItem, now: float) -> bool:
+        if item.abandoned or item.future.done():
             return True
-        if now >= job.deadline:
-            job.future.set_exception(DeadlineExceeded())
-            job.future.exception()  # the caller may have stopped waiting already
+        if now >= item.deadline:
+            item.future.set_exception(DeadlineExceeded())
+            item.future.exception()  # the caller may have stopped waiting already
             return True
         return False
 
     async def _worker(self) -> None:
         loop = asyncio.get_running_loop()
-        carry: Job | None = None
+        carry: BatchItem | None = None
         stop = False
         while not stop:
             first = carry if carry is not None else await self._queue.get()
             carry = None
             if first is _STOP:
                 break
-            batch: list[Job] = []
+            batch: list[BatchItem] = []
             total = points = 0
             cap = self.max_batch_points
             if not self._expire(first, loop.time()):
@@ -251,38 +259,38 @@ class MicroBatcher:
             wait_until = loop.time() + self.max_wait_s
             while total < self.max_batch and not (cap and points >= cap):
                 try:
-                    job = self._queue.get_nowait()
+                    item = self._queue.get_nowait()
                 except asyncio.QueueEmpty:
                     remaining = wait_until - loop.time()
                     if remaining <= 0 or not batch or self._closed or self._arriving <= 0:
                         break
                     try:
-                        job = await asyncio.wait_for(self._queue.get(), remaining)
+                        item = await asyncio.wait_for(self._queue.get(), remaining)
                     except TimeoutError:
                         break
-                if job is _STOP:
+                if item is _STOP:
                     stop = True
                     break
-                if self._expire(job, loop.time()):
+                if self._expire(item, loop.time()):
                     continue
-                if batch and (total + job.size > self.max_batch or (cap and points + job.points > cap)):
-                    carry = job
+                if batch and (total + item.size > self.max_batch or (cap and points + item.points > cap)):
+                    carry = item
                     break
-                batch.append(job)
-                total += job.size
-                points += job.points
+                batch.append(item)
+                total += item.size
+                points += item.points
             if batch:
                 await self._run(batch, total, loop)
         if carry is not None:  # pragma: no cover - only when stopping mid-collection
             await self._run([carry], carry.size, loop)
 
-    async def _run(self, batch: list[Job], total: int, loop) -> None:
+    async def _run(self, batch: list[BatchItem], total: int, loop) -> None:
         t0 = time.perf_counter()
-        for j in batch:
-            j.t_start, j.batch_size = t0, total
+        for it in batch:
+            it.t_start, it.batch_size = t0, total
         self._running += 1
         try:
-            results = await loop.run_in_executor(self._executor, self.run_batch, [j.payload for j in batch])
+            results = await loop.run_in_executor(self._executor, self.run_batch, [it.payload for it in batch])
             if len(results) != len(batch):  # pragma: no cover - a bug in run_batch
                 raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} jobs")
         except Exception as exc:  # pragma: no cover - run_batch reports per-job errors itself
@@ -293,17 +301,17 @@ class MicroBatcher:
         t1 = time.perf_counter()
         dt = t1 - t0
         self._ewma_s = dt if self._ewma_s == 0 else 0.8 * self._ewma_s + 0.2 * dt
-        for j, r in zip(batch, results):
-            j.t_end = t1
-            if j.future.done():
+        for it, r in zip(batch, results):
+            it.t_end = t1
+            if it.future.done():
                 continue
             if isinstance(r, BaseException):
-                if not j.abandoned:
-                    j.future.set_exception(r)
+                if not it.abandoned:
+                    it.future.set_exception(r)
             else:
-                j.future.set_result(r)
+                it.future.set_result(r)
         if self.observer is not None:
             try:
-                self.observer(total, dt, [j.queue_s for j in batch])
+                self.observer(total, dt, [it.queue_s for it in batch])
             except Exception:  # pragma: no cover - metrics must not break serving
                 log.exception("batch observer failed")

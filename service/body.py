@@ -1,10 +1,19 @@
-"""Reading a request body within a byte limit, with every refusal in the service's JSON error shape."""
+"""Reading a request body within a byte limit, with every refusal in the service's JSON error shape, and
+decoding it off the event loop when it is large."""
 
 from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from typing import TypeVar
 
 from fastapi import Request
 
 from .errors import ApiError
+
+T = TypeVar("T")
+#: request bodies larger than this are decoded in a worker thread, not on the event loop
+OFFLOAD_BYTES = 256 * 1024
 
 
 def check_declared_length(request: Request, limit: int) -> None:
@@ -37,3 +46,11 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise ApiError(413, f"request body exceeds this route's limit of {limit} bytes", field="body")
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+async def decode_off_loop(nbytes: int, decode: Callable[..., T], *args) -> T:
+    """``decode(*args)`` for a body of ``nbytes``: in a worker thread above :data:`OFFLOAD_BYTES` (so that
+    probes and other requests keep being answered meanwhile), on the event loop for a small body."""
+    if nbytes > OFFLOAD_BYTES:
+        return await asyncio.to_thread(decode, *args)
+    return decode(*args)

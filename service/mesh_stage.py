@@ -7,13 +7,26 @@ import asyncio
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import meshing
+from .codecs import encode_mesh
 from .errors import ApiError
 
 log = logging.getLogger("closet.service")
+
+
+@dataclass(frozen=True)
+class MeshResult:
+    """An encoded mesh: the response body, the seconds of reconstruction and of encoding, and its size."""
+
+    blob: bytes
+    reconstruct_s: float
+    encode_s: float
+    num_vertices: int
+    num_faces: int
 
 
 class MeshStage:
@@ -33,33 +46,36 @@ class MeshStage:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
 
-    async def run(self, points: np.ndarray, normals: np.ndarray, depth: int, trim: float, deadline: float, encode):
-        """Reconstruct ``points, normals (N, 3)`` and ``encode(vertices, faces, normals)`` on the mesh thread
-        before the loop time ``deadline``. Returns ``(blob, reconstruct_s, encode_s, num_vertices, num_faces)``."""
+    async def run(self, points: np.ndarray, normals: np.ndarray, depth: int, trim: float, deadline: float,
+                  fmt: str, extra: dict[str, np.ndarray]) -> MeshResult:
+        """Reconstruct ``points, normals (N, 3)`` and encode the mesh as ``fmt`` (``codecs.encode_mesh``, with
+        ``extra`` arrays for npz) on the mesh thread, before the loop time ``deadline``."""
         meshing.require()
         if self._slots >= self.queue_size:
             raise ApiError(429, "mesh reconstruction busy; retry later", headers={"Retry-After": "2"})
         if self._executor is None:
             raise ApiError(503, "shutting down", headers={"Retry-After": "1"})
         loop = asyncio.get_running_loop()
-
-        def work():
-            t0 = time.perf_counter()
-            v, f, n = meshing.reconstruct(points, normals, depth, trim)
-            if len(f) == 0:
-                raise ApiError(422, "Poisson reconstruction produced no surface (too few points or too much "
-                                    "trimming)", field="output")
-            t1 = time.perf_counter()
-            blob = encode(v, f, n)
-            return blob, t1 - t0, time.perf_counter() - t1, len(v), len(f)
-
         self._slots += 1
-        fut = loop.run_in_executor(self._executor, work)
+        fut = loop.run_in_executor(self._executor, _mesh, points, normals, depth, trim, fmt, extra)
         fut.add_done_callback(lambda _f: setattr(self, "_slots", self._slots - 1))
         try:
             return await asyncio.wait_for(asyncio.shield(fut), max(0.0, deadline - loop.time()))
         except TimeoutError:
             raise ApiError(504, f"mesh not ready within the {self.timeout_s:g} s deadline") from None
+
+
+def _mesh(points: np.ndarray, normals: np.ndarray, depth: int, trim: float, fmt: str,
+          extra: dict[str, np.ndarray]) -> MeshResult:
+    """The mesh thread's work: Poisson reconstruction (422 when it gives no surface), then the encoding."""
+    t0 = time.perf_counter()
+    v, f, n = meshing.reconstruct(points, normals, depth, trim)
+    if len(f) == 0:
+        raise ApiError(422, "Poisson reconstruction produced no surface (too few points or too much trimming)",
+                       field="output")
+    t1 = time.perf_counter()
+    blob = encode_mesh(fmt, v, f, n, extra=extra)
+    return MeshResult(blob, t1 - t0, time.perf_counter() - t1, len(v), len(f))
 
 
 def preload() -> None:

@@ -10,7 +10,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..export.bundle import Bundle
-from ..model.body.pose import POSE_FIELDS, SMPLXPose, concat_poses
+from ..model.body.pose import POSE_FIELDS, ROTATION_FIELDS, SMPLXPose, concat_poses
 from ..model.ops.frames import FitResidual
 from . import meshing
 from .batcher import MicroBatcher
@@ -18,14 +18,11 @@ from .errors import ApiError
 from .metrics import Metrics
 from .settings import Settings
 from .validation import ClotheInput, Limits
-from .work import ClotheJob, ClotheResult
+from .work import ClotheRequest, ClotheResult
 
 log = logging.getLogger("closet.service")
 
 
-#: pose fields that are axis-angle rotations (radians)
-ROTATION_FIELDS = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
-                   "reye_pose")
 #: magnitudes beyond which a field is implausible: axis-angle beyond two full turns; shape/expression
 #: coefficients are a few standard deviations (transl: the coordinate bound itself)
 IMPLAUSIBLE = {**dict.fromkeys(ROTATION_FIELDS, 4 * np.pi), "betas": 10.0, "expression": 10.0}
@@ -79,23 +76,24 @@ class Outfit:
         return self.bundle.max_points
 
     # ---- compute (worker thread) ---------------------------------------------------------------
-    def run_batch(self, jobs: list[ClotheJob]) -> list:
+    def run_batch(self, reqs: list[ClotheRequest]) -> list:
         """Body from pose parameters in one call, joint transforms recovered for vertex inputs, then one
-        ``clothe`` call per distinct point count. Per-job exceptions are returned in place of results: a
-        job whose posed body is non-finite or out of range, whose vertices the transforms do not fit, or
-        whose model output is non-finite gets its 422 and leaves the other jobs of the batch untouched."""
-        out: list = [None] * len(jobs)
+        ``clothe`` call per distinct point count: a :class:`ClotheResult` per request. Per-request exceptions
+        are returned in place of results: a request whose posed body is non-finite or out of range, whose
+        vertices the transforms do not fit, or whose model output is non-finite gets its 422 and leaves the
+        other requests of the batch untouched."""
+        out: list = [None] * len(reqs)
         verts: dict[int, np.ndarray] = {}
         trans: dict[int, np.ndarray] = {}
         fits: dict[int, FitResidual] = {}
-        pose_idx = [i for i, j in enumerate(jobs) if j.input.kind == "pose"]
+        pose_idx = [i for i, r in enumerate(reqs) if r.input.kind == "pose"]
         if pose_idx:
             try:
-                v, t = self.bundle.pose_to_body(concat_poses([jobs[i].input.pose for i in pose_idx]))
+                v, t = self.bundle.pose_to_body(concat_poses([reqs[i].input.pose for i in pose_idx]))
                 a = 0
                 for i in pose_idx:
-                    b = a + jobs[i].input.batch
-                    err = self.check_posed_body(jobs[i], v[a:b], t[a:b])
+                    b = a + reqs[i].input.batch
+                    err = self.check_posed_body(reqs[i], v[a:b], t[a:b])
                     if err is None:
                         verts[i], trans[i] = v[a:b], t[a:b]
                     else:
@@ -105,19 +103,19 @@ class Outfit:
                 log.exception("pose_to_body failed")
                 for i in pose_idx:
                     out[i] = exc
-        for i, j in enumerate(jobs):
-            if j.input.kind != "vertices":
+        for i, r in enumerate(reqs):
+            if r.input.kind != "vertices":
                 continue
             try:
-                given = j.input.joint_transforms is not None
+                given = r.input.joint_transforms is not None
                 if given:
-                    t = j.input.joint_transforms
-                    fit = self.bundle.fit_residual(j.input.vertices, t)
+                    t = r.input.joint_transforms
+                    fit = self.bundle.fit_residual(r.input.vertices, t)
                 else:
-                    t, fit = self.bundle.transforms_from_vertices(j.input.vertices)
-                err = self.check_fit(j, fit, given)
+                    t, fit = self.bundle.transforms_from_vertices(r.input.vertices)
+                err = self.check_fit(r, fit, given)
                 if err is None:
-                    verts[i], trans[i], fits[i] = j.input.vertices, t, fit
+                    verts[i], trans[i], fits[i] = r.input.vertices, t, fit
                 else:
                     out[i] = err
             except Exception as exc:  # pragma: no cover - validated inputs
@@ -125,7 +123,7 @@ class Outfit:
                 out[i] = exc
         groups: dict[int, list[int]] = defaultdict(list)
         for i in verts:
-            groups[jobs[i].num_points].append(i)
+            groups[reqs[i].num_points].append(i)
         for n, idx in groups.items():
             try:
                 v = np.concatenate([verts[i] for i in idx]) if len(idx) > 1 else verts[idx[0]]
@@ -133,8 +131,8 @@ class Outfit:
                 pts, nrm = self.bundle.clothe(v, t, n)
                 a = 0
                 for i in idx:
-                    b = a + jobs[i].input.batch
-                    err = self.check_output(jobs[i], pts[a:b], nrm[a:b])
+                    b = a + reqs[i].input.batch
+                    err = self.check_output(reqs[i], pts[a:b], nrm[a:b])
                     out[i] = err if err is not None else ClotheResult(pts[a:b], nrm[a:b], verts[i], fits.get(i))
                     a = b
             except Exception as exc:  # pragma: no cover - validated inputs
@@ -143,31 +141,31 @@ class Outfit:
                     out[i] = exc
         return out
 
-    def check_posed_body(self, job: ClotheJob, vertices: np.ndarray, transforms: np.ndarray) -> ApiError | None:
+    def check_posed_body(self, req: ClotheRequest, vertices: np.ndarray, transforms: np.ndarray) -> ApiError | None:
         """The bounds vertex inputs get (finite, within ``max_abs_coordinate``), applied to the body that the
-        body graph posed from a job's pose parameters; the 422 names the pose fields to look at."""
+        body graph posed from a request's pose parameters; the 422 names the pose fields to look at."""
         lim = self.settings.max_abs_coordinate
-        for k in range(job.input.batch):
+        for k in range(req.input.batch):
             finite = bool(np.isfinite(vertices[k]).all() and np.isfinite(transforms[k]).all())
             m = float(np.abs(vertices[k]).max()) if finite else float("inf")
             if finite and m <= lim:
                 continue
-            suspects = pose_suspects(job.input.pose, k, lim)
+            suspects = pose_suspects(req.input.pose, k, lim)
             problem = (f"reaches {m:.3g} m from the origin" if finite else
                        "is not finite (NaN or infinite: the pose overflows inside the body model)")
             look = (", ".join(f"{name} (|value| up to {v:.3g})" for name, v in suspects)
                     or "the body model (all fields are 0)")
             amass = any(name in ROTATION_FIELDS for name, _ in suspects)
-            msg = (f"{job.where(k)}the body posed from these parameters {problem}; posed bodies must be finite and "
+            msg = (f"{req.where(k)}the body posed from these parameters {problem}; posed bodies must be finite and "
                    f"within {lim:g} m of the origin (units are metres). Look at {look}"
                    + (" (if you sent AMASS poses: it fills global_orient, body_pose and the hand, jaw and eye poses)"
                       if amass else "")
                    + ": axis-angle fields are radians (a few pi at most), transl is metres.")
-            field = job.pose_field(k, suspects[0][0]) if suspects else job.input_field
+            field = req.pose_field(k, suspects[0][0]) if suspects else req.input.field
             return ApiError(422, f"{field}: {msg}", field=field, code="pose_out_of_range")
         return None
 
-    def check_fit(self, job: ClotheJob, fit: FitResidual, given: bool) -> ApiError | None:
+    def check_fit(self, req: ClotheRequest, fit: FitResidual, given: bool) -> ApiError | None:
         """Refuse a vertex input whose joint transforms (recovered, or given with it) do not reproduce its
         vertices by linear blend skinning of this body to ``max_fit_residual_m`` (RMS over vertices)."""
         tol = self.settings.max_fit_residual_m
@@ -177,35 +175,35 @@ class Outfit:
         k = int(bad[0])
         rms, mx = float(fit.rms[k]), float(fit.max[k])
         if given:
-            field = job.transforms_field
+            field = req.input.transforms_field
             what = f"skinning body {self.body.name!r} with the given joint transforms misses the given vertices by"
             causes = ("transforms of another pose than the vertices, transforms that are not rest-to-posed (e.g. "
                       "world joint frames), another body shape, another vertex order, or a mesh that is not an LBS "
                       "posing of this body")
         else:
-            field = job.input_field
+            field = req.input.field
             what = f"the joint transforms recovered from the vertices reproduce them (LBS of body {self.body.name!r}) only to"
             causes = ("another body shape or scale (another person, betas, units), another vertex order than the "
                       "outfit's body topology, or a mesh that is not an LBS posing of this body (pose correctives, "
                       "cloth, a scan, noise)")
-        msg = (f"{field}: {job.where(k)}{what} {rms:.3g} m RMS (max {mx:.3g} m), above the tolerance of {tol:g} m. "
+        msg = (f"{field}: {req.where(k)}{what} {rms:.3g} m RMS (max {mx:.3g} m), above the tolerance of {tol:g} m. "
                f"Likely causes: {causes}. Send pose parameters instead; if the mesh is right, raise the server's "
                "max_fit_residual_m (config file or CLOSET_MAX_FIT_RESIDUAL_M).")
         return ApiError(422, msg, field=field, code="fit_residual_too_large")
 
-    def check_output(self, job: ClotheJob, points: np.ndarray, normals: np.ndarray) -> ApiError | None:
-        """Non-finite model output is that job's 422 (never a 200 full of NaN, never a 500)."""
-        for k in range(job.input.batch):
+    def check_output(self, req: ClotheRequest, points: np.ndarray, normals: np.ndarray) -> ApiError | None:
+        """Non-finite model output is that request's 422 (never a 200 full of NaN, never a 500)."""
+        for k in range(req.input.batch):
             bad = [name for name, a in (("points", points[k]), ("normals", normals[k])) if not np.isfinite(a).all()]
             if not bad:
                 continue
-            field = job.input_field
-            if job.input.kind == "pose":
-                suspects = pose_suspects(job.input.pose, k, self.settings.max_abs_coordinate)
+            field = req.input.field
+            if req.input.kind == "pose":
+                suspects = pose_suspects(req.input.pose, k, self.settings.max_abs_coordinate)
                 look = "look at " + ", ".join(name for name, _ in suspects) if suspects else "look at the pose"
             else:
                 look = "look at the body: its shape and pose must be ones the outfit's body can take"
-            msg = (f"{field}: {job.where(k)}the model produced non-finite {' and '.join(bad)} (NaN or infinite) from "
+            msg = (f"{field}: {req.where(k)}the model produced non-finite {' and '.join(bad)} (NaN or infinite) from "
                    f"an input that passed validation; nothing is returned for this request ({look}).")
             return ApiError(422, msg, field=field, code="non_finite_output")
         return None
@@ -213,13 +211,13 @@ class Outfit:
     def warm_up(self) -> None:
         t0 = time.perf_counter()
         pose = SMPLXPose.zeros(1, self.body.body_joints)
-        res = self.run_batch([ClotheJob(ClotheInput("pose", 1, False, pose=pose), self.max_points)])[0]
+        res = self.run_batch([ClotheRequest(ClotheInput.of_pose(pose, False), self.max_points)])[0]
         if isinstance(res, Exception):
             raise res
         if not (np.isfinite(res.points).all() and np.isfinite(res.normals).all()):
             raise RuntimeError(f"outfit {self.name}: warm-up produced non-finite points")
-        vin = ClotheInput("vertices", 1, False, vertices=res.body_vertices)
-        res2 = self.run_batch([ClotheJob(vin, min(16, self.max_points))])[0]
+        vin = ClotheInput.of_vertices(res.body_vertices, False)
+        res2 = self.run_batch([ClotheRequest(vin, min(16, self.max_points))])[0]
         if isinstance(res2, Exception):
             raise res2
         self.warm = True

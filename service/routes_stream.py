@@ -23,6 +23,7 @@ import logging
 import math
 import struct
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ from ..model.body.pose import POSE_FIELDS, preset_poses
 from .auth import authorise
 from .errors import MAX_FIELD_CHARS, MAX_MESSAGE_CHARS, ApiError, clip
 from .validation import ClotheInput, check_num_points, parse_pose_json
-from .work import ClotheJob
+from .work import ClotheRequest
 
 log = logging.getLogger("closet.service")
 
@@ -112,11 +113,15 @@ def _abort(ws: WebSocket) -> None:
         transport.abort()
 
 
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class _Pending:
-    __slots__ = ("seq", "job", "labels", "t")
+    """The pose waiting to be clothed on a socket: its sequence number, the admitted request, whether the
+    frame carries labels, and its arrival (``time.perf_counter()``)."""
 
-    def __init__(self, seq: int, job: ClotheJob, labels: bool, t: float):
-        self.seq, self.job, self.labels, self.t = seq, job, labels, t
+    seq: int
+    request: ClotheRequest
+    labels: bool
+    t: float
 
 
 class StreamSession:
@@ -241,8 +246,7 @@ class StreamSession:
             pose = parse_pose_json(obj["pose"], self.outfit.body, self.outfit.limits, many=False)
             if pose.batch_size != 1:
                 raise ApiError(422, "a stream message carries one pose", field="pose")
-            job = ClotheJob(ClotheInput("pose", 1, False, pose=pose), n)
-            self.state.check_work(self.outfit, job)
+            req = self.state.admit(ClotheInput.of_pose(pose, False), n)
         except ApiError as exc:
             self.tell(exc, seq)
             return
@@ -251,12 +255,11 @@ class StreamSession:
         if self.pending is not None:
             self.dropped += 1
             self.metrics.stream_dropped.labels(self.outfit.name).inc()
-        self.pending = _Pending(self.received if seq is None else seq, job, labels, t)
+        self.pending = _Pending(self.received if seq is None else seq, req, labels, t)
         self.wake.set()
 
     # ---- clothing ------------------------------------------------------------------------------
     async def clothe_loop(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             await self.wake.wait()
             self.wake.clear()
@@ -264,10 +267,10 @@ class StreamSession:
             if item is None:
                 continue
             try:
-                res, info = await self.state.clothe(self.outfit, item.job, loop.time() + self.settings.request_timeout_s)
+                res = await self.state.clothe(self.outfit, item.request, self.state.deadline())
                 labels = None
                 if item.labels:
-                    labels = await asyncio.to_thread(self.outfit.bundle.point_labels, item.job.num_points)
+                    labels = await asyncio.to_thread(self.outfit.bundle.point_labels, item.request.num_points)
             except ApiError as exc:
                 self.tell(exc, item.seq)
                 if exc.status == 503:  # the server is shutting down
@@ -275,7 +278,7 @@ class StreamSession:
                 continue
             server_ms = (time.perf_counter() - item.t) * 1e3
             blob = encode_frame(item.seq, res.points[0], res.normals[0], labels, self.dropped, self.received,
-                                info.compute_s * 1e3, server_ms)
+                                res.timings.compute_s * 1e3, server_ms)
             await self._send(blob)
             self.frames += 1
             self.metrics.stream_frames.labels(self.outfit.name).inc()

@@ -11,18 +11,18 @@ from fastapi.responses import Response
 
 from . import codecs, meshing
 from .auth import require
+from .body import decode_off_loop, read_body
 from .deps import get_state
 from .errors import ApiError
 from .outfit import Outfit
 from .schemas import OutfitDetail, OutfitList, errors
 from .state import ServiceState
 from .validation import check_num_points, parse_clothe_body
-from .work import ClotheJob, ClotheResult
+from .work import ClotheResult
 
 POINT_FORMATS = ["npz", "ply", "glb", "json"]
 MESH_FORMATS = ["ply", "glb", "obj", "npz"]
 MIN_MESH_POINTS = 100
-
 
 
 def _name():
@@ -73,11 +73,25 @@ CLOTHE_BODY = {
 
 
 def _server_timing(**ms: float) -> str:
+    """The ``Server-Timing`` header from durations in seconds (``None``: left out)."""
     return ", ".join(f"{k};dur={v * 1000:.2f}" for k, v in ms.items() if v is not None)
 
 
-def _point_output_check(fmt: str, batch: int, batched: bool, n: int, V: int, include_body: bool, cap: int,
-                        body_cap: int) -> None:
+def _mesh_output_check(batch: int, n: int, max_points: int, depth: int, max_depth: int) -> None:
+    """What ``output=mesh`` needs of a request: one pose, enough points, a depth this server allows, and the
+    mesh extra (501 without it)."""
+    if batch != 1:
+        raise ApiError(422, f"output=mesh takes one pose per request, got {batch}", field="output")
+    if n < min(MIN_MESH_POINTS, max_points):
+        raise ApiError(422, f"output=mesh needs at least {MIN_MESH_POINTS} points", field="num_points")
+    if depth > max_depth:
+        raise ApiError(422, f"depth must be at most {max_depth} on this server", field="depth")
+    meshing.require()
+
+
+def _point_output_check(fmt: str, batch: int, n: int, V: int, include_body: bool, cap: int, body_cap: int) -> None:
+    """What the negotiated point format can hold: PLY one pose, JSON at most ``cap`` points (and, with
+    ``include_body``, ``body_cap`` body vertices)."""
     if fmt == "ply" and batch > 1:
         raise ApiError(406, f"application/x-ply holds one point cloud; for a batch of {batch} ask for "
                             "application/x-npz or model/gltf-binary", field="accept")
@@ -102,6 +116,7 @@ def fit_arrays(res: ClotheResult, batched: bool) -> dict[str, np.ndarray]:
 
 
 def encode_points(fmt: str, outfit: Outfit, res: ClotheResult, batched: bool, include_body: bool) -> bytes:
+    """A point result as the response body in ``fmt``: arrays ``(n,3)``, or ``(B,n,3)`` for a batched request."""
     pts, nrm, body = res.points, res.normals, res.body_vertices
     if not batched:
         pts, nrm, body = pts[0], nrm[0], body[0]
@@ -203,54 +218,38 @@ def make_router(settings) -> APIRouter:
         state: ServiceState = Depends(get_state),
     ) -> Response:
         outfit = state.outfit(name)
+        mesh = output == "mesh"
+        fmt = codecs.negotiate(request.headers.get("accept"), format, MESH_FORMATS if mesh else POINT_FORMATS,
+                               "ply" if mesh else "npz")
         media = codecs.media_type(request.headers.get("content-type"))
         d = settings.poisson_depth if depth is None else depth
-
-        def parse(raw: bytes):
-            return parse_clothe_body(media, raw, outfit.body, outfit.limits, batch, x_shape)
-
-        fmt = ""
-
-        def make_job(inp) -> ClotheJob:
-            """Every check on the request's options, before it is queued (after the body's own checks)."""
-            nonlocal fmt
+        deadline = state.deadline()
+        with outfit.batcher.arrival() as arrival:
+            raw = await read_body(request, clothe_limit)
+            inp = await decode_off_loop(len(raw), parse_clothe_body, media, raw, outfit.body, outfit.limits, batch,
+                                        x_shape)
             n = check_num_points(num_points, outfit.max_points)
-            fmt = codecs.negotiate(request.headers.get("accept"), format, MESH_FORMATS if output == "mesh" else
-                                   POINT_FORMATS, "ply" if output == "mesh" else "npz")
-            if output == "mesh":
-                if inp.batch != 1:
-                    raise ApiError(422, f"output=mesh takes one pose per request, got {inp.batch}", field="output")
-                if n < min(MIN_MESH_POINTS, outfit.max_points):
-                    raise ApiError(422, f"output=mesh needs at least {MIN_MESH_POINTS} points", field="num_points")
-                if d > settings.poisson_max_depth:
-                    raise ApiError(422, f"depth must be at most {settings.poisson_max_depth} on this server", field="depth")
-                meshing.require()
+            if mesh:
+                _mesh_output_check(inp.batch, n, outfit.max_points, d, settings.poisson_max_depth)
             else:
-                _point_output_check(fmt, inp.batch, inp.batched, n, outfit.body.num_vertices, include_body,
+                _point_output_check(fmt, inp.batch, n, outfit.body.num_vertices, include_body,
                                     settings.json_max_points, settings.json_max_body_vertices)
-            m = media or ""  # vertex inputs are "vertices" in JSON and "body" in binary, as in validation
-            field = None if inp.kind == "pose" else \
-                ("vertices" if m in codecs.JSON_TYPES or m.endswith("+json") else "body")
-            return ClotheJob(inp, n, field=field)
-
-        inp, _, res, job, deadline = await state.clothe_request(outfit, request, clothe_limit, parse, make_job)
-        headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(job.batch_size), **codecs.fit_header(res.fit)}
-        if output == "mesh":
+            res = await state.clothe(outfit, state.admit(inp, n), deadline, arrival)
+        t = res.timings
+        headers = {"X-Model-Version": outfit.version, "X-Batch-Size": str(t.batch_size), **codecs.fit_header(res.fit)}
+        if mesh:
             extra = {"body_vertices": res.body_vertices[0], **fit_arrays(res, False)}
-
-            def encode(v, f, nv):
-                return codecs.encode_mesh(fmt, v, f, nv, extra=extra)
-
-            blob, mesh_s, enc_s, nv, nf = await state.mesh_stage.run(res.points[0], res.normals[0], d, trim, deadline, encode)
-            state.metrics.mesh.observe(mesh_s)
-            headers.update({"X-Vertex-Count": str(nv), "X-Face-Count": str(nf)})
-            timing = _server_timing(queue=job.queue_s, infer=job.compute_s, mesh=mesh_s, encode=enc_s)
+            m = await state.mesh_stage.run(res.points[0], res.normals[0], d, trim, deadline, fmt, extra)
+            state.metrics.mesh.observe(m.reconstruct_s)
+            blob, enc_s = m.blob, m.encode_s
+            headers.update({"X-Vertex-Count": str(m.num_vertices), "X-Face-Count": str(m.num_faces)})
+            timing = _server_timing(queue=t.queue_s, infer=t.compute_s, mesh=m.reconstruct_s, encode=enc_s)
         else:
             t0 = time.perf_counter()
             blob = encode_points(fmt, outfit, res, inp.batched, include_body)
             enc_s = time.perf_counter() - t0
             headers["X-Point-Count"] = str(res.points.shape[1])
-            timing = _server_timing(queue=job.queue_s, infer=job.compute_s, encode=enc_s)
+            timing = _server_timing(queue=t.queue_s, infer=t.compute_s, encode=enc_s)
         state.metrics.encode.labels(fmt).observe(enc_s)
         headers["Server-Timing"] = timing
         headers.update(_disposition(f"{outfit.name}-{output}", fmt))

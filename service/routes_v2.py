@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Request
@@ -22,6 +23,7 @@ from fastapi.responses import JSONResponse, Response
 from ..export.bundle import package_version
 from ..model.body.pose import POSE_FIELDS
 from .auth import require
+from .body import decode_off_loop, read_body
 from .codecs import JSON_DECIMALS, decode_json, fit_header, json_list
 from .deps import get_state
 from .errors import ApiError
@@ -37,7 +39,6 @@ from .schemas import (
 )
 from .state import ServiceState
 from .validation import ClotheInput, check_num_points, check_transforms, check_vertices, parse_pose_json, to_float32
-from .work import ClotheJob
 
 MODEL_VERSION = "1"
 DTYPES = {"FP16": "<f2", "FP32": "<f4", "FP64": "<f8"}
@@ -116,8 +117,26 @@ def _int_list(v, field: str) -> list[int]:
     return v
 
 
-def parse_infer(raw: bytes, header_len: str | None) -> tuple[dict, dict[str, np.ndarray], bool]:
-    """-> request JSON, named float32 tensors, whether the request used the binary extension."""
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
+class InferRequest:
+    """A decoded v2 inference request: its JSON object (``parameters``, ``outputs``, ``id``) and its input
+    tensors by name, float32 in their declared shapes."""
+
+    body: dict
+    tensors: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class RequestedOutput:
+    """An output the request asks for, and whether it goes back as binary data (the extension) or JSON."""
+
+    name: str
+    binary: bool
+
+
+def parse_infer(raw: bytes, header_len: str | None) -> InferRequest:
+    """Decode a v2 request body: JSON, or (binary-data extension, ``header_len`` given) a JSON header of
+    ``header_len`` bytes followed by the raw tensors. Every 400 of the protocol's structure is here."""
     if header_len is not None:
         try:
             hlen = int(header_len)
@@ -183,10 +202,12 @@ def parse_infer(raw: bytes, header_len: str | None) -> tuple[dict, dict[str, np.
         tensors[name] = arr
     if offset != len(blob):
         raise ApiError(400, f"{len(blob) - offset} bytes of binary data not claimed by any input", field="body")
-    return req, tensors, header_len is not None
+    return InferRequest(req, tensors)
 
 
 def to_clothe_input(tensors: dict[str, np.ndarray], o: Outfit) -> ClotheInput:
+    """The input tensors as the body to clothe: ``body_vertices`` (with optional ``joint_transforms``), or the
+    SMPL-X pose fields (always batched: v2 tensors have a batch dimension)."""
     if "body_vertices" in tensors:
         extra = sorted(set(tensors) - {"body_vertices", "joint_transforms"})
         if extra:
@@ -195,19 +216,21 @@ def to_clothe_input(tensors: dict[str, np.ndarray], o: Outfit) -> ClotheInput:
         t = None
         if "joint_transforms" in tensors:
             t = check_transforms(tensors["joint_transforms"], v.shape[0], o.body, field="inputs.joint_transforms")
-        return ClotheInput("vertices", v.shape[0], batched, vertices=v, joint_transforms=t)
+        return ClotheInput.of_vertices(v, batched, "inputs.body_vertices", joint_transforms=t,
+                                       transforms_field="inputs.joint_transforms")
     if "joint_transforms" in tensors:
         raise ApiError(400, "joint_transforms needs body_vertices", field="inputs.joint_transforms")
     pose = parse_pose_json(dict(tensors), o.body, o.limits, many=False)
-    return ClotheInput("pose", pose.batch_size, True, pose=pose)
+    return ClotheInput.of_pose(pose, True, "inputs")
 
 
-def _requested_outputs(req: dict) -> list[tuple[str, bool]]:
+def _requested_outputs(req: dict) -> list[RequestedOutput]:
+    """The ``outputs`` asked for (default: points and normals), each once, binary or JSON."""
     params = _params(req, "parameters")
     default_binary = _flag(params, "binary_data_output", False, "parameters.binary_data_output")
     outs = req.get("outputs")
     if outs is None:
-        return [("points", default_binary), ("normals", default_binary)]
+        return [RequestedOutput("points", default_binary), RequestedOutput("normals", default_binary)]
     if not isinstance(outs, list) or not outs:
         raise ApiError(400, "outputs must be a non-empty list", field="outputs")
     result = []
@@ -215,18 +238,32 @@ def _requested_outputs(req: dict) -> list[tuple[str, bool]]:
         if not isinstance(o, dict) or o.get("name") not in OUTPUTS:
             raise ApiError(400, f"outputs.{k}: name must be one of {list(OUTPUTS)}", field=f"outputs.{k}")
         p = _params(o, f"outputs.{k}.parameters")
-        result.append((o["name"], _flag(p, "binary_data", default_binary, f"outputs.{k}.parameters.binary_data")))
-    if len({n for n, _ in result}) != len(result):
+        result.append(RequestedOutput(o["name"], _flag(p, "binary_data", default_binary,
+                                                       f"outputs.{k}.parameters.binary_data")))
+    if len({r.name for r in result}) != len(result):
         raise ApiError(400, "an output is requested twice", field="outputs")
     return result
 
 
 def _num_points(req: dict, o: Outfit) -> int:
+    """``parameters.num_points``: an integer (400 otherwise) within the outfit's range (default its maximum)."""
     params = _params(req, "parameters")
     n = params.get("num_points")
     if n is not None and (not isinstance(n, int) or isinstance(n, bool)):
         raise ApiError(400, "parameters.num_points must be an integer", field="parameters.num_points")
     return check_num_points(n, o.max_points)
+
+
+def _output_check(outs: list[RequestedOutput], inp: ClotheInput, n: int, json_max_points: int) -> None:
+    """What the requested outputs can hold: ``fit_residual_m`` only for vertex inputs, JSON outputs at most
+    2 x ``json_max_points`` points per request."""
+    if inp.kind != "vertices" and any(out.name == "fit_residual_m" for out in outs):
+        raise ApiError(400, "fit_residual_m is reported for body_vertices inputs only (pose inputs have no fit)",
+                       field="outputs")
+    json_points = sum(1 for out in outs if not out.binary and out.name in POINT_OUTPUTS) * inp.batch * n
+    if json_points > 2 * json_max_points:
+        raise ApiError(400, f"JSON outputs are limited to {json_max_points} points per request; request binary "
+                            "outputs (parameters.binary_data: true) or fewer points (num_points)", field="outputs")
 
 
 def make_router(settings) -> APIRouter:
@@ -291,52 +328,38 @@ def make_router(settings) -> APIRouter:
     async def _infer(request: Request, name: str, state: ServiceState, version: str | None = None) -> Response:
         await _metadata(name, state, version)
         o = state.outfit(name)
-        outs: list = []
-
-        def parse(raw: bytes):
-            return parse_infer(raw, request.headers.get(HEADER_LEN))
-
-        def make_job(parsed) -> ClotheJob:
-            """Every check on the request's tensors and outputs, before it is queued."""
-            req, tensors, _ = parsed
-            inp = to_clothe_input(tensors, o)
-            n = _num_points(req, o)
-            outs[:] = _requested_outputs(req)
-            if inp.kind != "vertices" and any(name == "fit_residual_m" for name, _ in outs):
-                raise ApiError(400, "fit_residual_m is reported for body_vertices inputs only (pose inputs have no "
-                                    "fit)", field="outputs")
-            json_points = sum(1 for name, b in outs if not b and name in POINT_OUTPUTS) * inp.batch * n
-            if json_points > 2 * settings.json_max_points:
-                raise ApiError(400, f"JSON outputs are limited to {settings.json_max_points} points per request; "
-                                    "request binary outputs (parameters.binary_data: true) or fewer points "
-                                    "(num_points)", field="outputs")
-            return ClotheJob(inp, n, field="inputs.body_vertices" if inp.kind == "vertices" else "inputs",
-                             transforms_field="inputs.joint_transforms")
-
-        (req, _, _), job_in, res, job, _ = await state.clothe_request(o, request, limit, parse, make_job)
-        inp = job_in.input
+        deadline = state.deadline()
+        with o.batcher.arrival() as arrival:
+            raw = await read_body(request, limit)
+            infer = await decode_off_loop(len(raw), parse_infer, raw, request.headers.get(HEADER_LEN))
+            inp = to_clothe_input(infer.tensors, o)
+            n = _num_points(infer.body, o)
+            outs = _requested_outputs(infer.body)
+            _output_check(outs, inp, n, settings.json_max_points)
+            res = await state.clothe(o, state.admit(inp, n), deadline, arrival)
         arrays = {"points": res.points, "normals": res.normals, "body_vertices": res.body_vertices}
         if not inp.batched:
             arrays = {k: v[0] for k, v in arrays.items()}
         if res.fit is not None:  # [B] even for an unbatched input: one value per pose
             arrays["fit_residual_m"] = np.atleast_1d(res.fit.rms)
         out_json, blobs = [], []
-        for oname, binary in outs:
-            a = np.ascontiguousarray(arrays[oname], "<f4")
-            entry = {"name": oname, "datatype": "FP32", "shape": list(a.shape)}
-            if binary:
+        for out in outs:
+            a = np.ascontiguousarray(arrays[out.name], "<f4")
+            entry = {"name": out.name, "datatype": "FP32", "shape": list(a.shape)}
+            if out.binary:
                 entry["parameters"] = {"binary_data_size": int(a.nbytes)}
                 blobs.append(a.tobytes())
             else:  # coordinates in micrometres; residuals far below a micrometre are not rounded away
-                entry["data"] = json_list(a.reshape(-1), JSON_DECIMALS if oname in POINT_OUTPUTS else None)
+                entry["data"] = json_list(a.reshape(-1), JSON_DECIMALS if out.name in POINT_OUTPUTS else None)
             out_json.append(entry)
         body = {"model_name": o.name, "model_version": MODEL_VERSION, "outputs": out_json}
         if res.fit is not None:  # a parameter is a scalar in the protocol: the worst pose
             body["parameters"] = {"fit_residual_m": float(np.max(res.fit.rms))}
-        if isinstance(req.get("id"), str):
-            body["id"] = req["id"][:256]
+        if isinstance(infer.body.get("id"), str):
+            body["id"] = infer.body["id"][:256]
         header = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
-        timing = f"queue;dur={job.queue_s * 1000:.2f}, infer;dur={job.compute_s * 1000:.2f}"
+        t = res.timings
+        timing = f"queue;dur={t.queue_s * 1000:.2f}, infer;dur={t.compute_s * 1000:.2f}"
         headers = {"Server-Timing": timing, "X-Model-Version": o.version, **fit_header(res.fit)}
         if blobs:
             headers["Inference-Header-Content-Length"] = str(len(header))

@@ -1,5 +1,11 @@
 """The model registry held as app state: one :class:`~closet.service.outfit.Outfit` per bundle, readiness
-(warm-up, draining), request admission and chunking; it owns the meshing stage (:mod:`.mesh_stage`)."""
+(warm-up, draining), request admission (:meth:`ServiceState.admit`) and the run of a request in chunks
+(:meth:`ServiceState.clothe`); it owns the meshing stage (:mod:`.mesh_stage`).
+
+Every clothe route (v1, v2, the stream) takes the same path: the route validates the request into a
+:class:`~closet.service.validation.ClotheInput`, :meth:`ServiceState.admit` makes it a
+:class:`~closet.service.work.ClotheRequest` within the work bound, and one ``await state.clothe(...)``
+returns its :class:`~closet.service.work.ClotheResult`, which the route encodes."""
 
 from __future__ import annotations
 
@@ -8,8 +14,7 @@ import logging
 
 from ..export.bundle import Bundle, load_bundle
 from .auth import KeyStore
-from .batcher import DeadlineExceeded, Draining, Overloaded
-from .body import read_body
+from .batcher import Arrival, BatchItem, DeadlineExceeded, Draining, Overloaded
 from .errors import ApiError
 from .mesh_stage import MeshStage
 from .mesh_stage import preload as preload_mesh_libraries
@@ -17,11 +22,10 @@ from .metrics import Metrics
 from .outfit import Outfit
 from .runtime import BlasLimit
 from .settings import Settings, resolve_bundle_dirs
-from .work import ClotheJob, ClotheResult, RunInfo
+from .validation import ClotheInput
+from .work import ClotheRequest, ClotheResult, RunTimings
 
 log = logging.getLogger("closet.service")
-#: request bodies larger than this are decoded in a worker thread, not on the event loop
-OFFLOAD_BYTES = 256 * 1024
 
 
 class ServiceState:
@@ -130,69 +134,60 @@ class ServiceState:
             raise ApiError(404, f"no outfit {name[:100]!r}; served: {sorted(self.outfits)}", field="name")
         return o
 
-    def check_work(self, outfit: Outfit, job: ClotheJob) -> None:
-        """Refuse (422 ``request_too_large``) a request asking for more than ``max_request_points`` of work:
-        poses x points, plus ``vertex_pose_points`` per pose whose joint transforms must be recovered."""
-        job.recovery_points = self.recovery_points(job)
+    def deadline(self) -> float:
+        """The event-loop time by which a request arriving now must be answered (``request_timeout_s``)."""
+        return asyncio.get_running_loop().time() + self.settings.request_timeout_s
+
+    def admit(self, inp: ClotheInput, num_points: int) -> ClotheRequest:
+        """The validated input as a request of ``num_points`` points per pose, refused (422
+        ``request_too_large``) when it asks for more than ``max_request_points`` of work: poses x points,
+        plus ``vertex_pose_points`` per pose whose joint transforms must be recovered."""
+        recovery = self.settings.vertex_pose_points if inp.kind == "vertices" and inp.joint_transforms is None else 0
+        req = ClotheRequest(inp, num_points, recovery)
         cap = self.settings.max_request_points
-        work = job.work_points
-        if cap and work > cap:
-            i = job.input
-            field = "num_points" if i.batch == 1 else job.input_field
-            extra = f" + {job.recovery_points} per pose for the joint-transform recovery" if job.recovery_points else ""
-            raise ApiError(422, f"this request asks for {i.batch} pose(s) x ({job.num_points} points{extra}) = {work} "
-                                f"points of work; at most {cap} per request on this server: send fewer poses per "
-                                "request or fewer points (?num_points=)", field=field, code="request_too_large")
+        if cap and req.work_points > cap:
+            field = "num_points" if inp.batch == 1 else inp.field
+            extra = f" + {recovery} per pose for the joint-transform recovery" if recovery else ""
+            raise ApiError(422, f"this request asks for {inp.batch} pose(s) x ({num_points} points{extra}) = "
+                                f"{req.work_points} points of work; at most {cap} per request on this server: send "
+                                "fewer poses per request or fewer points (?num_points=)", field=field,
+                           code="request_too_large")
+        return req
 
-    async def clothe_request(self, outfit: Outfit, request, limit: int, parse, make_job):
-        """The request pipeline of every clothe route, written once: the deadline starts at arrival; the body
-        is read within ``limit`` bytes and decoded by ``parse(raw)`` (off the event loop when large, so
-        probes and other requests keep being answered); ``make_job(parsed)`` validates it into a
-        :class:`ClotheJob`, which is admitted (:meth:`check_work`) and run (:meth:`clothe`).
+    async def clothe(self, outfit: Outfit, req: ClotheRequest, deadline: float,
+                     arrival: Arrival | None = None) -> ClotheResult:
+        """Clothe an admitted request before the loop time ``deadline``: its result, with the run's timings.
+        ``arrival`` (from ``outfit.batcher.arrival()``, opened when the request began to arrive) is closed
+        when the request is queued.
 
-        Returns ``(parsed, job, ClotheResult, RunInfo, deadline)``."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.settings.request_timeout_s
-        with outfit.batcher.arrival() as arrival:
-            raw = await read_body(request, limit)
-            parsed = await asyncio.to_thread(parse, raw) if len(raw) > OFFLOAD_BYTES else parse(raw)
-            job = make_job(parsed)
-            self.check_work(outfit, job)
-            res, info = await self.clothe(outfit, job, deadline, arrival)
-        return parsed, job, res, info, deadline
-
-    def recovery_points(self, job: ClotheJob) -> int:
-        i = job.input
-        return self.settings.vertex_pose_points if i.kind == "vertices" and i.joint_transforms is None else 0
-
-    async def clothe(self, outfit: Outfit, job: ClotheJob, deadline: float, arrival=None):
-        """Run a validated job and return ``(ClotheResult, RunInfo)``.
-
-        A job larger than ``max_batch_points`` (poses x points) runs as chunks of as many poses as fit (at
-        least one), one after the other, each queued behind whatever is already waiting: one request never
-        holds the worker for longer than one chunk while others wait, and no model call is larger than a
-        chunk (so neither is the memory it takes). Later chunks of an admitted request are not refused by a
-        full queue."""
-        job.recovery_points = self.recovery_points(job)
+        A request larger than ``max_batch_points`` (poses x points) runs as chunks of as many poses as fit
+        (at least one), one after the other, each queued behind whatever is already waiting: one request
+        never holds the worker for longer than one chunk while others wait, and no model call is larger than
+        a chunk (so neither is the memory it takes). Later chunks of an admitted request are not refused by
+        a full queue."""
         cap = self.settings.max_batch_points
-        per_pose = job.num_points + job.recovery_points
-        step = job.input.batch if not cap else max(1, cap // max(1, per_pose))
-        info = RunInfo()
+        B = req.batch
+        step = B if not cap else max(1, cap // max(1, req.num_points + req.recovery_points))
+        timings = RunTimings()
         parts: list[ClotheResult] = []
-        for a in range(0, job.input.batch, step):
-            part = job if step >= job.input.batch else job.chunk(a, min(job.input.batch, a + step))
-            res, j = await self._submit(outfit, part, deadline, arrival if a == 0 else None, continuation=a > 0)
-            parts.append(res)
-            info.queue_s += j.queue_s
-            info.compute_s += j.compute_s
-            info.batch_size = max(info.batch_size, j.batch_size)
-            info.chunks += 1
-        return ClotheResult.concat(parts), info
+        for a in range(0, B, step):
+            part = req if step >= B else req.chunk(a, min(B, a + step))
+            item = await self._submit(outfit, part, deadline, arrival if a == 0 else None, continuation=a > 0)
+            parts.append(item.result)
+            timings.queue_s += item.queue_s
+            timings.compute_s += item.compute_s
+            timings.batch_size = max(timings.batch_size, item.batch_size)
+            timings.chunks += 1
+        res = ClotheResult.concat(parts)
+        res.timings = timings
+        return res
 
-    async def _submit(self, outfit: Outfit, job: ClotheJob, deadline: float, arrival, continuation: bool):
+    async def _submit(self, outfit: Outfit, req: ClotheRequest, deadline: float, arrival: Arrival | None,
+                      continuation: bool) -> BatchItem:
+        """One chunk through the outfit's batcher, finished (its ``result`` and timings); the batcher's
+        refusals as the service's errors (429, 503, 504)."""
         try:
-            return await outfit.batcher.submit(job, job.input.batch, deadline, arrival,
-                                               points=job.input.batch * (job.num_points + job.recovery_points),
+            return await outfit.batcher.submit(req, req.batch, deadline, arrival, points=req.work_points,
                                                continuation=continuation)
         except Overloaded as exc:
             self.metrics.rejected.labels(outfit.name, "queue_full").inc()

@@ -5,7 +5,7 @@ finiteness after the float32 cast, plausible range, batch size, pose fields (thr
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,16 +18,47 @@ INPUT_TYPES = JSON_TYPES + RAW_TYPES + NPY_TYPES
 JSON_KEYS = ("vertices", "joint_transforms", "pose", "poses")
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)  # holds arrays: compared by identity
 class ClotheInput:
-    """A validated request: posed vertices (optionally with joint transforms) or SMPL-X parameters."""
+    """A validated body to clothe: posed vertices ``(B,V,3)`` float32 (optionally with their joint transforms
+    ``(B,J,4,4)``) or SMPL-X parameters of ``B`` poses, and the request fields they came from, which every
+    later error names.
+
+    ``field`` is the vertex field (``vertices`` in JSON, ``body`` for raw and ``.npy`` bodies,
+    ``inputs.body_vertices`` on v2) or the prefix of the pose fields (``pose``; ``poses`` for a batch, whose
+    fields are ``poses.<k>.<name>``; ``inputs`` on v2); ``transforms_field`` names given joint transforms.
+    ``batched``: the request had a batch dimension, which the outputs keep."""
 
     kind: str  # "vertices" | "pose"
-    batch: int
-    batched: bool  # the request had a batch dimension (outputs keep it)
-    vertices: np.ndarray | None = None  # (B,V,3) float32
-    joint_transforms: np.ndarray | None = None  # (B,J,4,4) float32
+    batched: bool
+    field: str
+    vertices: np.ndarray | None = None
+    joint_transforms: np.ndarray | None = None
     pose: SMPLXPose | None = None
+    transforms_field: str = "joint_transforms"
+
+    @classmethod
+    def of_vertices(cls, vertices: np.ndarray, batched: bool, field: str = "vertices",
+                    joint_transforms: np.ndarray | None = None,
+                    transforms_field: str = "joint_transforms") -> ClotheInput:
+        return cls("vertices", batched, field, vertices=vertices, joint_transforms=joint_transforms,
+                   transforms_field=transforms_field)
+
+    @classmethod
+    def of_pose(cls, pose: SMPLXPose, batched: bool, field: str | None = None) -> ClotheInput:
+        """Pose parameters; ``field`` defaults to ``poses`` for a batched input and ``pose`` otherwise."""
+        return cls("pose", batched, field or ("poses" if batched else "pose"), pose=pose)
+
+    @property
+    def batch(self) -> int:
+        """``B``, the poses of the input."""
+        return int(self.vertices.shape[0]) if self.kind == "vertices" else self.pose.batch_size
+
+    def rows(self, a: int, b: int) -> ClotheInput:
+        """Poses ``a:b`` as an input of their own, with the same fields."""
+        cut = None if self.joint_transforms is None else self.joint_transforms[a:b]
+        return replace(self, vertices=None if self.vertices is None else self.vertices[a:b], joint_transforms=cut,
+                       pose=None if self.pose is None else self.pose[a:b])
 
 
 @dataclass
@@ -59,7 +90,8 @@ def to_float32(arr, field: str) -> np.ndarray:
 
 
 def check_vertices(arr, body: BodyInfo, limits: Limits, field: str = "vertices") -> tuple[np.ndarray, bool]:
-    """``(V,3)`` or ``(B,V,3)`` -> float32 ``(B,V,3)`` and whether the input was batched."""
+    """``(V,3)`` or ``(B,V,3)`` numbers -> float32 ``(B,V,3)`` and whether the input was batched: the dtype,
+    finiteness, shape, batch size and coordinate range, each checked here once."""
     v = to_float32(arr, field)
     V = body.num_vertices
     if v.ndim not in (2, 3) or v.shape[-2:] != (V, 3):
@@ -68,11 +100,16 @@ def check_vertices(arr, body: BodyInfo, limits: Limits, field: str = "vertices")
     batched = v.ndim == 3
     v = v if batched else v[None]
     check_batch(v.shape[0], limits, field)
+    return check_coordinates(v, limits, field), batched
+
+
+def check_coordinates(v: np.ndarray, limits: Limits, field: str) -> np.ndarray:
+    """Finite float32 vertices ``(B,V,3)`` within ``max_abs_coordinate`` of the origin, made contiguous."""
     m = float(np.abs(v).max()) if v.size else 0.0
     if m > limits.max_abs_coordinate:
         raise ApiError(422, f"{field}: coordinates up to {m:.3g} m; posed bodies must lie within "
                             f"{limits.max_abs_coordinate:g} m of the origin (units are metres)", field=field)
-    return np.ascontiguousarray(v), batched
+    return np.ascontiguousarray(v)
 
 
 def check_batch(B: int, limits: Limits, field: str) -> None:
@@ -146,12 +183,12 @@ def parse_json_request(obj, body: BodyInfo, limits: Limits) -> ClotheInput:
         t = None
         if obj.get("joint_transforms") is not None:
             t = check_transforms(obj["joint_transforms"], v.shape[0], body)
-        return ClotheInput("vertices", v.shape[0], batched, vertices=v, joint_transforms=t)
+        return ClotheInput.of_vertices(v, batched, "vertices", joint_transforms=t)
     many = given[0] == "poses"
     if many and not isinstance(obj["poses"], list):
         raise ApiError(422, "poses must be a list of pose objects", field="poses")
     pose = parse_pose_json(obj[given[0]], body, limits, many)
-    return ClotheInput("pose", pose.batch_size, many or pose.batch_size > 1, pose=pose)
+    return ClotheInput.of_pose(pose, many or pose.batch_size > 1)
 
 
 def parse_shape_header(value: str, body: BodyInfo) -> tuple[int, ...]:
@@ -173,7 +210,7 @@ def parse_clothe_body(media: str | None, raw: bytes, body: BodyInfo, limits: Lim
                             "application/x-npy", field="content-type")
     if media in JSON_TYPES or media.endswith("+json"):
         return parse_json_request(decode_json(raw), body, limits)
-    if media in RAW_TYPES:
+    if media in RAW_TYPES:  # the declared shape is checked (once) before the bytes are decoded into it
         if shape_header:
             shape = parse_shape_header(shape_header, body)
             if batch is not None and (len(shape) != 3 or shape[0] != batch):
@@ -182,14 +219,15 @@ def parse_clothe_body(media: str | None, raw: bytes, body: BodyInfo, limits: Lim
             shape = (batch, body.num_vertices, 3)
         else:
             shape = (body.num_vertices, 3)
-        check_batch(shape[0] if len(shape) == 3 else 1, limits, "body")
+        batched = len(shape) == 3
+        check_batch(shape[0] if batched else 1, limits, "body")
         if not raw:
             raise ApiError(400, "empty request body", field="body")
-        v, batched = check_vertices(decode_raw_float32(raw, shape), body, limits, field="body")
-        return ClotheInput("vertices", v.shape[0], batched, vertices=v)
+        v = to_float32(decode_raw_float32(raw, shape), "body")
+        return ClotheInput.of_vertices(check_coordinates(v if batched else v[None], limits, "body"), batched, "body")
     if media in NPY_TYPES:
         v, batched = check_vertices(decode_npy(raw), body, limits, field="body")
-        return ClotheInput("vertices", v.shape[0], batched, vertices=v)
+        return ClotheInput.of_vertices(v, batched, "body")
     raise ApiError(415, f"unsupported Content-Type {media[:100]!r}; use application/json, application/octet-stream "
                         "(little-endian float32) or application/x-npy", field="content-type")
 

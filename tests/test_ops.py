@@ -34,6 +34,47 @@ def test_rotations_against_scipy():
     assert torch.allclose(Rab @ (a / a.norm())[..., None], b[..., None], atol=1e-12)
 
 
+def test_numpy_rotations_against_scipy_and_their_torch_twins():
+    """The numpy half of ``ops.rotation``: the same conventions as the torch half ((w, x, y, z) quaternions,
+    matrices on column vectors), checked against scipy's Rotation and against the torch functions."""
+    rng = np.random.default_rng(5)
+    rv = rng.normal(size=(400, 3))
+    rv *= rng.choice([1e-14, 1e-5, 0.5, 1.0, 3.0], size=(400, 1)) / np.linalg.norm(rv, axis=1, keepdims=True)
+    rv[0] = 0.0  # angles 0 to 3 rad: below pi, where w >= 0
+    ref = Rotation.from_rotvec(rv)
+    R = rot.axis_angle_to_matrix_np(rv)
+    assert R.shape == (400, 3, 3) and np.abs(R - ref.as_matrix()).max() < 1e-15
+    assert np.abs(R - rot.axis_angle_to_matrix(torch.as_tensor(rv)).numpy()).max() < 1e-15
+    assert rot.axis_angle_to_matrix_np(rv.reshape(20, 20, 3)).shape == (20, 20, 3, 3)
+    q = rot.axis_angle_to_quaternion_np(rv)  # (w, x, y, z) with w >= 0: the torch function's quaternion
+    assert np.abs(q - rot.matrix_to_quaternion(torch.as_tensor(ref.as_matrix())).numpy()).max() < 1e-12
+    qm = rot.matrix_to_quaternion_np(ref.as_matrix())
+    assert np.abs(np.abs((qm * q).sum(-1)) - 1).max() < 1e-12  # the same rotation, either sign
+    assert np.abs(rot.quaternion_to_matrix(torch.as_tensor(qm)).numpy() - ref.as_matrix()).max() < 1e-12
+    assert np.abs(rot.quaternion_to_axis_angle_np(-q) - ref.as_rotvec()).max() < 1e-12  # either sign, one vector
+    other = Rotation.from_rotvec(rng.normal(size=(400, 3)))
+    qq = rot.quaternion_multiply_np(q, rot.axis_angle_to_quaternion_np(other.as_rotvec()))
+    assert np.abs(rot.quaternion_to_axis_angle_np(qq) - (ref * other).as_rotvec()).max() < 1e-12
+    # slerp: halfway along the shorter arc is the rotation by half the relative angle, from either sign of q1
+    half = (ref * Rotation.from_rotvec((ref.inv() * other).as_rotvec() / 2)).as_rotvec()
+    q1 = rot.axis_angle_to_quaternion_np(other.as_rotvec())
+    for b in (q1, -q1):
+        mid = rot.quaternion_slerp_np(q, b, np.full((400, 1), 0.5))
+        assert np.abs(rot.quaternion_to_axis_angle_np(mid) - half).max() < 1e-9
+    assert np.array_equal(rot.quaternion_slerp_np(q, q1, np.zeros((400, 1))), q / np.linalg.norm(q, axis=-1, keepdims=True))
+
+
+def test_rotation_module_imports_no_torch():
+    """The numpy half serves without torch: importing the module does not import it."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import closet.model.ops.rotation as r; r.quaternion_to_axis_angle_np(r.axis_angle_to_quaternion_np"
+            "([[0.1, 0.2, 0.3]])); assert 'torch' not in sys.modules; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
 def test_gradient_finite_at_zero_rotation():
     x = torch.zeros(4, 3, dtype=torch.float64, requires_grad=True)
     rot.axis_angle_to_matrix(x).sum().backward()

@@ -27,7 +27,7 @@ from closet.service.metrics import Metrics
 from closet.service.outfit import Outfit
 from closet.service.settings import ApiKey, Settings
 from closet.service.validation import ClotheInput
-from closet.service.work import ClotheJob, ClotheResult
+from closet.service.work import ClotheRequest, ClotheResult
 
 CLOTHE = f"/v1/outfits/{OUTFIT}/clothe"
 KiB = 1024
@@ -784,7 +784,7 @@ def test_fit_tolerance_is_a_setting(bundle):
     rms = float(bundle.transforms_from_vertices(x)[1].rms[0])
     for tol, ok in ((2 * rms, True), (rms / 2, False)):
         outfit = Outfit(bundle, Settings(bundles=[], max_fit_residual_m=tol), Metrics())
-        (res,) = outfit.run_batch([ClotheJob(ClotheInput("vertices", 1, False, vertices=x), 10)])
+        (res,) = outfit.run_batch([ClotheRequest(ClotheInput.of_vertices(x, False), 10)])
         if ok:
             assert isinstance(res, ClotheResult) and np.isclose(res.fit.rms[0], rms)
         else:
@@ -874,11 +874,11 @@ def test_bad_jobs_in_a_batch_do_not_spoil_the_others(srv, bundle, monkeypatch):
 
     def pose_job(p, n=64):
         p = parse_pose(p) if isinstance(p, dict) else p
-        return ClotheJob(ClotheInput("pose", p.batch_size, p.batch_size > 1, pose=p), n)
+        return ClotheRequest(ClotheInput.of_pose(p, p.batch_size > 1), n)
 
     jobs = [pose_job(good), pose_job({"transl": [1e30, 0, 0]}), pose_job({"body_pose": [1e30] * 63}, 32),
-            ClotheJob(ClotheInput("vertices", 1, False, vertices=gv), 64),
-            ClotheJob(ClotheInput("vertices", 1, False, vertices=_foreign(bundle, "permuted")[None]), 64),
+            ClotheRequest(ClotheInput.of_vertices(gv, False), 64),
+            ClotheRequest(ClotheInput.of_vertices(_foreign(bundle, "permuted")[None], False), 64),
             pose_job({"transl": [1.0, 0, 0]}),
             pose_job(parse_pose_batch([{"transl": [0, 0.1, 0]}, {"body_pose": [1e30] * 63}]), 32)]
     out = outfit.run_batch(jobs)

@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 
 from closet.export.bundle import BodyInfo
+from closet.model.body.pose import parse_pose
 from closet.service import codecs, meshing
 from closet.service.auth import KeyStore
 from closet.service.batcher import DeadlineExceeded, Draining, MicroBatcher, Overloaded
 from closet.service.errors import ApiError
 from closet.service.metrics import Metrics
 from closet.service.settings import ApiKey, Settings, load_settings, parse_api_key, resolve_bundle_dirs
-from closet.service.validation import Limits, check_num_points, check_vertices, parse_clothe_body
+from closet.service.validation import ClotheInput, Limits, check_num_points, check_vertices, parse_clothe_body
 
 BODY = BodyInfo("test-body", 4, 2, 21, 0, "0" * 64)
 LIM = Limits(max_request_batch=3, max_abs_coordinate=10.0)
@@ -177,6 +178,64 @@ def test_parse_clothe_body_kinds():
     assert _status(check_num_points, 101, 100) == 422
 
 
+def _error(fn, *a, **k) -> ApiError:
+    with pytest.raises(ApiError) as ei:
+        fn(*a, **k)
+    return ei.value
+
+
+def test_raw_bodies_are_checked_against_their_declared_shape_once():
+    """A raw float32 body: the declared shape (X-Shape, ?batch= or one pose) is checked before the bytes are
+    decoded into it; the decoded values then get the finiteness and range checks, all named ``body``."""
+    raw = "application/octet-stream"
+    v = np.zeros((3, 4, 3), np.float32)
+    e = _error(parse_clothe_body, raw, b"", BODY, LIM, shape_header="4,4,3")  # too many poses, before the bytes
+    assert (e.status, e.field) == (422, "body") and "at most 3 poses" in e.message
+    e = _error(parse_clothe_body, raw, b"", BODY, LIM, batch=2)
+    assert (e.status, e.field) == (400, "body")
+    e = _error(parse_clothe_body, raw, v.tobytes(), BODY, LIM, batch=3, shape_header="2,4,3")
+    assert (e.status, e.field) == (422, "batch")
+    e = _error(parse_clothe_body, raw, v.tobytes(), BODY, LIM, shape_header="3,5,3")
+    assert (e.status, e.field) == (422, "x-shape")
+    for value in (np.nan, 11.0):
+        bad = v.copy()
+        bad[2, 1, 0] = value
+        e = _error(parse_clothe_body, raw, bad.tobytes(), BODY, LIM, batch=3)
+        assert (e.status, e.field) == (422, "body"), value
+    inp = parse_clothe_body(raw, (v + 0.5).tobytes(), BODY, LIM, shape_header="3,4,3")
+    assert inp.kind == "vertices" and inp.batch == 3 and inp.batched and inp.field == "body"
+    assert inp.vertices.dtype == np.float32 and inp.vertices.flags.c_contiguous and (inp.vertices == 0.5).all()
+    one = parse_clothe_body(raw, v[0].tobytes(), BODY, LIM)
+    assert one.vertices.shape == (1, 4, 3) and not one.batched
+
+
+def test_inputs_name_their_fields_and_chunks_keep_them():
+    """The parser records the request field of each input; a chunk of a request names the request's poses."""
+    from closet.service.work import ClotheRequest
+
+    assert parse_clothe_body("application/json", b'{"vertices": [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}',
+                             BODY, LIM).field == "vertices"
+    assert parse_clothe_body("application/x-npy", _npy(np.zeros((4, 3), np.float32)), BODY, LIM).field == "body"
+    assert parse_clothe_body("application/json", b'{"pose": {}}', BODY, LIM).field == "pose"
+    inp = parse_clothe_body("application/json", b'{"poses": [{}, {"transl": [0, 1, 0]}, {"transl": [0, 2, 0]}]}',
+                            BODY, LIM)
+    assert inp.field == "poses" and inp.batch == 3
+    req = ClotheRequest(inp, 10, recovery_points=5)
+    assert req.work_points == 3 * 15 and req.pose_field(2, "transl") == "poses.2.transl" and req.where(1) == "pose 1 of 3: "
+    part = req.chunk(1, 3)
+    assert part.batch == 2 and part.input.field == "poses" and part.recovery_points == 5 and part.num_points == 10
+    assert part.pose_field(1, "transl") == "poses.2.transl" and part.where(1) == "pose 2 of 3: "
+    assert part.input.pose.transl[:, 1].tolist() == [1.0, 2.0]
+    v = np.arange(2 * 4 * 3, dtype=np.float32).reshape(2, 4, 3) / 100
+    t = np.tile(np.eye(4, dtype=np.float32), (2, 2, 1, 1))
+    vin = ClotheInput.of_vertices(v, True, "inputs.body_vertices", joint_transforms=t,
+                                  transforms_field="inputs.joint_transforms")
+    last = ClotheRequest(vin, 4).chunk(1, 2)
+    assert np.array_equal(last.input.vertices, v[1:]) and last.input.joint_transforms.shape == (1, 2, 4, 4)
+    assert last.input.transforms_field == "inputs.joint_transforms" and last.where(0) == "pose 1 of 2: "
+    assert ClotheRequest(ClotheInput.of_pose(parse_pose({}), False), 4).where(0) == ""
+
+
 def test_pose_suspects_name_the_implausible_fields():
     from closet.model.body.pose import parse_pose_batch
     from closet.service.outfit import pose_suspects
@@ -214,9 +273,9 @@ def test_batcher_collects_concurrent_jobs():
         return calls, results
 
     calls, results = asyncio.run(main())
-    assert [r for r, _ in results] == [i * 10 for i in range(10)]
+    assert [it.result for it in results] == [i * 10 for i in range(10)]
     assert max(len(c) for c in calls) == 4 and sum(len(c) for c in calls) == 10 and len(calls) <= 4
-    assert all(job.batch_size >= 1 for _, job in results)
+    assert all(it.batch_size >= 1 and it.t_end >= it.t_start >= it.t_enqueue for it in results)
 
 
 def test_batcher_lone_request_does_not_wait(monkeypatch):
@@ -238,7 +297,7 @@ def test_batcher_lone_request_does_not_wait(monkeypatch):
         b = _batcher([], max_batch=8, max_wait_s=3600.0, queue_size=4)
         await b.start()
         loop = asyncio.get_running_loop()
-        result, _ = await b.submit(1, 1, loop.time() + 30)  # were it to wait, this would be DeadlineExceeded
+        result = (await b.submit(1, 1, loop.time() + 30)).result  # were it to wait, this would be DeadlineExceeded
         lone = list(waits)
         arriving = b.arrival()  # a second request announced: the worker waits for it (and it comes)
         first = asyncio.create_task(b.submit(2, 1, loop.time() + 7200))
@@ -246,7 +305,7 @@ def test_batcher_lone_request_does_not_wait(monkeypatch):
             await asyncio.sleep(0)
         second = await b.submit(3, 1, loop.time() + 7200, arriving)
         await b.close()
-        return result, lone, [(await first)[0], second[0]]
+        return result, lone, [(await first).result, second.result]
 
     result, lone, batched = asyncio.run(main())
     assert result == 10 and lone == []
@@ -281,7 +340,7 @@ def test_batcher_overload_deadline_errors_and_drain():
         pending = [asyncio.create_task(b.submit(i, 1, loop.time() + 5)) for i in range(2)]
         await asyncio.sleep(0)
         await b.close()
-        assert [r for r, _ in await asyncio.gather(*pending)] == [0, 10]
+        assert [it.result for it in await asyncio.gather(*pending)] == [0, 10]
         with pytest.raises(Draining):
             await b.submit(1, 1, loop.time() + 5)
 
@@ -316,7 +375,7 @@ def test_batcher_work_cap_max_batch_points():
         res = await asyncio.gather(*(b.submit(i, 1, loop.time() + 5, a, points=p)
                                      for i, (p, a) in enumerate(zip(points, arr))))
         await b.close()
-        return calls, [r for r, _ in res]
+        return calls, [it.result for it in res]
 
     calls, res = asyncio.run(main([2_000] * 8))  # 8 x 2K: batches of at most 5 jobs (10K points)
     assert res == list(range(8)) and max(len(c) for c in calls) == 5 and sum(len(c) for c in calls) == 8

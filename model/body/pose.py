@@ -54,6 +54,8 @@ SMPLX_JOINTS = [
 BODY_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl")
 #: the SMPL-X fields of the face joints; bodies without jaw and eye joints (SMPL-H, SMPL, Anny) have none
 FACE_FIELDS: tuple[str, ...] = ("jaw_pose", "leye_pose", "reye_pose")
+#: the SMPL-X fields that are axis-angle rotations (radians), in SMPL-X field order
+ROTATION_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose") + FACE_FIELDS
 
 
 class PoseError(ValueError):

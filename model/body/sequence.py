@@ -1,7 +1,8 @@
 """Motion sequences as SMPL-X parameters: the :class:`Motion` holder, resampling, and AMASS-style files.
 
 numpy only (no torch, no scipy), so the animation service reads and resamples uploads without the training
-stack. Rotations are SMPL-X axis-angle; resampling slerps them (shortest path) and lerps everything else.
+stack. Rotations are SMPL-X axis-angle; resampling slerps them (shortest path) and lerps everything else, with
+the numpy rotations of :mod:`closet.model.ops.rotation`.
 """
 
 from __future__ import annotations
@@ -15,12 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from ..ops.axes import up_rotation
-from .pose import FACE_FIELDS, PoseError, SMPLXPose, parse_pose
+from ..ops.rotation import (
+    axis_angle_to_quaternion_np,
+    matrix_to_quaternion_np,
+    quaternion_multiply_np,
+    quaternion_slerp_np,
+    quaternion_to_axis_angle_np,
+)
+from .pose import FACE_FIELDS, ROTATION_FIELDS, PoseError, SMPLXPose, parse_pose
 
 __all__ = ["Motion", "ROTATION_FIELDS", "AMASS_KEYS", "resample", "load_amass", "save_amass", "loop_motion"]
 
-#: the SMPL-X fields that are axis-angle rotations
-ROTATION_FIELDS: tuple[str, ...] = ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose") + FACE_FIELDS
 #: keys of an AMASS-style ``.npz`` that carry the pose (others, e.g. ``gender``, ``dmpls``, are ignored)
 AMASS_KEYS: tuple[str, ...] = ("poses", "trans", "transl", "global_orient", "body_pose", "left_hand_pose",
                                "right_hand_pose") + FACE_FIELDS
@@ -53,65 +59,6 @@ class MotionError(ValueError):
     def __init__(self, message: str, field: str = "body", code: str = "invalid_motion"):
         super().__init__(message)
         self.field, self.code = field, code
-
-
-# Rotations in numpy, (x, y, z, w) quaternions: scipy.spatial.transform.Rotation's formulas (its from_rotvec,
-# from_quat, from_matrix for orthogonal matrices, composition and as_rotvec), so the serving image needs no
-# scipy; tests/test_docker_files.py checks the results against scipy's.
-def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
-    angle = np.sqrt((v * v).sum(-1, keepdims=True))
-    a2 = angle * angle
-    small = angle <= 1e-3
-    scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(angle / 2) / np.where(small, 1.0, angle))
-    return np.concatenate([v * scale, np.cos(angle / 2)], -1)
-
-
-def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
-    x, y, z, w = np.moveaxis(q, -1, 0)  # the canonical sign: w > 0, else the first nonzero of x, y, z positive
-    flip = (w < 0) | ((w == 0) & ((x < 0) | ((x == 0) & ((y < 0) | ((y == 0) & (z < 0))))))
-    q = np.where(flip[..., None], -q, q)
-    angle = 2 * np.arctan2(np.sqrt((q[..., :3] ** 2).sum(-1, keepdims=True)), q[..., 3:])
-    a2 = angle * angle
-    small = angle <= 1e-3
-    scale = np.where(small, 2 + a2 / 12 + 7 * a2 * a2 / 2880, angle / np.where(small, 1.0, np.sin(angle / 2)))
-    return scale * q[..., :3]
-
-
-def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """An orthogonal ``(3,3)`` rotation matrix as a unit quaternion."""
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], tr]))
-    q = np.empty(4)
-    if i == 3:
-        q[:] = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 1 + tr
-    else:
-        j, k = (i + 1) % 3, (i + 2) % 3
-        q[i], q[j], q[k], q[3] = 1 - tr + 2 * m[i, i], m[j, i] + m[i, j], m[k, i] + m[i, k], m[k, j] - m[j, k]
-    return q / np.sqrt((q * q).sum())
-
-
-def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """The composition ``p * q`` (``q`` first), broadcast over ``(..., 4)``."""
-    c = np.cross(p[..., :3], q[..., :3])
-    xyz = p[..., 3:] * q[..., :3] + q[..., 3:] * p[..., :3] + c
-    w = p[..., 3] * q[..., 3] - p[..., 0] * q[..., 0] - p[..., 1] * q[..., 1] - p[..., 2] * q[..., 2]
-    return np.concatenate([xyz, w[..., None]], -1)
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Quaternion slerp ``(...,4)`` x ``(...,4)`` with weights ``(...,1)``, shortest path."""
-    dot = (q0 * q1).sum(-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot).clip(max=1.0)
-    theta = np.arccos(dot)
-    s = np.sin(theta)
-    near = s < 1e-6
-    s_safe = np.where(near, 1.0, s)
-    a = np.where(near, 1.0 - w, np.sin((1.0 - w) * theta) / s_safe)
-    b = np.where(near, w, np.sin(w * theta) / s_safe)
-    q = a * q0 + b * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def resampled_count(num_frames: int, src_fps: float, dst_fps: float) -> int:
@@ -154,18 +101,19 @@ def resample(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
             out[k] = np.zeros((n,) + v.shape[1:], np.float32)
         elif k in ROTATION_FIELDS:
             shp = v.shape
-            q = _quat_from_rotvec(v.astype(np.float64).reshape(-1, 3)).reshape(T, -1, 4)
-            qi = _slerp(q[i0], q[i1], w[:, None, None])
-            out[k] = _rotvec_from_quat(qi.reshape(-1, 4)).reshape((n,) + shp[1:]).astype(np.float32)
+            q = axis_angle_to_quaternion_np(v.astype(np.float64).reshape(-1, 3)).reshape(T, -1, 4)
+            qi = quaternion_slerp_np(q[i0], q[i1], w[:, None, None])
+            out[k] = quaternion_to_axis_angle_np(qi.reshape(-1, 4)).reshape((n,) + shp[1:]).astype(np.float32)
         else:
             out[k] = lerp_frames(v, i0, i1, w).astype(np.float32)
     return SMPLXPose(**out)
 
 
 def _rotate_root(pose: SMPLXPose, R: np.ndarray, pelvis: np.ndarray | None) -> SMPLXPose:
-    """Turn the whole sequence by ``R`` about the world origin (or exactly about ``pelvis``)."""
-    go = _quat_mul(_quat_from_matrix(np.asarray(R, np.float64)), _quat_from_rotvec(pose.global_orient.astype(np.float64)))
-    pose.global_orient = _rotvec_from_quat(go).astype(np.float32)
+    """Turn the whole sequence by ``R (3,3)`` about the world origin (or exactly about ``pelvis (3,)``): the root
+    orientation becomes ``R`` composed with it, the translation follows. Changes ``pose`` in place and returns it."""
+    go = quaternion_multiply_np(matrix_to_quaternion_np(R), axis_angle_to_quaternion_np(pose.global_orient))
+    pose.global_orient = quaternion_to_axis_angle_np(go).astype(np.float32)
     t = pose.transl.astype(np.float64)
     if pelvis is not None:
         p = np.asarray(pelvis, np.float64).reshape(3)

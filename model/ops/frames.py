@@ -30,6 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .rotation import axis_angle_to_matrix_np
+
 
 class FitResidual(NamedTuple):
     """How far ``sum_j w_vj A_j [r_v;1]`` lies from the given vertices, in metres, per pose: ``rms`` is the
@@ -80,19 +82,6 @@ def kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray,
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, cd - R @ cs
-
-
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    """``(J,3)`` -> ``(J,3,3)`` Rodrigues."""
-    th = np.linalg.norm(w, axis=-1)[:, None, None]
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    small = th < 1e-12
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
 
 
 def _skew(q: np.ndarray) -> np.ndarray:
@@ -223,7 +212,7 @@ class JointRecovery:
             lam = damping * np.maximum(np.trace(H, axis1=1, axis2=2) / (6 * J), 1e-12)
             with np.errstate(over="ignore", invalid="ignore"):
                 step = np.linalg.solve(H + lam[:, None, None] * eye, g[..., None])[..., 0].reshape(-1, J, 6)
-            R[active] = _so3_exp(step[..., :3].reshape(-1, 3)).reshape(-1, J, 3, 3) @ R[active]
+            R[active] = axis_angle_to_matrix_np(step[..., :3].reshape(-1, 3)).reshape(-1, J, 3, 3) @ R[active]
             t[active] = t[active] + step[..., 3:]
             # converged (radians / metres): one more step would not move; non-finite steps stop too
             active = active[~(np.abs(step).reshape(len(active), -1).max(1) < tol) & np.isfinite(step).all((1, 2))]
