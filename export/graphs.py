@@ -68,6 +68,16 @@ def _clothe_world(model, weights, rest_root, body_vertices, joint_transforms, ph
     return points_to_world(out["points"], out["normals"], R, o)
 
 
+def _whole_frame_constants(graph: nn.Module, model, weights, rest_root, face_idx, bary) -> None:
+    """The constants of a whole-frame graph (:class:`ClotheGraph`, :class:`UnbakedGraph`): the network, the
+    skinning weights it holds (:func:`skinning_weights`), the rest root and the query points."""
+    graph.model = model
+    graph.register_buffer("weights", skinning_weights(model, weights).float().clone())
+    graph.register_buffer("rest_root", rest_root.float().clone())
+    graph.register_buffer("face_idx", face_idx.long().clone())
+    graph.register_buffer("bary", bary.float().clone())
+
+
 class ClotheGraph(nn.Module):
     """The per-pose graph with the garment branch baked as constants; world-space in and out, the
     canonical frame inside."""
@@ -75,11 +85,7 @@ class ClotheGraph(nn.Module):
     def __init__(self, model, weights: torch.Tensor, rest_root: torch.Tensor, face_idx: torch.Tensor, bary: torch.Tensor,
                  baked: dict):
         super().__init__()
-        self.model = model
-        self.register_buffer("weights", skinning_weights(model, weights).float().clone())
-        self.register_buffer("rest_root", rest_root.float().clone())
-        self.register_buffer("face_idx", face_idx.long().clone())
-        self.register_buffer("bary", bary.float().clone())
+        _whole_frame_constants(self, model, weights, rest_root, face_idx, bary)
         self.register_buffer("phi_g", baked["phi_g"].float().clone())
         self.register_buffer("r_g", baked["r_g"].float().clone())
         self.register_buffer("n_g", baked["n_g"].float().clone())
@@ -228,11 +234,7 @@ class UnbakedGraph(nn.Module):
 
     def __init__(self, model, weights, rest_root, face_idx, bary, outfit_idx: int):
         super().__init__()
-        self.model = model
-        self.register_buffer("weights", skinning_weights(model, weights).float().clone())
-        self.register_buffer("rest_root", rest_root.float().clone())
-        self.register_buffer("face_idx", face_idx.long().clone())
-        self.register_buffer("bary", bary.float().clone())
+        _whole_frame_constants(self, model, weights, rest_root, face_idx, bary)
         self.outfit = int(outfit_idx)
         with torch.no_grad():  # the placement is constant for a fixed outfit, like the face corners it replaces
             _register_placement(self, model, self.face_idx, self.bary,
