@@ -25,8 +25,9 @@ from machine import cpu
 
 
 def activation_table(points: int, threads: int, repeat: int) -> list[tuple]:
-    from closet.export.build import ClotheGraph, export_bundle, graph_activations_, query_points
+    from closet.export.build import export_bundle, query_points
     from closet.export.bundle import load_bundle
+    from closet.export.graphs import ClotheGraph, graph_activations_
     from closet.model.body import load_body_model
     from closet.model.body.pose import SMPLXPose
     from closet.model.network.closet import ClosetConfig, ClosetModel

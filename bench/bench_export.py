@@ -54,8 +54,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    from closet.export.build import ClotheGraph, UnbakedGraph, export_bundle, graph_activations_, query_points
+    from closet.export.build import export_bundle, query_points
     from closet.export.bundle import load_bundle
+    from closet.export.graphs import ClotheGraph, UnbakedGraph, graph_activations_
     from closet.model.body import load_body_model
     from closet.model.body.pose import SMPLXPose
     from closet.model.network.closet import ClosetConfig, ClosetModel

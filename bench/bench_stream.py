@@ -2,6 +2,7 @@
 
     python bench/bench_stream.py [frame] [stream] [--bundle export/default/skirt] [--points 2000,10000,50000]
                                  [--reps 30] [--stream-points 10000] [--seconds 60]
+                                 [--runtime onnxruntime|openvino] [--precision fp32|bf16|int8|auto]
 
 ``frame`` (one pose at a time, the bare bundle with the service's runtime options): for each point count, the
 whole path from SMPL-X parameters to clothed points (``Bundle.pose_to_body`` + ``Bundle.clothe``) beside the
@@ -16,8 +17,9 @@ sent when a frame comes back: the pose-to-points latency and the frame rate a si
 *open loop* (poses sent at 60 per second, faster than the server clothes: newest-pose-wins, frames per
 second delivered, poses dropped, latency of the delivered frames from their pose's send).
 
-Every table starts with the CPU model and ISA flags; on a shared machine the numbers are noisy: compare the
-columns of one run, not runs.
+``--runtime``/``--precision`` run both with that runtime and precision (the server gets the same options);
+``before`` is then onnxruntime's only. Every table starts with the CPU model and ISA flags and ends with the
+load average; on a shared machine the numbers are noisy: compare the columns of one run, not runs.
 """
 
 from __future__ import annotations
@@ -86,6 +88,12 @@ class Timed:
     def __init__(self, sess, graph: str, clock: dict):
         self.sess, self.graph, self.clock = sess, graph, clock
 
+    @staticmethod
+    def wrap(sess, graph: str, clock: dict):
+        """The proxy of ``sess``: with onnxruntime's IOBinding calls where ``sess`` has them (an OpenVINO session
+        has not, and ``Bundle.decode`` takes the IOBinding path only for a session that has)."""
+        return (TimedIOBinding if hasattr(sess, "io_binding") else Timed)(sess, graph, clock)
+
     def _add(self, dt: float) -> None:
         per = self.clock.setdefault(threading.get_ident(), {})
         per[self.graph] = per.get(self.graph, 0.0) + dt
@@ -97,6 +105,8 @@ class Timed:
         finally:
             self._add(time.perf_counter() - t0)
 
+
+class TimedIOBinding(Timed):
     def run_with_iobinding(self, *a, **k):
         t0 = time.perf_counter()
         try:
@@ -116,18 +126,20 @@ def graph_ms(clock: dict) -> tuple[float, float, float]:
     return body * 1e3, enc * 1e3, dec * 1e3
 
 
-def frame_bench(bundle_dir: Path, points: list[int], reps: int) -> list[dict]:
+def frame_bench(bundle_dir: Path, points: list[int], reps: int, runtime: str = "onnxruntime",
+                precision: str = "fp32") -> list[dict]:
     from closet.export.bundle import load_bundle
     from closet.model.body.pose import preset_poses
     from closet.service.runtime import BlasLimit
 
     BlasLimit(1).apply()  # the service's runtime options: one BLAS thread, onnxruntime without spinning
-    b = load_bundle(bundle_dir, spinning=False)
+    b = load_bundle(bundle_dir, spinning=False, runtime=runtime, precision=precision)
     b.open_sessions()
-    legacy = Legacy(b)
+    # the previous path is onnxruntime's (a pool thread per chunk): with another runtime only the current one runs
+    legacy = Legacy(b) if b.runtime == "onnxruntime" else None
     clock: dict = {}
     for g in list(b._sessions):
-        b._sessions[g] = Timed(b._sessions[g], g, clock)
+        b._sessions[g] = Timed.wrap(b._sessions[g], g, clock)
     presets = preset_poses()
     poses = [presets[k] for k in ("walk", "squat", "arms_down", "zero")]
     rows = []
@@ -135,12 +147,15 @@ def frame_bench(bundle_dir: Path, points: list[int], reps: int) -> list[dict]:
         n = min(n, b.max_points)
         for p in poses[:2]:  # warm-up, and the two paths agree
             v, A = b.pose_to_body(p)
-            new, old = b.clothe(v, A, n), legacy.clothe(v, A, n)
-            assert all(np.array_equal(x, y) for x, y in zip(new, old)), "the paths differ"
+            new = b.clothe(v, A, n)
+            if legacy is not None:
+                old = legacy.clothe(v, A, n)
+                assert all(np.array_equal(x, y) for x, y in zip(new, old)), "the paths differ"
         after, before, gb, ge, gd, gtot = [], [], [], [], [], []
+        order = ((0, 1), (1, 0)) if legacy is not None else ((0,), (0,))
         for r in range(reps):
             pose = poses[r % len(poses)]
-            for which in ((0, 1) if r % 2 == 0 else (1, 0)):  # alternate the order: drift hits both alike
+            for which in order[r % 2]:  # alternate the order: drift hits both alike
                 clock.clear()
                 t0 = time.perf_counter()
                 v, A = b.pose_to_body(pose)
@@ -157,21 +172,29 @@ def frame_bench(bundle_dir: Path, points: list[int], reps: int) -> list[dict]:
                     before.append(dt)
         med = statistics.median
         rows.append({"points": n, "body": med(gb), "encode": med(ge), "decode": med(gd), "graphs": med(gtot),
-                     "after": med(after), "after_p90": float(np.percentile(after, 90)), "before": med(before),
-                     "overhead": med([a - g for a, g in zip(after, gtot)])})
+                     "after": med(after), "after_p90": float(np.percentile(after, 90)),
+                     "before": med(before) if before else None, "overhead": med([a - g for a, g in zip(after, gtot)]),
+                     "runtime": f"{b.runtime} {b.precision}"})
     return rows
 
 
 def print_frame(rows: list[dict], bundle_dir: Path, reps: int) -> None:
-    print(f"\n### Pose to points, one pose per frame ({bundle_dir.name}; median of {reps} frames, before/after alternating)")
-    print(f"\nCPU: {cpu()}; {os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f} at the end\n")
+    rt = rows[0]["runtime"] if rows else ""
+    print(f"\n### Pose to points, one pose per frame ({bundle_dir.name}, {rt}; median of {reps} frames, "
+          "before/after alternating)")
+    print(f"\nCPU: {cpu()}; {os.cpu_count()} cores; load average {_load()} at the end\n")
     print("| points | graphs in the frame: body + encode + decode = total (ms) | pose to points, after (ms, p90) | "
           "overhead after (ms) | before (ms) | before / after |")
     print("|---|---|---|---|---|---|")
     for r in rows:
+        before = (f"{r['before']:.1f} | {r['before'] / r['after']:.2f}x" if r["before"] is not None
+                  else "n/a (onnxruntime only) | ")
         print(f"| {r['points']:,} | {r['body']:.1f} + {r['encode']:.1f} + {r['decode']:.1f} = {r['graphs']:.1f} | "
-              f"{r['after']:.1f} ({r['after_p90']:.1f}) | {r['overhead']:.2f} | {r['before']:.1f} | "
-              f"{r['before'] / r['after']:.2f}x |")
+              f"{r['after']:.1f} ({r['after_p90']:.1f}) | {r['overhead']:.2f} | {before} |")
+
+
+def _load() -> str:
+    return " / ".join(f"{x:.1f}" for x in os.getloadavg())
 
 
 # ---- the socket --------------------------------------------------------------------------------------------
@@ -246,11 +269,12 @@ async def run_client(url: str, num_points: int, seconds: float, rate: float | No
             "p95": float(np.percentile(lat, 95)) if lat else float("nan")}
 
 
-def stream_bench(bundle_dir: Path, num_points: int, seconds: float) -> list[tuple[str, dict]]:
+def stream_bench(bundle_dir: Path, num_points: int, seconds: float, runtime: str = "onnxruntime",
+                 precision: str = "fp32") -> list[tuple[str, dict]]:
     from bench_service import Server
 
     out = []
-    with Server(bundle_dir, "--no-jobs") as srv:
+    with Server(bundle_dir, "--no-jobs", "--runtime", runtime, "--precision", precision) as srv:
         url = srv.url.replace("http://", "ws://") + f"/v1/outfits/{_outfit_name(bundle_dir)}/stream"
         asyncio.run(run_client(url, num_points, 3.0, None))  # warm the path
         out.append(("closed loop (one pose in flight)", asyncio.run(run_client(url, num_points, seconds, None))))
@@ -262,10 +286,10 @@ def _outfit_name(bundle_dir: Path) -> str:
     return json.loads((bundle_dir / "manifest.json").read_text())["outfit"]
 
 
-def print_stream(rows, bundle_dir: Path, num_points: int, seconds: float) -> None:
-    print(f"\n### WS /v1/outfits/{{name}}/stream ({bundle_dir.name}, {num_points:,} points, {seconds:g} s per mode, "
-          "client on the same machine)")
-    print(f"\nCPU: {cpu()}; {os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f} at the end\n")
+def print_stream(rows, bundle_dir: Path, num_points: int, seconds: float, runtime: str = "") -> None:
+    print(f"\n### WS /v1/outfits/{{name}}/stream ({bundle_dir.name}, {runtime}, {num_points:,} points, {seconds:g} s per "
+          "mode, client on the same machine)")
+    print(f"\nCPU: {cpu()}; {os.cpu_count()} cores; load average {_load()} at the end\n")
     print("| mode | frames/s | pose-to-points latency p50 / p95 (ms) | poses sent | frames | dropped (newest wins) | errors |")
     print("|---|---|---|---|---|---|---|")
     for name, r in rows:
@@ -281,14 +305,16 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--stream-points", type=int, default=10000)
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--runtime", default="onnxruntime", help="as closet serve --runtime")
+    ap.add_argument("--precision", default="fp32", help="as closet serve --precision (auto: the bundle's record)")
     a = ap.parse_args()
     what = a.what or ["frame", "stream"]
     if "frame" in what:
-        rows = frame_bench(a.bundle, [int(x) for x in a.points.split(",")], a.reps)
+        rows = frame_bench(a.bundle, [int(x) for x in a.points.split(",")], a.reps, a.runtime, a.precision)
         print_frame(rows, a.bundle, a.reps)
     if "stream" in what:
-        rows = stream_bench(a.bundle, a.stream_points, a.seconds)
-        print_stream(rows, a.bundle, a.stream_points, a.seconds)
+        rows = stream_bench(a.bundle, a.stream_points, a.seconds, a.runtime, a.precision)
+        print_stream(rows, a.bundle, a.stream_points, a.seconds, f"--runtime {a.runtime} --precision {a.precision}")
 
 
 if __name__ == "__main__":

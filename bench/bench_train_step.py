@@ -37,7 +37,7 @@ def recipe() -> dict:
 
 def make_frames(body, data: str | None, outfits: list[str], n: int, scan_points: int) -> dict:
     """``n`` frames per outfit: real ones from ``data`` where it has them, else the posed body plus noise."""
-    from closet.model.train.trainer import load_frames
+    from closet.model.train.frames import load_frames
 
     if data and all((Path(data) / o / "train").is_dir() for o in outfits):
         return load_frames(data, outfits, "train", body, max_frames=n, stride=7)

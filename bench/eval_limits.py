@@ -54,7 +54,8 @@ def floor(data: Path, outfits: list[str], stride: int, points: int) -> None:
 def normals(data: Path, checkpoint: Path, stride: int, points: int) -> None:
     from closet.model.ops.sampling import surface_points
     from closet.model.train.evaluate import NetworkPoints
-    from closet.model.train.trainer import load_checkpoint_model, load_frames
+    from closet.model.train.frames import load_frames
+    from closet.model.train.trainer import load_checkpoint_model
 
     model, ck, body = load_checkpoint_model(checkpoint)
     model.eval()

@@ -5,8 +5,10 @@
 Rows: the machine (CPU model and the ISA flags that matter: AVX-512, VNNI, bf16, AMX); the GEMM floor of
 the bundle's network (its FLOPs per frame over this machine's measured fp32 matmul rate); seconds per
 frame for every runtime (onnxruntime in point chunks and in one call, TorchScript, eager; ``--before``
-adds another bundle, e.g. the previous format, in the same run); int8 (onnxruntime static quantisation of
-the decoder's hidden layers) with its time and largest point deviation on the bundle's trained weights;
+adds another bundle, e.g. the previous format, in the same run); every runtime and precision the bundle's
+manifest records (``runtimes``: onnxruntime and OpenVINO fp32, bf16, int8, interleaved frame by frame,
+``bench_precision.py``); int8 (onnxruntime static quantisation of the decoder's hidden layers) with its time
+and largest point deviation on the bundle's trained weights;
 the batching gain; HTTP end to end against the bare bundle; animation frames per second; Poisson
 reconstruction per frame; a training step of the default recipe; peak memory of each group.
 
@@ -179,37 +181,15 @@ def _int8(b, bodies, n: int, rep: int) -> dict:
 
 
 def group_runtimes(a: dict) -> dict:
-    """Every runtime and precision this machine can run (issue 33), side by side in one process: seconds per
-    frame and the point deviation from onnxruntime fp32 over the bench poses. A reduced precision runs with the
-    layers its manifest record lists (``closet calibrate``), even where serving would refuse it (noted)."""
-    from closet.export.bundle import load_bundle
-    from closet.export.runtime_openvino import check_record, cpu_support, openvino_version, record_key, records
+    """Every runtime and precision this machine can run (issue 33), side by side in one process
+    (``bench_precision.measure``: the configurations interleaved frame by frame over ``repeat`` rounds, medians):
+    seconds per frame and the point deviation from onnxruntime fp32 over the bench poses. A reduced precision
+    runs as its manifest record says (``closet calibrate``), even where serving would refuse it (noted)."""
+    from bench_precision import load_line, measure
 
-    ref = load_bundle(a["bundle"], threads=a["threads"], spinning=False)
-    n, rep = min(a["points"], ref.max_points), a["repeat"]
-    bodies = _poses(ref, 3)
-    base = [ref.clothe(v, A, n) for v, A in bodies]
-    rows = {"onnxruntime/fp32": {"s": timed(lambda: ref.clothe(*bodies[0], n), rep), "max_mm": 0.0, "mean_mm": 0.0}}
-    if openvino_version() is None:
-        return {"rows": rows, "skipped": "openvino is not installed"}
-    recs = records(ref.manifest)
-    for prec in ("fp32", "bf16", "int8"):
-        key = record_key("openvino", prec)
-        if prec != "fp32" and key not in recs:
-            rows[key] = {"skipped": "no accuracy record (closet calibrate)"}
-            continue
-        if prec == "bf16" and cpu_support("bf16"):
-            rows[key] = {"skipped": cpu_support("bf16"), "record": recs[key]}
-            continue
-        b = load_bundle(a["bundle"], verify=False, threads=a["threads"], runtime="openvino", precision="fp32")
-        b.precision, b._sessions = prec, {}  # as recorded, whether or not serving allows it
-        got = [b.clothe(v, A, n) for v, A in bodies]
-        d = [np.linalg.norm(g[0] - r[0], axis=-1) for g, r in zip(got, base)]
-        rows[key] = {"s": timed(lambda b=b: b.clothe(*bodies[0], n), rep), "max_mm": max(float(x.max()) for x in d) * 1e3,
-                     "mean_mm": float(np.mean([x.mean() for x in d])) * 1e3,
-                     "serving": "refused: " + r if (r := check_record(recs.get(key)) if prec != "fp32" else None) else "allowed",
-                     "cpu": cpu_support(prec)}
-    return {"rows": rows}
+    start = load_line()
+    res = measure(Path(a["bundle"]), a["points"], max(5, a["repeat"]), a["threads"])
+    return {"rows": res["rows"], "load": f"{start} at the start, {load_line()} at the end"}
 
 
 def group_torch(a: dict) -> dict:
@@ -219,8 +199,9 @@ def group_torch(a: dict) -> dict:
     import torch
     from bench_export import count_flops, matmul_rate
 
-    from closet.export.build import DecodeGraph, EncodeGraph, graph_activations_, query_points, trace_torchscript
+    from closet.export.build import query_points, trace_torchscript
     from closet.export.bundle import load_bundle
+    from closet.export.graphs import DecodeGraph, EncodeGraph, graph_activations_
     from closet.model.body import load_body_model
     from closet.model.network.closet import ClosetConfig, ClosetModel
 
@@ -415,13 +396,15 @@ def table(res: dict, args: dict) -> str:
             if "s" not in r:
                 rows.append((f"runtime {key}", "n/a", "", r["skipped"]))
                 continue
-            note = f"max deviation {r['max_mm']:.3f} mm, mean {r['mean_mm']:.4f} mm from onnxruntime fp32"
-            if r.get("serving") and r["serving"] != "allowed":
-                note += f"; serving {r['serving']}"
-            if r.get("cpu"):
-                note += f"; {r['cpu']}"
+            note = (f"max deviation {r['max_mm']:.3f} mm, mean {r['mean_mm']:.4f} mm from onnxruntime fp32; "
+                    f"{len(r['times'])} interleaved frames, {min(r['times']) * 1e3:.0f}-{max(r['times']) * 1e3:.0f} ms")
+            if r.get("note"):
+                note += f"; {r['note']}"
+            if r.get("precisions"):
+                note += f"; decoder layers by precision: {r['precisions']}"
             rows.append((f"runtime {key}", f"{r['s'] * 1e3:.1f} ms",
                          f"{r['s'] / t0:.2f}x fp32 onnxruntime" + (f", {r['s'] / floor:.2f}x floor" if floor else ""), note))
+        rows.append(("runtimes: load while timed", "", "", rt["load"]))
     q = ort_.get("int8")
     if q:
         tot32 = q["decode_fp32"] + q["encode"]

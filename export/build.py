@@ -45,7 +45,6 @@ from ..model.data.ply import write_ply_points
 from ..model.ops.canonical import WORLD_UP
 from ..model.ops.sampling import sample_fixed
 from .bundle import BUNDLE_FORMAT, FRAME_NOTE, load_bundle, package_version, sha256_file
-from .graphs import ClotheGraph, UnbakedGraph  # noqa: F401  (bench/ imports them from here until it moves)
 from .graphs import BodyGraph, DecodeGraph, EncodeGraph, body_inputs, graph_activations_, vertex_feature_layout
 
 #: the dynamo exporter's lowest opset (onnxruntime has run it since 1.14)

@@ -6,12 +6,14 @@ the preset poses; at the bundle's full point count. ``max_mm``/``mean_mm``: the 
 deviation over all poses and points; ``normal_max_deg``/``normal_mean_deg``: the angle between the normals.
 
 * ``openvino/fp32`` and ``openvino/int8`` are measured by running them.
-* ``openvino/bf16`` is measured by running it where the CPU has bf16 dot products; elsewhere (OpenVINO then
-  runs fp32) by exact emulation in onnxruntime: the same layers with their inputs rounded to bf16 (round to
-  nearest even) and fp32 accumulation, as AVX512-BF16 and AMX compute, and their outputs rounded to bf16 too
-  (a conservative bound). ``method`` says which.
+* ``openvino/bf16`` is measured by running it where the CPU has bf16 dot products: each region of
+  :data:`BF16_REGIONS`, widest first, and the widest within the bound is the record (``bf16_regions`` keeps
+  every region's row). Elsewhere (OpenVINO then runs fp32) the hidden layers are emulated in onnxruntime:
+  their inputs rounded to bf16 (round to nearest even) with fp32 accumulation, as AVX512-BF16 and AMX
+  compute, and their outputs rounded to bf16 too (a conservative bound). ``method`` says which.
 * ``bf16_study`` (``--study``): where bf16 error comes from, by emulation: each graph with every tensor in
-  bf16, then the decoder's layer groups and each hidden layer alone.
+  bf16, then the decoder's layer groups and each hidden layer alone; ``int8_study``: each int8 layer alone,
+  measured.
 
 The ONNX files do not change; the manifest is rewritten atomically, its other keys untouched.
 """
@@ -208,18 +210,16 @@ def calibrate(path: str | Path, study: bool = False, write: bool = True, threads
         ov = load_bundle(path, verify=False, threads=threads, runtime="openvino", precision="fp32")
         recs["openvino/fp32"] = {**deviation(ref, clothe_all(ov, poses)), "method": "measured"}
         log(f"  openvino/fp32 {_fmt(recs['openvino/fp32'])}")
-        # bf16: the decoder's hidden layers
+        # bf16: the widest region of the decoder whose real bf16 kernels keep the bound (or, on a CPU without them,
+        # the hidden layers emulated)
         if cpu_support("bf16", flags) is None:
-            ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/bf16": {"layers": layers}}}}
-            ov.precision, ov._sessions = "bf16", {}
-            got, method = clothe_all(ov, poses), "measured (OpenVINO, bf16 dot products)"
+            recs["openvino/bf16"], out["bf16_regions"] = bf16_record(path, ov, ref, poses, layers, log)
         else:
             em = emulated_bundle(path, {"decode": set(layers)}, threads)
-            got = clothe_all(em, poses)
-            method = ("emulated in onnxruntime (this CPU has no bf16 dot products): inputs and outputs of the layers "
-                      "rounded to bf16, fp32 accumulation")
-        recs["openvino/bf16"] = {**deviation(ref, got), "method": method, "layers": layers}
-        log(f"  openvino/bf16 {_fmt(recs['openvino/bf16'])} ({len(layers)} hidden decoder layers; {method.split(' (')[0]})")
+            method = ("emulated in onnxruntime (this CPU has no bf16 dot products): inputs and outputs of the hidden "
+                      "layers rounded to bf16, fp32 accumulation")
+            recs["openvino/bf16"] = {**deviation(ref, clothe_all(em, poses)), "method": method, "layers": layers}
+            log(f"  openvino/bf16 {_fmt(recs['openvino/bf16'])} ({len(layers)} hidden decoder layers; emulated)")
         # int8: the same layers, activations calibrated on these poses
         from .runtime_openvino import constant_weight_layers
 
@@ -234,11 +234,54 @@ def calibrate(path: str | Path, study: bool = False, write: bool = True, threads
                                            (f"; {why}: int8 kernels without VNNI" if why else "")}
         log(f"  openvino/int8 {_fmt(recs['openvino/int8'])}")
         if study:
+            out["int8_study"] = int8_study(ov, ref, poses, q_layers, ranges, log)
             out["bf16_study"] = bf16_study(path, ref, poses, layers, threads, log)
     log(f"  ({time.perf_counter() - t0:.0f} s)")
     if write:
         write_accuracy(path, out)
     return out
+
+
+#: the bf16 regions ``closet calibrate`` tries, widest first: what runs bf16 besides the decoder's hidden layers
+BF16_REGIONS = (("the decoder's feature path: the vertex features' interpolation, the input and hidden layers",
+                 ("vertex_features",)),
+                ("the decoder's hidden layers", ()))
+
+
+def bf16_record(path: Path, ov: Bundle, ref, poses: Poses, hidden: list[str], log=print) -> tuple[dict, list[dict]]:
+    """The ``openvino/bf16`` record: each region of :data:`BF16_REGIONS` measured with OpenVINO's bf16 kernels
+    (:class:`~closet.export.runtime_openvino.OpenVINOSession`: the region compiled bf16 between fp32 stages),
+    the first (widest) within the bound recorded, else the narrowest (which serving then refuses). Returns the
+    record and every region's row."""
+    from .runtime_openvino import check_record
+
+    rows = []
+    for what, inputs in BF16_REGIONS:
+        region = [*hidden, *inputs]
+        ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/bf16": {"layers": region}}}}
+        ov.precision, ov._sessions = "bf16", {}
+        dev = deviation(ref, clothe_all(ov, poses))
+        rows.append({"region": what, "layers": region, **dev,
+                     "runtime_precisions": ov.session("decode").runtime_precisions()})
+        log(f"  openvino/bf16, {what}: {_fmt(dev)}")
+    pick = next((r for r in rows if check_record(r) is None), rows[-1])
+    rec = {k: pick[k] for k in ("max_mm", "mean_mm", "normal_max_deg", "normal_mean_deg")}
+    rec.update(method=f"measured (OpenVINO bf16 kernels, bf16 inputs and weights with fp32 accumulation) in {pick['region']}; "
+                      "everything else fp32", layers=pick["layers"])
+    return rec, [{k: v for k, v in r.items() if k != "layers"} for r in rows]
+
+
+def int8_study(ov: Bundle, ref, poses: Poses, layers: list[str], ranges: dict, log=print) -> list[dict]:
+    """Where int8 error comes from (measured, OpenVINO's int8 kernels): each quantised layer alone."""
+    rows = []
+    for layer in layers:
+        ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/int8": {"layers": [layer],
+                                                                                 "activation_ranges": ranges}}}}
+        ov.precision, ov._sessions = "int8", {}
+        dev = deviation(ref, clothe_all(ov, poses))
+        rows.append({"int8": f"{layer} alone", **dev})
+        log(f"    int8 {layer} alone: {_fmt(dev)}")
+    return rows
 
 
 def bf16_study(path: Path, ref, poses: Poses, hidden: list[str], threads: int, log=print) -> list[dict]:

@@ -5,20 +5,22 @@ A bundle runs in one *runtime* (``onnxruntime``, the default, or ``openvino``) a
 ``fp32``
     every graph as exported.
 ``bf16``
-    OpenVINO only: the decoder's hidden layers (its square ``H x H`` MatMuls, which hold nearly all of a
-    frame's FLOPs) take bf16 inputs and weights (fp32 accumulation, as AMX and AVX512-BF16 dot products do),
-    typed so in the OpenVINO graph; the body and encode graphs, the decoder's input, skip and output
-    layers and all position arithmetic stay fp32 (:func:`bf16_layers`). bf16 *everywhere* moves points by
-    millimetres: coordinates of 1 m have a bf16 spacing of 4-8 mm (``closet calibrate`` measures the study).
+    OpenVINO only: a region of the decoder (:func:`stages`: every node on a path from the record's layers and
+    graph inputs to its hidden ``H x H`` layers, which hold nearly all of a frame's FLOPs) runs on bf16 dot
+    products (bf16 inputs and weights, fp32 accumulation, as AMX and AVX512-BF16 compute); the body and encode
+    graphs, the decoder's output layers and all position arithmetic stay fp32 (:class:`OpenVINOSession` runs the
+    region as a graph of its own). bf16 *everywhere* moves points by millimetres: coordinates of 1 m have a bf16
+    spacing of 4-8 mm (``closet calibrate --study`` measures where the error comes from).
 ``int8``
-    OpenVINO only: the same hidden layers quantised (FakeQuantize: per-output-channel symmetric weights, per-
+    OpenVINO only: the hidden layers quantised (FakeQuantize: per-output-channel symmetric weights, per-
     tensor activation ranges calibrated on real poses by ``closet calibrate`` and kept in the manifest), run by
     OpenVINO's int8 kernels; everything else fp32.
 ``auto``
     the fastest precision whose accuracy record in the manifest is within :data:`ACCURACY_BOUND` and that
     this CPU has dot products for (:func:`cpu_support`); fp32 otherwise, with the reason.
 
-The ONNX files never change: the reduced graphs are built at load, in memory.
+The ONNX files never change: the reduced graphs are built at load, in memory. At every precision OpenVINO
+keeps the decoder's per-point part (what reads only the point indices) per point set.
 """
 
 from __future__ import annotations
@@ -144,23 +146,132 @@ def _matmuls(model, layers: list[str]):
     return [found[k] for k in layers]
 
 
-def apply_bf16(model, layers: list[str]):
-    """Type the inputs of ``layers`` bf16 in the OpenVINO graph (the MatMul then runs on bf16 dot products with
-    fp32 accumulation where the CPU has them) and convert its output back to fp32; the rest stays fp32."""
+#: the stages :func:`stages` cuts a graph into, in the order they run, and the constant part (in every stage)
+PER_POINT, BEFORE, REGION, AFTER = range(4)
+CONSTANT = -2
+
+
+def stages(model, region: list[str] | None = None, cached: tuple[str, ...] = ()) -> dict[str, int]:
+    """The stage of every node of ``model`` (:class:`OpenVINOSession` runs one compiled model per stage, in order):
+
+    * :data:`PER_POINT`: the nodes that read no graph input but ``cached`` (and constants): the same for every
+      pose at the same points, so computed once per point set;
+    * :data:`REGION`: the bf16 region, every node on a path from one of ``region`` (MatMul layers, or graph inputs)
+      to one of its MatMul layers, and the bias and activation of its last layers (:func:`_epilogue`);
+    * :data:`AFTER`: the nodes downstream of the region; :data:`BEFORE`: the rest; -1: the graph inputs;
+      :data:`CONSTANT`: the nodes that read no graph input (a quantised weight), copied into each stage that reads them.
+
+    A stage reads only graph inputs and earlier stages."""
+    ops_ = model.get_ordered_ops()
+    names = [n.get_friendly_name() for n in ops_]
+    if len(set(names)) != len(names):
+        raise ValueError("the graph's node names are not unique")
+    inputs = {n.get_friendly_name() for n in model.get_parameters()}
+    fed = _downstream(ops_, inputs)  # the rest reads only constants: part of every stage that reads it
+    per_point = set()
+    if cached:
+        if set(cached) - inputs:
+            raise ValueError(f"the graph has no input {sorted(set(cached) - inputs)}")
+        per_point = fed - _downstream(ops_, inputs - set(cached)) - inputs
+    region_nodes = after = set()
+    if region:
+        want = set(region)
+        matmuls = [n for n in ops_ if n.get_type_name() == "MatMul" and layer_name(n) in want]
+        layers = {n.get_friendly_name() for n in matmuls}
+        missing = sorted(want - inputs - {layer_name(n) for n in matmuls})
+        if missing or not layers:
+            raise ValueError(f"the graph has no MatMul layer or input {missing or sorted(want)}")
+        region_nodes = (_downstream(ops_, layers | (want & inputs)) & _upstream(ops_, layers)) - inputs - per_point
+        region_nodes |= _epilogue(ops_, region_nodes) - per_point
+        after = _downstream(ops_, region_nodes) - region_nodes
+    return {x: CONSTANT if x not in fed else -1 if x in inputs else PER_POINT if x in per_point
+            else REGION if x in region_nodes else AFTER if x in after else BEFORE for x in names}
+
+
+def _epilogue(ops_, region: set[str]) -> set[str]:
+    """The elementwise tail of the region's last layers (their bias and activation): the nodes that a MatMul of
+    the region reaches, and that reach the next MatMul, without passing another MatMul. In the region, OpenVINO
+    fuses them into the layer's kernel (they stay fp32 there: the tail of a compiled graph does)."""
+    mm = {n.get_friendly_name() for n in ops_ if n.get_type_name() == "MatMul"}
+    fwd: set[str] = set()
+    for n in ops_:
+        x = n.get_friendly_name()
+        if x in region or x in mm:
+            continue
+        if any((y in region and y in mm) or y in fwd for y in (i.get_source_output().get_node().get_friendly_name()
+                                                              for i in n.inputs())):
+            fwd.add(x)
+    back: set[str] = set()
+    for n in reversed(ops_):
+        x = n.get_friendly_name()
+        if x in mm:
+            continue
+        if any(t.get_node().get_friendly_name() in mm | back for o in n.outputs() for t in o.get_target_inputs()):
+            back.add(x)
+    return fwd & back
+
+
+def _downstream(ops_, start: set[str]) -> set[str]:
+    out = set(start)
+    for n in ops_:  # topological order: a node's inputs come before it
+        if any(i.get_source_output().get_node().get_friendly_name() in out for i in n.inputs()):
+            out.add(n.get_friendly_name())
+    return out
+
+
+def _upstream(ops_, start: set[str]) -> set[str]:
+    out = set(start)
+    for n in reversed(ops_):
+        if any(t.get_node().get_friendly_name() in out for o in n.outputs() for t in o.get_target_inputs()):
+            out.add(n.get_friendly_name())
+    return out
+
+
+def split_stages(model, stage: dict[str, int]) -> list[tuple[int, object, list, list]]:
+    """``model`` cut into one model per stage (:func:`stages`): ``(stage, model, inputs, outputs)`` each, where an
+    input or output is ``(node name, port)`` of the tensor it carries in ``model`` (a graph input: ``(name, 0)``),
+    or ``("result", name)`` for a graph output. Constants are copied into every stage that reads them."""
     import openvino as ov
     import openvino.opset13 as ops
 
-    for mm in _matmuls(model, layers):
-        for i in range(2):
-            src = mm.input_value(i)
-            mm.input(i).replace_source_output(ops.convert(src, ov.Type.bf16).output(0))
-        mm.validate_and_infer_types()
-        targets = list(mm.output(0).get_target_inputs())
-        back = ops.convert(mm.output(0), ov.Type.f32)
-        for t in targets:
-            t.replace_source_output(back.output(0))
-    model.validate_nodes_and_infer_types()
-    return model
+    const = {x for x, k in stage.items() if k == CONSTANT}
+    need: dict[tuple[str, int], set[int]] = {}
+    for n in model.get_ordered_ops():
+        dst = n.get_friendly_name()
+        if dst in const:
+            continue
+        for i in n.inputs():
+            src = i.get_source_output()
+            name = src.get_node().get_friendly_name()
+            if name not in const and stage[name] != stage[dst]:
+                if stage[name] > stage[dst]:
+                    raise ValueError(f"node {dst} reads {name} of a later stage")
+                need.setdefault((name, src.get_index()), set()).add(stage[dst])
+    out = []
+    for k in sorted({v for v in stage.values() if v >= 0}):
+        mk = model.clone()
+        by_name = {n.get_friendly_name(): n for n in mk.get_ordered_ops()}
+        params, keys_in, results, keys_out = [], [], [], []
+        for key, readers in need.items():
+            if k in readers:
+                src = by_name[key[0]].output(key[1])
+                p = ops.parameter(src.get_partial_shape(), src.get_element_type())
+                for t in list(src.get_target_inputs()):
+                    if stage.get(t.get_node().get_friendly_name()) == k:
+                        t.replace_source_output(p.output(0))
+                params.append(p)
+                keys_in.append(key)
+        for key in need:
+            if stage[key[0]] == k:
+                results.append(ops.result(by_name[key[0]].output(key[1])))
+                keys_out.append(key)
+        for r in mk.get_results():
+            if stage[r.get_friendly_name()] == k:
+                results.append(r)
+                keys_out.append(("result", r.input_value(0).get_any_name()))
+        if results:
+            out.append((k, ov.Model(results, params, f"stage{k}"), keys_in, keys_out))
+    return out
 
 
 def apply_int8(model, layers: list[str], ranges: dict[str, list[float]]):
@@ -191,41 +302,116 @@ def apply_int8(model, layers: list[str], ranges: dict[str, list[float]]):
 
 class OpenVINOSession:
     """One graph compiled by OpenVINO with the onnxruntime session call ``run(output_names, feed) -> list``.
-    Thread-safe: every calling thread has its own infer request."""
+    Thread-safe: every calling thread has its own infer requests.
 
-    def __init__(self, path: str | Path, threads: int = 0, streams: int = 1, bf16: list[str] | None = None,
-                 int8: tuple[list[str], dict] | None = None):
+    The graph runs as one compiled model per stage (:func:`stages`), one after the other, handing tensors on
+    without copies:
+
+    * ``cached`` (default the decoder's ``point_index``, where the graph has it): the part that reads only these
+      inputs runs once per distinct value and is kept (the most recent, up to :attr:`CACHE_BYTES`), since it is
+      the same for every pose: the per-point constants that the decoder gathers;
+    * ``bf16``: the bf16 region compiled with bf16 inference precision (bf16 inputs and weights, fp32
+      accumulation, on the CPU's bf16 dot products) between fp32 stages. The cut keeps everything outside the
+      region fp32 exactly: OpenVINO's per-node precision marks do not survive its layer fusions, and bf16-typed
+      graph nodes run kernels that are less exact than bf16 inputs with fp32 accumulation;
+    * ``int8``: the listed layers quantised (:func:`apply_int8`).
+
+    ``closet calibrate`` measures the accuracy records with this class, as serving runs it."""
+
+    CACHE_BYTES = 64 << 20  #: the per-point outputs kept: one 50K-point set of the default bundles
+
+    def __init__(self, path: str | Path, threads: int = 0, bf16: list[str] | None = None,
+                 int8: tuple[list[str], dict] | None = None, cached: tuple[str, ...] = ("point_index",)):
         require_openvino()
+        from openvino._offline_transformations import apply_moc_transformations
+
         model = core().read_model(str(path))
-        if bf16:
-            apply_bf16(model, bf16)
+        names = {p.get_friendly_name() for p in model.get_parameters()}
+        self.cached = tuple(x for x in cached if x in names)
+        if bf16 or self.cached:
+            # constants folded and shapes made static first (OpenVINO's offline pass, which compile_model runs
+            # too): a stage's inputs then have the static shapes that the layer fusions need. Before int8, whose
+            # FakeQuantize of the weights the folding would turn into fp32 constants.
+            apply_moc_transformations(model, cf=True)
         if int8:
             apply_int8(model, *int8)
-        config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": str(max(1, streams)),
-                  "ENABLE_CPU_PINNING": "NO"}  # shared cores: no pinning
+        # one stream: compiled with two, OpenVINO 2026.5 gave wrong decoder points (by centimetres), even one
+        # request at a time; concurrent requests on one stream are exact. No pinning: the cores are shared.
+        config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1",
+                  "ENABLE_CPU_PINNING": "NO"}
         if threads:
             config["INFERENCE_NUM_THREADS"] = str(threads)
-        self.compiled = core().compile_model(model, "CPU", config)
-        self._outputs = {o.get_any_name(): o for o in self.compiled.outputs}
+        if bf16 or self.cached:
+            parts = split_stages(model, stages(model, bf16, self.cached))
+        else:
+            parts = [(BEFORE, model, [(p.get_friendly_name(), 0) for p in model.get_parameters()],
+                      [("result", o.get_any_name()) for o in model.outputs])]
+        self.stages = []
+        for k, sub, keys_in, keys_out in parts:
+            cfg = {**config, "INFERENCE_PRECISION_HINT": "bf16" if k == REGION else "f32"}
+            self.stages.append((k, core().compile_model(sub, "CPU", cfg), keys_in, keys_out))
         self._local = threading.local()
+        self._cache: dict[bytes, dict] = {}
+        self._cache_lock = threading.Lock()
 
     def run(self, output_names, feed: dict) -> list[np.ndarray]:
-        req = getattr(self._local, "request", None)
-        if req is None:
-            req = self._local.request = self.compiled.create_infer_request()
-        res = req.infer(feed)
-        names = output_names or list(self._outputs)
-        return [np.array(res[self._outputs[k]]) for k in names]  # copies: the request reuses its tensors
+        reqs = getattr(self._local, "requests", None)
+        if reqs is None:
+            reqs = self._local.requests = [c.create_infer_request() for _, c, _, _ in self.stages]
+        values = {(k, 0): v for k, v in feed.items()}
+        res = {}
+        for req, (k, compiled, keys_in, keys_out) in zip(reqs, self.stages):
+            if k == PER_POINT:
+                values.update(self._per_point(req, compiled, keys_in, keys_out, values))
+                continue
+            # the request's outputs live until its next run, so the stages pass them on as they are
+            got = req.infer([values[x] for x in keys_in], share_inputs=True, share_outputs=True)
+            for key, o in zip(keys_out, compiled.outputs):
+                if key[0] == "result":
+                    res[key[1]] = got[o]
+                else:
+                    values[key] = got[o]
+        names = output_names or list(res)
+        return [np.array(res[x]) for x in names]  # copies: the requests reuse their tensors
+
+    def _per_point(self, req, compiled, keys_in, keys_out, values) -> dict:
+        """The per-point stage's outputs for these inputs: kept from an earlier run, else computed and kept."""
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=16)
+        for x in keys_in:
+            a = np.ascontiguousarray(values[x])
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.data)
+        key = h.digest()
+        with self._cache_lock:
+            hit = self._cache.pop(key, None)
+            if hit is not None:
+                self._cache[key] = hit  # most recently used last
+                return hit
+        got = req.infer([values[x] for x in keys_in])
+        out = {x: np.array(got[o]) for x, o in zip(keys_out, compiled.outputs)}
+        for a in out.values():
+            a.flags.writeable = False
+        with self._cache_lock:
+            self._cache[key] = out
+            while len(self._cache) > 1 and self.cache_bytes() > self.CACHE_BYTES:
+                self._cache.pop(next(iter(self._cache)))  # the least recently used
+        return out
+
+    def cache_bytes(self) -> int:
+        return sum(a.nbytes for entry in self._cache.values() for a in entry.values())
 
     def runtime_precisions(self) -> dict[str, int]:
         """Executed layers by runtime precision (what the CPU plugin actually chose), e.g. {'f32': 90, 'bf16': 8}."""
         out: dict[str, int] = {}
-        for n in self.compiled.get_runtime_model().get_ordered_ops():
-            ri = n.get_rt_info()
-            if ri["layerType"].astype(str) in ("Input", "Output", "Const"):
-                continue
-            p = ri["runtimePrecision"].astype(str)
-            out[p] = out.get(p, 0) + 1
+        for _, compiled, _, _ in self.stages:
+            for n in compiled.get_runtime_model().get_ordered_ops():
+                ri = n.get_rt_info()
+                if ri["layerType"].astype(str) in ("Input", "Output", "Const"):
+                    continue
+                p = ri["runtimePrecision"].astype(str)
+                out[p] = out.get(p, 0) + 1
         return out
 
 

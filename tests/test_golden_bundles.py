@@ -134,18 +134,9 @@ def manifest_value(name: str, column: str) -> float:
 
 
 COLUMNS = ("chamfer", "chamfer_x_skinned", "normals", "normals_x_body", "outliers_pct")
-#: cells where the README's table and the committed manifests disagree today (README.md is not this test's to
-#: edit): each is expected to fail, strictly, so that the marker goes once the table is brought in line.
-#: README vs manifest: skirt 9.44 vs 7.30 (0.34x vs 0.29x), 1.52 vs 1.35 (1.25x vs 1.23x), 4.45 vs 4.27 %;
-#: T-shirt 2.45 vs 2.47, 1.27x vs 1.29x, 1.53 vs 1.52 %; trousers 1.42 vs 1.43, 1.12x vs 1.11x, 1.18 vs 1.19 %
-README_DISAGREES = {("skirt", c) for c in COLUMNS} | {(n, c) for n in ("tshirt", "trousers")
-                                                     for c in ("chamfer", "normals_x_body", "outliers_pct")}
 
-
-@pytest.mark.parametrize("name,column", [
-    pytest.param(n, c, marks=pytest.mark.xfail((n, c) in README_DISAGREES, strict=True,
-                                               reason="README table and manifest disagree (see README_DISAGREES)"))
-    for n in OUTFITS for c in COLUMNS])
+@pytest.mark.parametrize("name", OUTFITS)
+@pytest.mark.parametrize("column", COLUMNS)
 def test_manifest_metrics_equal_the_readme_table(name, column):
     table = readme_table()
     assert set(table) == set(README_NAMES.values()), table

@@ -202,3 +202,153 @@ def test_commands_that_need_openvino_say_so_first(monkeypatch, tmp_path):
     assert r.exit_code == 2 and "openvino extra" in r.output
     r = CliRunner().invoke(app, ["animate", "walk", "--out", str(tmp_path / "o"), "--runtime", "openvino"])
     assert r.exit_code == 2 and "openvino extra" in r.output
+
+
+# ---- the staged OpenVINO graph: the cut, the per-point cache, the bf16 region ------------------------------
+def _decode_feed(bundle, n: int, pose: str = "walk") -> dict:
+    from closet.model.body.pose import preset_poses
+
+    v, A = bundle.pose_to_body(preset_poses()[pose])
+    f, root = bundle.encode(v, A)
+    return {"vertex_features": f, "root": root, "point_index": np.arange(n, dtype=np.int64)}
+
+
+def _hidden(bundle) -> list[str]:
+    from closet.export.runtime_openvino import bf16_layers
+
+    return bf16_layers(bundle.path / "decode.onnx", int(bundle.manifest["network"]["config"].get("decoder_hidden", 256)))
+
+
+@needs_ov
+def test_stages_cut_the_decoder_without_changing_it(shared_bundle):
+    """The decoder cut into its per-point, before, bf16-region and after stages, all compiled fp32, gives
+    onnxruntime's points; every stage reads only graph inputs and earlier stages."""
+    from closet.export.runtime_openvino import (
+        AFTER,
+        BEFORE,
+        CONSTANT,
+        PER_POINT,
+        REGION,
+        OpenVINOSession,
+        core,
+        split_stages,
+        stages,
+    )
+
+    ref = load_bundle(shared_bundle.path)
+    feed = _decode_feed(ref, ref.max_points)
+    p0, n0 = ref.session("decode").run(["points", "normals"], feed)
+    model = core().read_model(str(ref.path / "decode.onnx"))
+    hidden = _hidden(ref)
+    stage = stages(model, hidden + ["vertex_features"], ("point_index",))
+    assert {stage[x] for x in ("vertex_features", "root", "point_index")} == {-1}
+    assert set(stage.values()) == {-1, CONSTANT, PER_POINT, BEFORE, REGION, AFTER}
+    by_name = {n.get_friendly_name(): n for n in model.get_ordered_ops()}
+    for name, k in stage.items():  # no node reads a later stage (constants are copied where read)
+        for i in by_name[name].inputs():
+            src = stage[i.get_source_output().get_node().get_friendly_name()]
+            assert src == CONSTANT or src <= k
+    parts = split_stages(model, stage)
+    assert [k for k, *_ in parts] == [PER_POINT, BEFORE, REGION, AFTER]
+    with pytest.raises(ValueError, match="no MatMul layer or input"):
+        stages(model, ["no_such_layer"])
+
+    s = OpenVINOSession(ref.path / "decode.onnx")  # fp32, the per-point part cached
+    assert [k for k, *_ in s.stages] == [PER_POINT, BEFORE]
+    p1, n1 = s.run(["points", "normals"], feed)
+    assert _deviation_mm(p0, p1) < 1e-2 and float(np.abs(n0 - n1).max()) < 1e-4
+
+
+@needs_ov
+def test_the_per_point_stage_runs_once_per_point_set(shared_bundle):
+    from closet.export.runtime_openvino import OpenVINOSession
+
+    ref = load_bundle(shared_bundle.path)
+    s = OpenVINOSession(ref.path / "decode.onnx")
+    a = _decode_feed(ref, 500)
+    b = {**_decode_feed(ref, 500, "squat"), "point_index": np.arange(500, 1000, dtype=np.int64)}
+    first = s.run(["points"], a)[0]
+    assert len(s._cache) == 1
+    assert np.array_equal(s.run(["points"], a)[0], first) and len(s._cache) == 1  # kept, not recomputed
+    got = s.run(["points"], b)[0]
+    assert len(s._cache) == 2
+    assert _deviation_mm(got, ref.session("decode").run(["points"], b)[0]) < 1e-2  # another pose, other points
+    s.CACHE_BYTES = 1  # over the limit: only the latest point set is kept
+    c = {**a, "point_index": np.arange(1000, 1200, dtype=np.int64)}
+    s.run(["points"], c)
+    assert len(s._cache) == 1
+    assert np.array_equal(s.run(["points"], a)[0], first) and len(s._cache) == 1  # computed again
+
+
+@needs_ov
+def test_bf16_runs_its_region_on_bf16_kernels_and_the_rest_fp32(shared_bundle):
+    """Where the CPU has bf16 dot products, the region's layers run bf16 and no layer outside it does; the
+    points stay within the accuracy bound of onnxruntime fp32 on the test bundle."""
+    from closet.export.runtime_openvino import REGION, OpenVINOSession
+
+    if cpu_support("bf16"):
+        pytest.skip(cpu_support("bf16"))
+    ref = load_bundle(shared_bundle.path)
+    feed = _decode_feed(ref, ref.max_points)
+    s = OpenVINOSession(ref.path / "decode.onnx", bf16=_hidden(ref) + ["vertex_features"])
+    for k, compiled, _, _ in s.stages:
+        kinds = {(n.get_rt_info()["layerType"].astype(str), n.get_rt_info()["runtimePrecision"].astype(str))
+                 for n in compiled.get_runtime_model().get_ordered_ops()}
+        if k == REGION:
+            assert ("FullyConnected", "bf16") in kinds
+        else:
+            assert not any(p == "bf16" for _, p in kinds), k
+    got = s.run(["points"], feed)[0]
+    ref_p = ref.session("decode").run(["points"], feed)[0]
+    d = np.linalg.norm(got - ref_p, axis=-1) * 1e3
+    assert 0 < d.max() < ACCURACY_BOUND["max_mm"] and d.mean() < ACCURACY_BOUND["mean_mm"]
+
+
+@needs_ov
+def test_int8_layers_keep_their_int8_kernels_when_the_graph_is_cut(calibrated):
+    """The int8 layers run on int8 kernels (u8 activations) in the staged graph too: the constant folding that
+    the cut needs runs before the FakeQuantize nodes are inserted."""
+    from closet.export.runtime_openvino import OpenVINOSession
+
+    dst, acc = calibrated
+    rec = acc["records"]["openvino/int8"]
+    s = OpenVINOSession(dst / "decode.onnx", int8=(rec["layers"], rec["activation_ranges"]))
+    assert len(s.stages) > 1 and s.runtime_precisions().get("u8", 0) >= len(rec["layers"])
+
+
+@needs_ov
+def test_calibrate_records_the_widest_bf16_region_within_the_bound(calibrated):
+    from closet.export.calibrate import BF16_REGIONS
+
+    dst, acc = calibrated
+    rec = acc["records"]["openvino/bf16"]
+    if cpu_support("bf16"):
+        assert rec["method"].startswith("emulated") and "bf16_regions" not in acc
+        return
+    rows = acc["bf16_regions"]
+    assert [r["region"] for r in rows] == [what for what, _ in BF16_REGIONS]
+    within = [r for r in rows if check_record(r) is None]
+    pick = within[0] if within else rows[-1]
+    assert (rec["max_mm"], rec["mean_mm"]) == (pick["max_mm"], pick["mean_mm"]) and pick["region"] in rec["method"]
+    assert all(r["runtime_precisions"].get("bf16", 0) > 0 for r in rows)
+
+
+@needs_ov
+@pytest.mark.parametrize("outfit", ["skirt", "tshirt", "trousers"])
+def test_auto_serves_the_default_bundles_within_the_bound(outfit):
+    """``--precision auto`` on the committed bundles: bf16 where the CPU has its dot products (the records
+    allow it), else fp32 with the reason; the points it serves stay within the bound of onnxruntime fp32."""
+    from closet.model.body.pose import preset_poses
+    from closet.service.settings import default_bundle_root
+
+    path = default_bundle_root() / outfit
+    b = load_bundle(path, runtime="openvino", precision="auto")
+    assert (b.precision == "bf16") == (cpu_support("bf16") is None), b.precision_reason
+    assert b.precision_reason and b.runtime_info()["accuracy"] is not None
+    ref = load_bundle(path)
+    v, A = ref.pose_to_body(preset_poses()["squat"])
+    p0, _ = ref.clothe(v, A, 10_000)
+    p1, n1 = b.clothe(v, A, 10_000)
+    d = np.linalg.norm(p1 - p0, axis=-1) * 1e3
+    assert d.max() <= ACCURACY_BOUND["max_mm"] and d.mean() <= ACCURACY_BOUND["mean_mm"]
+    assert np.isfinite(n1).all()
