@@ -10,15 +10,22 @@ is refused. The frame files hold the clothed points and normals in the body's Y-
 is there the sequence outputs are assembled from them, one frame at a time, in the output world
 (:mod:`closet.animation.assemble`).
 
-Local workers are processes that each load the bundle once; the Ray executor runs the same worker as a
-Ray actor per worker, which writes its frames to the output folder and returns their paths.
+Local workers are processes that each load the bundle once and write their frames into ``out``. The Ray
+executor (:func:`ray_connect`, :func:`_run_ray`) runs one Ray task per frame on a cluster: the bundle's files
+(unless the Ray is one this process started on its own machine) and the motion travel through Ray's object
+store, each task returns its frame's file bytes (and mesh), and this process, the driver, writes them into
+``out`` as they arrive. The cluster's nodes therefore need the
+same ``closet-cloth`` installed but no shared storage, and only the driver ever writes the run's folder.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import socket
+import tempfile
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -108,13 +115,22 @@ def compute_frames(bundle: Bundle, motion: MotionInput, frames: Iterable[int], o
     return paths
 
 
-def _write_mesh(out: Path, t: int, f: dict, depth: int, place: Placement) -> None:
+def _mesh_ply(f: dict, depth: int, place: Placement) -> bytes:
+    """Frame ``f``'s Poisson mesh as a PLY file in the output world."""
     from ..service import meshing
     from ..service.codecs import encode_mesh
 
     v, faces, n = meshing.reconstruct(f["points"], f["normals"], depth=depth)
     n = None if n is None else place.directions(n)
-    atomic_write(Path(out) / "mesh" / f"{t:06d}.ply", encode_mesh("ply", place.points(v), faces, n))
+    return encode_mesh("ply", place.points(v), faces, n)
+
+
+def _write_mesh(out: Path, t: int, f: dict, depth: int, place: Placement) -> None:
+    atomic_write(mesh_path(out, t), _mesh_ply(f, depth, place))
+
+
+def mesh_path(out: Path, t: int) -> Path:
+    return Path(out) / "mesh" / f"{t:06d}.ply"
 
 
 # ---- workers ----------------------------------------------------------------------------------------
@@ -125,16 +141,6 @@ def _worker_main(args) -> list[str]:
     return compute_frames(bundle, motion, frames, Path(out), opts)
 
 
-class _RayFrameWorker:
-    """The Ray actor: one bundle per worker, frames written to the shared output folder, paths returned."""
-
-    def __init__(self, bundle_path: str, threads: int):
-        self.bundle = load_bundle(bundle_path, threads=threads)
-
-    def run(self, motion: MotionInput, frames: list[int], out: str, opts: AnimateOptions) -> list[str]:
-        return compute_frames(self.bundle, motion, frames, Path(out), opts)
-
-
 def _chunks(todo: list[int], workers: int) -> list[list[int]]:
     """Consecutive frames in chunks small enough that every worker gets several (load balance) and large
     enough that a chunk's overhead does not matter (at most 32 frames)."""
@@ -143,45 +149,16 @@ def _chunks(todo: list[int], workers: int) -> list[list[int]]:
 
 
 def _run_parallel(bundle: Bundle, motion: MotionInput, todo: list[int], out: Path, opts: AnimateOptions,
-                  progress: Callable[[int], None]) -> None:
-    cores = os.cpu_count() or 1
-    threads = opts.threads or max(1, cores // max(1, opts.workers))
-    chunks = _chunks(todo, opts.workers)
+                  progress: Callable[[int], None], cancelled: Callable[[], bool] | None = None) -> None:
     if opts.executor == "ray":
-        try:
-            import ray
-        except ImportError as exc:
-            raise AnimationError(f"--executor ray needs the ray extra ({install_hint('ray')}): {exc}") from None
-        started = False
-        if not ray.is_initialized():
-            ray.init(address=opts.address, num_cpus=None if opts.address else cores, include_dashboard=False,
-                     log_to_driver=False)
-            started = True
-        try:
-            actor = ray.remote(num_cpus=threads)(_RayFrameWorker)
-            workers = [actor.remote(str(bundle.path), threads) for _ in range(opts.workers)]
-            motion_ref = ray.put(motion)
-            pending = {}
-            queue = list(chunks)
-            for w in workers:
-                if queue:
-                    c = queue.pop(0)
-                    pending[w.run.remote(motion_ref, c, str(out), opts)] = (w, c)
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                w, c = pending.pop(ready[0])
-                ray.get(ready[0])
-                progress(len(c))
-                if queue:
-                    c = queue.pop(0)
-                    pending[w.run.remote(motion_ref, c, str(out), opts)] = (w, c)
-        finally:
-            if started:
-                ray.shutdown()
+        _run_ray(bundle, motion, todo, out, opts, progress, cancelled)
         return
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+    cores = os.cpu_count() or 1
+    threads = opts.threads or max(1, cores // max(1, opts.workers))
+    chunks = _chunks(todo, opts.workers)
     with ProcessPoolExecutor(opts.workers, mp_context=mp.get_context("spawn")) as ex:
         futs = {ex.submit(_worker_main, (str(bundle.path), motion, c, str(out), opts, threads)): c for c in chunks}
         while futs:
@@ -190,6 +167,187 @@ def _run_parallel(bundle: Bundle, motion: MotionInput, todo: list[int], out: Pat
                 c = futs.pop(f)
                 f.result()
                 progress(len(c))
+
+
+# ---- the Ray executor -------------------------------------------------------------------------------
+#: frame tasks kept in flight per task slot of the cluster: one running and one waiting, so that no slot idles
+#: while the driver writes a result
+RAY_TASKS_PER_SLOT = 2
+#: seconds the TCP probe of a cluster address waits before the cluster is called unreachable
+RAY_PROBE_TIMEOUT_S = 5.0
+#: where a Ray worker keeps the bundles it was sent, one folder per manifest digest (node-local)
+RAY_BUNDLE_CACHE = "closet-ray-bundles"
+_ray_bundles: dict[tuple, Bundle] = {}  # per Ray worker process: the bundles it has loaded
+
+
+def _ray_module():
+    try:
+        import ray
+    except ImportError as exc:
+        raise AnimationError(f"the ray executor needs the ray extra ({install_hint('ray')}): {exc}", field="executor",
+                             code="missing_extra") from None
+    return ray
+
+
+def _unreachable(address: str, why: str) -> AnimationError:
+    return AnimationError(f"cannot reach the Ray cluster at {address!r}: {why}", field="address",
+                          code="executor_unavailable")
+
+
+def probe_address(address: str, timeout: float = RAY_PROBE_TIMEOUT_S) -> None:
+    """Open (and close) a TCP connection to a ``host:port`` or ``ray://host:port`` cluster address, so that a
+    cluster that is down or unreachable fails at once with :class:`AnimationError` ``executor_unavailable``
+    (``ray.init`` itself retries for minutes and then ends the process). ``auto`` is not probed."""
+    if address == "auto":
+        return
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise AnimationError(f"Ray address {address!r} is not host:port, ray://host:port or auto", field="address",
+                             code="executor_unavailable")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise _unreachable(address, exc.strerror or str(exc) or type(exc).__name__) from None
+
+
+def ray_connect(address: str | None) -> bool:
+    """Make this process the driver of a Ray cluster: the one at ``address`` (``host:port`` of its head, as
+    ``ray start --address`` takes it, ``ray://host:port`` for Ray Client, or ``auto``: the cluster this machine
+    is a node of), or with None a Ray started here on this machine's cores. Returns whether it connected now
+    (False: already connected). Raises :class:`AnimationError` ``missing_extra`` without ray and
+    ``executor_unavailable`` (field ``address``) when the cluster cannot be reached or refuses the driver."""
+    ray = _ray_module()
+    if ray.is_initialized():
+        return False
+    if address:
+        probe_address(address)
+    try:
+        ray.init(address=address or None, num_cpus=None if address else (os.cpu_count() or 1), include_dashboard=False,
+                 log_to_driver=False, logging_level=logging.WARNING)
+    except Exception as exc:  # ConnectionError, AuthenticationError, version mismatches...: all "cannot use it"
+        raise _unreachable(address or "a local Ray", " ".join(str(exc).split())[:200] or type(exc).__name__) from None
+    return True
+
+
+def ray_bundle_files(bundle: Bundle) -> tuple[str, dict[str, bytes]]:
+    """A bundle as it travels to Ray workers: the sha256 of its manifest (its identity) and its files
+    (``manifest.json`` and those it lists), which the worker verifies against the manifest when it loads them."""
+    root = Path(bundle.path)
+    names = ["manifest.json", *sorted(bundle.manifest["files"])]
+    files = {n: (root / n).read_bytes() for n in names}
+    return hashlib.sha256(files["manifest.json"]).hexdigest(), files
+
+
+def _ray_worker_bundle(digest: str, files_ref: list, threads: int, runtime: str, precision: str,
+                       local: str | None = None) -> Bundle:
+    """(Ray worker) The bundle ``digest``, loaded once per worker process: from ``local`` (its folder, when
+    the driver started this Ray on its own machine), else from the node's cache folder, which is filled from
+    ``files_ref`` (an object ref, in a list so that Ray passes the ref and not its 20 MB) the first time the
+    node sees the bundle."""
+    key = (digest, threads, runtime, precision, local)
+    if key in _ray_bundles:
+        return _ray_bundles[key]
+    import ray
+
+    root = Path(tempfile.gettempdir()) / RAY_BUNDLE_CACHE
+    folder = Path(local) if local else root / digest
+    if not (folder / "manifest.json").is_file():
+        files = ray.get(files_ref[0])
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{digest[:12]}.", dir=root))
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        try:
+            os.replace(tmp, folder)  # one step: a folder with a manifest is complete
+        except OSError:  # another worker of this node was first
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+    b = load_bundle(folder, threads=threads, runtime=runtime, precision=precision)
+    _ray_bundles[key] = b
+    return b
+
+
+def _ray_frame(bundle_key: tuple, files_ref: list, motion: MotionInput, t: int, opts: AnimateOptions,
+               place: Placement | None) -> tuple[int, bytes, bytes | None]:
+    """(Ray task) Frame ``t``: its frame file's bytes and, with ``opts.mesh``, its mesh's, computed exactly as
+    :func:`compute_frames` computes them (the same function on the same inputs, so the same bytes)."""
+    digest, threads, runtime, precision, local = bundle_key
+    bundle = _ray_worker_bundle(digest, files_ref, threads, runtime, precision, local)
+    f = clothe_frame(bundle, motion, t, opts.num_points, opts.max_abs_coordinate, opts.max_fit_residual_m)
+    mesh = _mesh_ply(f, opts.mesh_depth, place) if opts.mesh else None
+    return t, encode_npz(f), mesh
+
+
+def _ray_error(exc: BaseException, t: int) -> BaseException:
+    """What a failed frame task raises here: the frame's own :class:`AnimationError` (its code and field kept,
+    as the local executor raises it), else ``executor_failed`` naming the frame, with the worker's traceback
+    printed to stderr for the operator (a node's paths and messages stay out of the job's error)."""
+    import sys
+    import traceback
+
+    cause = getattr(exc, "cause", None)
+    if isinstance(cause, AnimationError):
+        return cause
+    traceback.print_exception(exc, file=sys.stderr)
+    what = type(cause if isinstance(cause, BaseException) else exc).__name__
+    return AnimationError(f"frame {t} failed on the Ray cluster ({what}; the job's log has the details)",
+                          field="address", code="executor_failed")
+
+
+def _run_ray(bundle: Bundle, motion: MotionInput, todo: list[int], out: Path, opts: AnimateOptions,
+             progress: Callable[[int], None], cancelled: Callable[[], bool] | None = None) -> None:
+    """Run the frames ``todo`` as Ray tasks (``opts.threads`` CPUs each, default 1) and write each result
+    into ``out`` as it arrives (the frame's mesh first, then the frame file, as :func:`compute_frames` does).
+    ``opts.workers`` tasks run at once (0: as many as the cluster's CPUs hold); a failed frame stops the run
+    with its own error, and every task still pending is cancelled when the run ends early (an error,
+    ``cancelled()``, or an exception such as the one a SIGTERM handler raises)."""
+    ray = _ray_module()
+    started = ray_connect(opts.address)
+    pending: dict = {}
+    try:
+        cpus = opts.threads or 1
+        have = float(ray.cluster_resources().get("CPU", 0.0))
+        if have < cpus:
+            raise AnimationError(f"the Ray cluster has {have:g} CPUs; each frame task needs {cpus}", field="address",
+                                 code="executor_unavailable")
+        slots = opts.workers if opts.workers > 0 else max(1, int(have // cpus))
+        digest, files = ray_bundle_files(bundle)
+        # a Ray started here runs on this machine: its workers read the bundle's own folder
+        local = str(Path(bundle.path).resolve()) if started and not opts.address else None
+        files_ref = None if local else ray.put(files)
+        del files
+        motion_ref = ray.put(motion)
+        place = placement(bundle, motion, opts) if opts.mesh else None
+        task = ray.remote(_ray_frame).options(num_cpus=cpus, max_retries=3)
+        key = (digest, cpus, bundle.runtime, bundle.precision, local)
+        queue = list(todo)
+        while queue or pending:
+            while queue and len(pending) < RAY_TASKS_PER_SLOT * slots:
+                t = queue.pop(0)
+                pending[task.remote(key, [files_ref], motion_ref, t, opts, place)] = t
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)  # returns to Python: signals are seen
+            if cancelled is not None and cancelled():
+                break
+            for ref in ready:
+                t = pending.pop(ref)
+                try:
+                    t, frame, mesh = ray.get(ref)
+                except Exception as exc:  # ray.exceptions.RayTaskError (the frame's own), or the cluster's
+                    raise _ray_error(exc, t) from None
+                if mesh is not None:
+                    atomic_write(mesh_path(out, t), mesh)
+                atomic_write(frame_path(out, t), frame)
+                progress(1)
+    finally:
+        for ref in pending:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # already finished, or the cluster is gone
+                pass
+        if started:
+            ray.shutdown()
 
 
 def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateOptions,
@@ -206,7 +364,7 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
     if not 1 <= opts.num_points <= bundle.max_points:
         raise AnimationError(f"num_points must be in [1, {bundle.max_points}] for outfit {bundle.name!r}, got {opts.num_points}",
                              field="num_points", code="invalid_option")
-    if opts.workers < 1:
+    if opts.workers < (0 if opts.executor == "ray" else 1):  # ray: 0 is as many as the cluster holds
         raise AnimationError(f"workers must be at least 1, got {opts.workers}", field="workers", code="invalid_option")
     if opts.up is not None and opts.up not in UP_AXES:
         raise AnimationError(f"up must be one of {', '.join(UP_AXES)}, got {opts.up!r}", field="up", code="invalid_option")
@@ -253,7 +411,7 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
         todo_mesh = [t for t in range(T) if not (out / "mesh" / f"{t:06d}.ply").is_file()]
         compute_frames(bundle, motion, todo_mesh, out, opts)
     if todo and (opts.workers > 1 or opts.executor == "ray"):
-        _run_parallel(bundle, motion, todo, out, opts, step)
+        _run_parallel(bundle, motion, todo, out, opts, step, cancelled)
     elif todo:
         compute_frames(bundle, motion, todo, out, opts, on_frame=lambda _t: step(), cancelled=cancelled)
     if len(frames_done(out, T)) < T:  # cancelled

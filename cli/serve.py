@@ -58,6 +58,15 @@ def serve(
     jobs_workers: int = typer.Option(None, help="Jobs run at once, each a child process (default: 1)."),
     jobs_max_frames: int = typer.Option(None, help="Frames per job after resampling; beyond: 422 (default: 9000)."),
     jobs_max_queued: int = typer.Option(None, help="Jobs waiting to run; beyond: 429 (default: 16)."),
+    jobs_executor: str = typer.Option(None, help="Where jobs compute their frames: local (the job's child process) or "
+                                                 "ray (tasks on the Ray cluster --ray-address; the ray extra) "
+                                                 "(default: local)."),
+    ray_address: str = typer.Option(None, help="--jobs-executor ray: the cluster, host:port of its head (this machine "
+                                               "a node of it), ray://host:port or auto."),
+    jobs_ray_workers: int = typer.Option(None, help="--jobs-executor ray: frame tasks one job runs at once (default: "
+                                                    "0, as many as the cluster's CPUs hold)."),
+    jobs_ray_cpus: int = typer.Option(None, help="--jobs-executor ray: CPUs (and onnxruntime threads) per frame task "
+                                                 "(default: 1)."),
     log_level: str = typer.Option(None, help="uvicorn/closet log level (default: info)."),
 ) -> None:
     """Serve the outfit bundles over HTTP: POST /v1/outfits/{name}/clothe, the KServe/Triton v2 subset under
@@ -82,9 +91,18 @@ def serve(
             poisson_depth=poisson_depth, max_fit_residual_m=max_fit_residual_m, api_keys=keys, drain_delay_s=drain_delay_s,
             shutdown_timeout_s=shutdown_timeout_s, warmup=warmup, log_level=log_level, jobs_enabled=jobs,
             jobs_dir=jobs_dir, jobs_workers=jobs_workers, jobs_max_frames=jobs_max_frames,
-            jobs_max_queued=jobs_max_queued)
+            jobs_max_queued=jobs_max_queued, jobs_executor=jobs_executor.lower() if jobs_executor else None,
+            jobs_ray_address=ray_address, jobs_ray_workers=jobs_ray_workers, jobs_ray_cpus=jobs_ray_cpus)
     except ValueError as exc:  # pydantic.ValidationError is a ValueError
         raise typer.BadParameter(str(exc)) from None
+    if settings.jobs_enabled and settings.jobs_executor == "ray":  # before any work
+        from closet.model.extras import MissingExtra, require
+
+        try:
+            require("ray", "closet serve --jobs-executor ray")
+        except MissingExtra as exc:
+            typer.echo(f"closet serve: {exc}", err=True)
+            raise typer.Exit(2) from None
     import os
 
     # the jobs' child processes load their bundles at the same runtime and precision (Bundle.set_runtime)

@@ -13,6 +13,13 @@ deletes expired ones; a sweep repeats the expiry while it runs. At shutdown runn
 
 Results are checked against the sizes and digests the child recorded before they are served; a damaged
 result sends its job back to the queue (recomputed to the same bytes).
+
+Where a child computes its frames is ``jobs_executor``: ``local`` (in the child itself) or ``ray`` (the child
+is the Ray driver of the cluster at ``jobs_ray_address``, one task per frame, the frames written here by the
+child as they come back: :mod:`closet.animation.run`). Either way the supervisor sees the same child: the
+same progress file, the same resume from the frames on disk, the same bytes. A Ray job's child also gets
+the ``RAY_*`` variables (the cluster's token) and is cancelled with SIGTERM first, so that it cancels its
+tasks before it exits (SIGKILL ``jobs_kill_after_s`` later).
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from .jobs_store import (
     RESULT_TYPES,
     STATES,
     Download,
-    Job,
+    JobRecord,
     JobStore,
     State,
     atomic_write_json,
@@ -53,7 +60,7 @@ from .jobs_store import (
 from .jobs_upload import NPY_TYPES, NPZ_TYPES, SNIFF_TYPES, container_of, receive, storage_error, validate
 from .settings import Settings
 
-__all__ = ["JobRunner", "Job", "State", "STATES", "FINAL_STATES", "NPZ_TYPES", "NPY_TYPES", "SNIFF_TYPES",
+__all__ = ["JobRunner", "JobRecord", "State", "STATES", "FINAL_STATES", "NPZ_TYPES", "NPY_TYPES", "SNIFF_TYPES",
            "RESULT_TYPES", "RESULT_FILES", "result_formats", "new_job_id", "valid_job_id", "child_env"]
 
 log = logging.getLogger("closet.service.jobs")
@@ -67,6 +74,7 @@ class _Running:
 
     proc: subprocess.Popen
     done: asyncio.Event
+    executor: str = "local"
     rate_t0: float | None = None
     rate_d0: int = 0
     rate: float | None = None
@@ -95,7 +103,7 @@ class JobRunner:
 
     # ---- paths and compatibility ---------------------------------------------------------------
     @property
-    def jobs(self) -> dict[str, Job]:
+    def jobs(self) -> dict[str, JobRecord]:
         return self.store.jobs
 
     @property
@@ -135,7 +143,7 @@ class JobRunner:
         if self.settings.jobs_expire_s > 0:
             self._tasks.append(asyncio.create_task(self._sweep(), name="closet-jobs-expiry"))
 
-    def _scan(self) -> list[Job]:
+    def _scan(self) -> list[JobRecord]:
         """(worker thread) The store's jobs, with those interrupted while running (their old child killed)
         put back to queued with their progress."""
         found = self.store.scan()
@@ -190,7 +198,7 @@ class JobRunner:
             self._changed = asyncio.Event()
         return self._changed
 
-    def _move(self, job: Job, to: str, **fields) -> None:
+    def _move(self, job: JobRecord, to: str, **fields) -> None:
         """A state change: :func:`transition`, the record saved, watchers woken."""
         transition(job, to, **fields)
         self.store.save(job)
@@ -204,7 +212,7 @@ class JobRunner:
         if submitting and (self.closing or self._queue is None):
             raise ApiError(503, "shutting down: not accepting jobs", headers={"Retry-After": "1"})
 
-    def get(self, job_id: str, caller=None) -> Job | None:
+    def get(self, job_id: str, caller=None) -> JobRecord | None:
         """The job if it exists and ``caller`` (an :class:`~closet.service.auth.Caller`, None without keys)
         may see it."""
         job = self.store.get(job_id)
@@ -219,7 +227,7 @@ class JobRunner:
     def queued_count(self) -> int:
         return sum(j.state == State.QUEUED for j in self.store.jobs.values())
 
-    def eta_s(self, job: Job) -> float | None:
+    def eta_s(self, job: JobRecord) -> float | None:
         r = self.running.get(job.id)
         if job.state != State.RUNNING or r is None:
             return None
@@ -228,7 +236,7 @@ class JobRunner:
             return 0.0
         return round(left / r.rate, 2) if r.rate else None
 
-    def document(self, job: Job) -> dict:
+    def document(self, job: JobRecord) -> dict:
         """The job as the API shows it (``routes_jobs.JobDocument``)."""
         r = self.running.get(job.id)
         url = f"/v1/jobs/{job.id}"
@@ -237,8 +245,9 @@ class JobRunner:
                "input": {k: v for k, v in job.input.items() if k != "file"}, "fps": job.fps,
                "frames_total": job.frames_total, "frames_done": job.frames_done, "eta_s": self.eta_s(job),
                "frames_per_s": round(r.rate, 3) if r and r.rate else None, "created": job.created,
-               "started": job.started, "finished": job.finished, "runs": job.runs, "error": job.error,
-               "error_code": job.error_code, "exit_code": job.exit_code, "result": None, "results": {},
+               "started": job.started, "finished": job.finished, "runs": job.runs, "executor": job.executor,
+               "error": job.error, "error_code": job.error_code, "error_field": job.error_field,
+               "exit_code": job.exit_code, "result": None, "results": {},
                "stats": None, "disk_bytes": job.disk_bytes if job.state in FINAL_STATES else None}
         if job.state == State.DONE:
             doc["results"] = {f: f"{url}/result?format={f}" for f in result_formats(job.options)}
@@ -291,7 +300,7 @@ class JobRunner:
             self._uploads.pop(owner, None)
 
     async def submit(self, chunks: AsyncIterator[bytes], container: str, media_type: str, outfit_name: str,
-                     options: dict, limit: int, caller=None) -> Job:
+                     options: dict, limit: int, caller=None) -> JobRecord:
         """Receive an upload (``chunks``, at most ``limit`` bytes) into a scratch folder, validate it, and
         queue the job, owned by ``caller``. ``container``: ``npz``, ``npy`` or ``sniff``. Raises
         :class:`ApiError` for a refused upload, leaving nothing on disk (507 when the disk is full)."""
@@ -309,7 +318,7 @@ class JobRunner:
             await asyncio.to_thread(os.replace, raw, tmp / name)
             bundle = self.outfits[outfit_name].bundle
             v = await asyncio.to_thread(validate, tmp / name, container, bundle, options, s)
-            job = Job(id=job_id, outfit=outfit_name, options=options,
+            job = JobRecord(id=job_id, outfit=outfit_name, options=options,
                       input={"kind": v.kind, "media_type": media_type, "file": name, "bytes": size,
                              "sha256": digest, "frames": v.info.frames, "fps": v.info.fps},
                       fps=v.fps, frames_total=v.frames_total, owner=owner,
@@ -336,9 +345,10 @@ class JobRunner:
         return job
 
     # ---- cancel / delete / expiry --------------------------------------------------------------
-    async def cancel_or_delete(self, job: Job) -> Job | None:
+    async def cancel_or_delete(self, job: JobRecord) -> JobRecord | None:
         """Cancel a queued or running job (its child killed, its files removed, its record kept with state
-        ``cancelled``; returns it) or delete a finished one (returns None)."""
+        ``cancelled``; returns it) or delete a finished one (returns None). A Ray job's child gets SIGTERM first
+        and up to ``jobs_kill_after_s`` to cancel its Ray tasks and exit."""
         if job.state in FINAL_STATES and job.id not in self._cancelling:
             await asyncio.to_thread(self.store.delete, job.id)
             self._notify()
@@ -347,13 +357,20 @@ class JobRunner:
         r = self.running.get(job.id)
         if r is not None:
             self._cancelling.add(job.id)
+            if r.executor == "ray":  # the child cancels its Ray tasks on SIGTERM
+                signal_child(r.proc, signal.SIGTERM)
+                signal_child(r.proc, signal.SIGCONT)
+                try:
+                    await asyncio.wait_for(asyncio.shield(r.done.wait()), self.settings.jobs_kill_after_s)
+                except TimeoutError:
+                    log.warning("job %s: child %d did not stop on SIGTERM; killing it", job.id, r.proc.pid)
             signal_child(r.proc, signal.SIGKILL)
             await r.done.wait()  # the worker marks it cancelled
         elif job.state == State.QUEUED:
             await self._mark_cancelled(job)
         return job
 
-    async def _mark_cancelled(self, job: Job) -> None:
+    async def _mark_cancelled(self, job: JobRecord) -> None:
         if job.state in (State.QUEUED, State.RUNNING):
             self._move(job, State.CANCELLED, frames_done=0)
         await asyncio.to_thread(self.store.remove_files, job.id)
@@ -386,7 +403,7 @@ class JobRunner:
                 log.warning("jobs: expiry failed: %s", exc)
 
     # ---- results -------------------------------------------------------------------------------
-    async def open_result(self, job: Job, fmt: str) -> Download | None:
+    async def open_result(self, job: JobRecord, fmt: str) -> Download | None:
         """The output ``fmt`` of a done job, opened (a download then completes even if the job is deleted),
         after checking it against the size and digest the run recorded. None when it is missing or damaged:
         the job is then queued again to recompute it, unless it was deleted meanwhile."""
@@ -401,23 +418,25 @@ class JobRunner:
             self._queue.put_nowait(job.id)
         return dl
 
-    def _forget_outputs(self, job: Job) -> None:
+    def _forget_outputs(self, job: JobRecord) -> None:
         out = self.out_dir(job.id)
         for name in ("ply.zip", "mesh.zip", CHECKS_FILE):
             (out / name).unlink(missing_ok=True)
         self._verified = {k: v for k, v in self._verified.items() if job.id not in k}
 
     # ---- running -------------------------------------------------------------------------------
-    def run_spec(self, job: Job) -> dict:
+    def run_spec(self, job: JobRecord) -> dict:
         """What the child is told (``run.json``): absolute paths only, resolved here (the child runs in the
         job's folder)."""
         d = self.job_dir(job.id)
         s = self.settings
+        ex = ({"kind": "ray", "address": s.jobs_ray_address, "workers": s.jobs_ray_workers, "cpus": s.jobs_ray_cpus}
+              if s.jobs_executor == "ray" else {"kind": "local"})
         return {"job": job.id, "parent": os.getpid(), "motion": str(d / job.input["file"]), "out": str(d / "out"),
                 "bundle": str(Path(self.outfits[job.outfit].bundle.path).expanduser().resolve()),
                 "fps": job.options["fps"], "z_up": bool(job.options.get("z_up", True)),
                 "max_frames": s.jobs_max_frames, "max_fit_residual_m": float(s.max_fit_residual_m),
-                "threads": int(s.onnx_threads), "options": dict(job.options)}
+                "threads": int(s.onnx_threads), "options": dict(job.options), "executor": ex}
 
     async def _worker(self) -> None:
         while True:
@@ -435,11 +454,12 @@ class JobRunner:
                     self._move(job, State.FAILED, error="internal error while running the job",
                                error_code="internal_error")
 
-    def _fail(self, job: Job, code: str, message: str, exit_code: int | None = None) -> None:
-        self._move(job, State.FAILED, error=message, error_code=code, exit_code=exit_code)
+    def _fail(self, job: JobRecord, code: str, message: str, exit_code: int | None = None,
+              field: str | None = None) -> None:
+        self._move(job, State.FAILED, error=message, error_code=code, exit_code=exit_code, error_field=field)
         log.warning("job %s failed (%s): %s", job.id, code, message)
 
-    async def _run(self, job: Job) -> None:
+    async def _run(self, job: JobRecord) -> None:
         from ..animation.files import read_state
 
         if job.outfit not in self.outfits:
@@ -447,23 +467,26 @@ class JobRunner:
             return
         d = self.job_dir(job.id)
         out = d / "out"
+        spec = self.run_spec(job)
+        executor = spec["executor"]["kind"]
         try:
-            await asyncio.to_thread(atomic_write_json, d / RUN_FILE, self.run_spec(job))
+            await asyncio.to_thread(atomic_write_json, d / RUN_FILE, spec)
             (d / ERROR_FILE).unlink(missing_ok=True)
             with open(d / "stdout.log", "ab") as fo, open(d / "stderr.log", "ab") as fe:  # every run's log kept
                 # started from the event loop's thread: the parent-death signal follows the thread that forks
                 proc = subprocess.Popen([sys.executable, "-m", CHILD_MODULE, str(d / RUN_FILE)], stdin=subprocess.DEVNULL,
-                                        stdout=fo, stderr=fe, cwd=d, env=child_env(), start_new_session=True)
+                                        stdout=fo, stderr=fe, cwd=d, env=child_env(ray=executor == "ray"),
+                                        start_new_session=True)
         except OSError as exc:
             code = "insufficient_storage" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else "internal_error"
             self._fail(job, code, "could not start the job's process" + (": no space left" if code != "internal_error"
                                                                           else ""))
             return
-        run = _Running(proc, asyncio.Event(), rate_d0=job.frames_done)
+        run = _Running(proc, asyncio.Event(), executor, rate_d0=job.frames_done)
         self.running[job.id] = run
-        self._move(job, State.RUNNING, pid=proc.pid, runs=job.runs + 1)
-        log.info("job %s running (child %d, run %d, %d of %d frames already done)", job.id, proc.pid, job.runs,
-                 job.frames_done, job.frames_total)
+        self._move(job, State.RUNNING, pid=proc.pid, runs=job.runs + 1, executor=executor)
+        log.info("job %s running (child %d, %s executor, run %d, %d of %d frames already done)", job.id, proc.pid,
+                 executor, job.runs, job.frames_done, job.frames_total)
         try:
             while proc.poll() is None:
                 await asyncio.sleep(self.settings.jobs_poll_s)
@@ -497,15 +520,17 @@ class JobRunner:
                            stats=dict(st.stats), checks=checks)
                 log.info("job %s done (%d frames)", job.id, job.frames_total)
                 return
+            field = None
             if isinstance(err, dict) and isinstance(err.get("message"), str):
                 code, message = str(err.get("code") or "job_failed")[:64], err["message"][:400]
+                field = str(err["field"])[:64] if isinstance(err.get("field"), str) else None
             else:
                 code = "job_failed"
                 message = (f"the job's process was killed by signal {-rc}" if rc < 0 else
                            f"the job's process exited with status {rc}" if rc else "the job's process did not finish")
             job.frames_done = read_progress(out) or 0
             await asyncio.to_thread(self.store.measure, job)
-            self._fail(job, code, message, rc)
+            self._fail(job, code, message, rc, field)
         finally:
             if not self.closing:
                 self.running.pop(job.id, None)

@@ -14,6 +14,13 @@ a CRC) and damaged ones removed, so they are computed again instead of failing t
 tied to the server's: the kernel kills it when the server process dies (``PR_SET_PDEATHSIG``), so no child
 runs on unsupervised after a crash. Exit status 0 (done), 2 (the job's own error, in ``error.json``), 1
 (anything else; the traceback goes to ``stderr.log`` for the operator).
+
+With ``"executor": {"kind": "ray", ...}`` in ``run.json`` the child is the job's Ray driver: it connects to
+the cluster (an ``error.json`` saying ``executor_unavailable`` is written before it tries, so that a connection
+that ends the process still leaves a coded error), sends one task per missing frame and writes the frames
+the tasks return, so the run's folder, its progress reports and the assembly stay here, as with the local
+executor. SIGTERM (shutdown, cancel) cancels the tasks in flight before the child exits; if the child is
+killed outright, Ray ends the tasks of a driver that has gone.
 """
 
 from __future__ import annotations
@@ -44,10 +51,13 @@ CHILD_ENV = ("PATH", "PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "HOME", "LANG", 
              "TZ", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LD_LIBRARY_PATH")
 
 
-def child_env(env: dict[str, str] | None = None) -> dict[str, str]:
-    """What a job's child is given of the server's environment: :data:`CHILD_ENV` only."""
+def child_env(env: dict[str, str] | None = None, ray: bool = False) -> dict[str, str]:
+    """What a job's child is given of the server's environment: :data:`CHILD_ENV` only, and for a Ray job
+    (``ray``) also the ``RAY_*`` variables (the cluster's authentication token, :func:`.jobs_ray.ray_env`)."""
+    from .jobs_ray import ray_env
+
     env = os.environ if env is None else env
-    return {k: env[k] for k in CHILD_ENV if k in env}
+    return {**{k: env[k] for k in CHILD_ENV if k in env}, **(ray_env(env) if ray else {})}
 
 
 def die_with_parent(parent: int) -> None:
@@ -146,6 +156,7 @@ def run(spec: dict) -> int:
             print(f"closet job: {message}", file=sys.stderr)
         return 2
 
+    ex = spec.get("executor") or {"kind": "local"}
     try:
         drop_damaged_frames(out)
         b = load_bundle(spec["bundle"], threads=int(spec["threads"]))
@@ -154,6 +165,10 @@ def run(spec: dict) -> int:
         opts = AnimateOptions(num_points=int(o["num_points"]), formats=tuple(o["formats"]), mesh=bool(o["mesh"]),
                               max_fit_residual_m=float(spec["max_fit_residual_m"]), threads=int(spec["threads"]),
                               up=o.get("up"), floor=bool(o.get("floor")), labels=bool(o.get("labels")))
+        if ex["kind"] == "ray":
+            opts.executor, opts.address = "ray", ex["address"]
+            opts.workers, opts.threads = int(ex.get("workers", 0)), int(ex.get("cpus", 1))
+            connect_ray(ex["address"], error)
 
         def progress(done: int, total: int) -> None:
             _write_json(out / PROGRESS_FILE, {"frames_done": done, "frames_total": total}, durable=False)
@@ -162,7 +177,8 @@ def run(spec: dict) -> int:
         _write_json(out / CHECKS_FILE, output_checks(out))
         shutil.rmtree(out / "frames", ignore_errors=True)  # the frame files are spent once the outputs are assembled
     except AnimationError as exc:
-        return fail(exc.code, exc.field, str(exc))
+        field = "jobs_ray_address" if exc.field == "address" and ex["kind"] == "ray" else exc.field
+        return fail(exc.code, field, str(exc))
     except (BundleError, FileNotFoundError) as exc:
         return fail("unavailable", None, f"the job's files are missing or unreadable: {exc}")
     except OSError as exc:
@@ -171,6 +187,24 @@ def run(spec: dict) -> int:
         traceback.print_exc()
         return fail("internal_error", None, f"the job failed with an I/O error ({exc.strerror or exc})")
     return 0
+
+
+def connect_ray(address: str, error: Path) -> None:
+    """Connect this child to the Ray cluster at ``address`` as the job's driver. ``error`` holds a coded
+    ``executor_unavailable`` error while it connects (``ray.init`` ends the process when it gives up on a
+    cluster), removed once connected; a refused connection raises :class:`AnimationError`. From then on
+    SIGTERM raises :class:`SystemExit` in the run, whose Ray executor then cancels its tasks."""
+    from ..animation.run import ray_connect
+
+    _write_json(error, {"code": "executor_unavailable", "field": "jobs_ray_address",
+                        "message": f"the job's process ended while connecting to the Ray cluster at {address!r}"})
+    ray_connect(address)
+    error.unlink(missing_ok=True)
+    signal.signal(signal.SIGTERM, _terminated)
+
+
+def _terminated(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def read_json(path: Path):

@@ -2,7 +2,7 @@
 
 A job is a folder ``<jobs_dir>/<id>/`` (``id``: 32 random hex digits, uuid4):
 
-* ``job.json``: the job record (:class:`Job`), written atomically at every change of state;
+* ``job.json``: the job record (:class:`JobRecord`), written atomically at every change of state;
 * ``motion.npz`` or ``motion.npy``: the upload, validated before the job exists;
 * ``run.json``: what the child is told to do (:mod:`closet.service.jobs_child`);
 * ``out/``: the run (one file per frame, the sequence outputs, ``state.json``), plus the child's own reports
@@ -102,7 +102,7 @@ def atomic_write_json(path: Path, obj: dict) -> None:
 
 
 @dataclass
-class Job:
+class JobRecord:
     """One job as stored in ``job.json``. ``options``: ``fps`` (None: the file's own rate), ``num_points``,
     ``formats`` (in the requested order), ``mesh``, ``z_up``, ``up`` (None: the input's own), ``floor``,
     ``labels``; ``input``: ``kind`` (pose | vertices), ``media_type``, ``file``, ``bytes``, ``sha256``,
@@ -110,7 +110,9 @@ class Job:
     without keys), ``owner_name`` its configured name; ``disk_bytes``: the folder's size when last measured;
     ``checks``: per output file, its size and sha256 as the run wrote it (verified before serving);
     ``damaged``: the record could not be read (a placeholder); ``seq``: how many transitions the job has
-    made (the first part of its event ids, so that they grow across restarts)."""
+    made (the first part of its event ids, so that they grow across restarts); ``executor``: where its latest
+    run computes its frames (``local`` or ``ray``; None before the first run); ``error_field``: with ``error``,
+    the input or setting at fault (e.g. ``jobs_ray_address``), None when it is the job as a whole."""
 
     id: str
     outfit: str
@@ -136,9 +138,11 @@ class Job:
     disk_bytes: int = 0
     damaged: bool = False
     seq: int = 0
+    executor: str | None = None
+    error_field: str | None = None
 
     @classmethod
-    def from_json(cls, obj: dict) -> Job:
+    def from_json(cls, obj: dict) -> JobRecord:
         if not isinstance(obj, dict):
             raise ValueError("not a job document")
         known = {k: obj[k] for k in cls.__dataclass_fields__ if k in obj}
@@ -148,7 +152,7 @@ class Job:
         return job
 
     @classmethod
-    def placeholder(cls, job_id: str, finished: str) -> Job:
+    def placeholder(cls, job_id: str, finished: str) -> JobRecord:
         """A job whose record is unreadable: failed, owned by nobody (only admins see it), deletable."""
         return cls(id=job_id, outfit="", options={"fps": None, "num_points": 1, "formats": [], "mesh": False,
                                                   "z_up": True, "up": None, "floor": False, "labels": False},
@@ -187,7 +191,7 @@ class Download:
     etag: str | None
 
 
-def transition(job: Job, to: str, **fields) -> Job:
+def transition(job: JobRecord, to: str, **fields) -> JobRecord:
     """The one place a job changes state: checks the move against :data:`TRANSITIONS`, stamps ``started``
     (running) or ``finished`` (final states; cleared when queued again), clears the child's pid outside
     ``running``, and sets ``fields``. Raises ValueError for a move the state machine does not have."""
@@ -204,9 +208,9 @@ def transition(job: Job, to: str, **fields) -> Job:
     if to != State.RUNNING:
         job.pid = None
     if to in (State.QUEUED, State.RUNNING, State.DONE):
-        job.error = job.error_code = job.exit_code = None
+        job.error = job.error_code = job.exit_code = job.error_field = None
     for k, v in fields.items():
-        if k not in Job.__dataclass_fields__:
+        if k not in JobRecord.__dataclass_fields__:
             raise ValueError(f"unknown job field {k!r}")
         setattr(job, k, v)
     return job
@@ -246,7 +250,7 @@ class JobStore:
 
     def __init__(self, root: Path):
         self.root = root
-        self.jobs: dict[str, Job] = {}  # in creation order (the scan sorts, new jobs are appended)
+        self.jobs: dict[str, JobRecord] = {}  # in creation order (the scan sorts, new jobs are appended)
         self.unavailable: str | None = None
         self._lock_fh = None
 
@@ -281,20 +285,20 @@ class JobStore:
             self._lock_fh = None
 
     # ---- records -------------------------------------------------------------------------------
-    def save(self, job: Job) -> None:
+    def save(self, job: JobRecord) -> None:
         if job.damaged:
             return  # never overwrite what is left of a damaged record
         d = self.job_dir(job.id)
         if d.is_dir():
             atomic_write_json(d / JOB_FILE, asdict(job))
 
-    def add(self, job: Job) -> None:
+    def add(self, job: JobRecord) -> None:
         self.jobs[job.id] = job
 
-    def get(self, job_id: str) -> Job | None:
+    def get(self, job_id: str) -> JobRecord | None:
         return self.jobs.get(job_id) if valid_job_id(job_id) else None
 
-    def scan(self) -> list[Job]:
+    def scan(self) -> list[JobRecord]:
         """(worker thread) Every job under the root, oldest first; leftovers of interrupted uploads and
         deletions removed, cancelled jobs' files removed, unreadable records indexed as damaged jobs."""
         for leftover in (self.root / INCOMING, self.root / TRASH):
@@ -304,13 +308,13 @@ class JobStore:
             if not (d.is_dir() and valid_job_id(d.name)):
                 continue
             try:
-                job = Job.from_json(json.loads((d / JOB_FILE).read_text()))
+                job = JobRecord.from_json(json.loads((d / JOB_FILE).read_text()))
                 if job.id != d.name:
                     raise ValueError(f"job.json names job {job.id}")
             except (OSError, ValueError, TypeError, UnicodeDecodeError) as exc:
                 log.warning("jobs: the record of job %s is unreadable (%s); it is listed as damaged", d.name, exc)
                 mtime = datetime.fromtimestamp(d.stat().st_mtime, UTC).isoformat(timespec="milliseconds")
-                found.append(Job.placeholder(d.name, mtime.replace("+00:00", "Z")))
+                found.append(JobRecord.placeholder(d.name, mtime.replace("+00:00", "Z")))
                 continue
             if job.state == State.CANCELLED:
                 self.remove_files(job.id)
@@ -344,7 +348,7 @@ class JobStore:
             return
         shutil.rmtree(trash, ignore_errors=True)
 
-    def measure(self, job: Job) -> int:
+    def measure(self, job: JobRecord) -> int:
         """(worker thread) Measure the job's folder into ``disk_bytes``."""
         try:
             job.disk_bytes = folder_bytes(self.job_dir(job.id))
@@ -354,7 +358,7 @@ class JobStore:
 
     # ---- owners, quotas, expiry, listing -------------------------------------------------------
     @staticmethod
-    def visible(job: Job, owner: str | None, admin: bool) -> bool:
+    def visible(job: JobRecord, owner: str | None, admin: bool) -> bool:
         """Whether a caller sees ``job``: admins and servers without keys (``owner`` None and not admin is
         only passed then) see every job, a key only its own."""
         return admin or owner is None or job.owner == owner
@@ -379,11 +383,11 @@ class JobStore:
         return out
 
     def page(self, owner: str | None, admin: bool, state: str | None, after: tuple[str, str] | None,
-             limit: int) -> tuple[list[Job], tuple[str, str] | None]:
+             limit: int) -> tuple[list[JobRecord], tuple[str, str] | None]:
         """Up to ``limit`` jobs the caller sees, oldest first (by ``(created, id)``), after the position
         ``after`` (the cursor of the previous page, which stays valid when its job is deleted); and the
         next page's cursor (None at the end)."""
-        out: list[Job] = []
+        out: list[JobRecord] = []
         for j in self.jobs.values():
             if after is not None and (j.created, j.id) <= after:
                 continue
@@ -393,7 +397,7 @@ class JobStore:
                 out.append(j)
         return out, None
 
-    def open_output(self, job: Job, fmt: str, verified: dict[str, tuple[int, int]]) -> Download | None:
+    def open_output(self, job: JobRecord, fmt: str, verified: dict[str, tuple[int, int]]) -> Download | None:
         """(worker thread) Output ``fmt`` of a done job, opened, once its size (and, the first time it is seen
         with this size and mtime, its sha256: ``verified``) matches what the run recorded; None if missing or
         damaged. Folders (``ply``, ``mesh``) are zipped once (stored, fixed timestamps) next to them."""

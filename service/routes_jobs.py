@@ -76,9 +76,14 @@ class JobDocument(BaseModel):
     started: str | None = Field(None, description="when the latest run started")
     finished: str | None = Field(None, description="when it ended; finished jobs expire jobs_expire_s after this")
     runs: int = Field(..., description="child processes started for this job (more than 1: it was resumed)")
+    executor: Literal["local", "ray"] | None = Field(None, description="where the latest run computes the frames: "
+                                                                       "local (the job's process) or ray (a Ray "
+                                                                       "cluster, jobs_executor); null before it runs")
     error: str | None = Field(None, description="failed: why, one line (the job process's own message)")
     error_code: str | None = Field(None, description="failed: what kind of error (e.g. invalid_motion, "
-                                                     "insufficient_storage, damaged_record)")
+                                                     "insufficient_storage, damaged_record, executor_unavailable)")
+    error_field: str | None = Field(None, description="failed: the input or server setting at fault (e.g. "
+                                                      "jobs_ray_address); null when it is the job as a whole")
     exit_code: int | None = Field(None, description="failed: the job process's exit status (negative: signal)")
     result: str | None = Field(None, description="done: download URL of the first output")
     results: dict[str, str] = Field(default_factory=dict, description="done: download URL per output")

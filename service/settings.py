@@ -182,6 +182,18 @@ class Settings(BaseModel):
                                          "for this long; also the grace before jobs_upload_min_rate applies")
     jobs_upload_min_rate: float = Field(65536.0, ge=0, description="job uploads: 408 when the average rate falls "
                                         "below this many bytes/s after jobs_upload_timeout_s (0: no minimum)")
+    jobs_executor: Literal["local", "ray"] = Field("local", description="where a job's frames are computed: local "
+                                                   "(in the job's child process) or ray (one task per frame on the Ray "
+                                                   "cluster at jobs_ray_address, the frames written back here by the "
+                                                   "child; the ray extra; docs/deploy.md)")
+    jobs_ray_address: str | None = Field(None, max_length=500, description="jobs_executor ray: the cluster, as "
+                                         "host:port of its head (what `ray start --address` takes; this machine must "
+                                         "be a node of it), ray://host:port (Ray Client, the ray[client] package) or "
+                                         "auto (the cluster this machine is a node of)")
+    jobs_ray_workers: int = Field(0, ge=0, le=100_000, description="jobs_executor ray: frame tasks one job runs at "
+                                  "once (0: as many as the cluster's CPUs hold when the job starts)")
+    jobs_ray_cpus: int = Field(1, ge=1, le=256, description="jobs_executor ray: CPUs each frame task takes on its "
+                               "node, and its onnxruntime threads")
 
     @field_validator("max_body_bytes")
     @classmethod
@@ -197,6 +209,13 @@ class Settings(BaseModel):
     def _depths(self) -> Settings:
         if self.poisson_depth > self.poisson_max_depth:
             raise ValueError("poisson_depth must not exceed poisson_max_depth")
+        return self
+
+    @model_validator(mode="after")
+    def _ray_address(self) -> Settings:
+        if self.jobs_executor == "ray" and not (self.jobs_ray_address or "").strip():
+            raise ValueError("jobs_executor ray needs jobs_ray_address (host:port of the cluster's head, "
+                             "ray://host:port or auto)")
         return self
 
     def body_limit(self, route: str) -> int:

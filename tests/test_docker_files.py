@@ -1,7 +1,8 @@
 """The container files (docker/) and what the images rely on, checked without a container engine:
 
-* the serving path needs no scipy (the ``serve`` image has none): ``closet.model.body.sequence`` rotates in
-  numpy with scipy's formulas, and its results are bit-identical to scipy's;
+* the serving path needs no scipy (the ``serve`` image has none): ``closet.model.body.sequence`` rotates with
+  the numpy half of ``closet.model.ops.rotation`` (scipy's formulas), and its float32 results are
+  bit-identical to scipy's;
 * docker/Dockerfile has the two targets, ``FROM python:3.11-slim`` by default, and serve-mesh builds on serve;
 * no package mirror or registry address is written anywhere in the repository (mirrors come from the
   building machine's configuration: docker/smoke.sh);
@@ -21,13 +22,14 @@ import pytest
 
 from closet.model.body import sequence as S
 from closet.model.body.pose import SMPLXPose
+from closet.model.ops import rotation as rot
 from closet.model.ops.axes import up_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 
 
-# ---- numpy rotations == scipy's, bit for bit ------------------------------------------------------------------
+# ---- numpy rotations == scipy's ----------------------------------------------------------------------------
 def _rotvecs(rng: np.random.Generator, n: int) -> np.ndarray:
     """Random axis-angle vectors over every branch: zero, below and at the 1e-3 Taylor threshold, up to pi."""
     v = rng.normal(size=(n, 3))
@@ -37,19 +39,36 @@ def _rotvecs(rng: np.random.Generator, n: int) -> np.ndarray:
     return v
 
 
-def test_numpy_rotations_equal_scipy_bitwise():
+def _wxyz(q: np.ndarray) -> np.ndarray:
+    """scipy's (x, y, z, w) quaternions in the project's (w, x, y, z) order."""
+    return q[..., [3, 0, 1, 2]]
+
+
+def test_numpy_rotations_equal_scipy():
+    """Bit for bit where numpy and scipy evaluate the same functions (``from_rotvec``, ``from_matrix``); rotation
+    vectors of quaternions within 4e-15 rad (a few ulp of pi): numpy's vectorised ``arctan2`` differs from the
+    C library's ``atan2`` that scipy's Cython calls by an ulp on some machines (on the development machine), and
+    scipy's product rounds in its own order; the float32 pose fields (the tests below) never see either."""
     Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
     rng = np.random.default_rng(34)
     v = _rotvecs(rng, 50_000)
-    assert np.array_equal(S._quat_from_rotvec(v), Rotation.from_rotvec(v).as_quat())
+    assert np.array_equal(rot.axis_angle_to_quaternion_np(v), _wxyz(Rotation.from_rotvec(v).as_quat()))
     # unnormalised quaternions, including w == 0 (the sign rule of the first nonzero component)
     q = rng.normal(size=(50_000, 4)) * rng.uniform(0.1, 10, (50_000, 1))
     q[:200, 3] = 0
     q[:4] = [[-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -2, 0], [1e-300, 0, 0, 1]]
-    assert np.array_equal(S._rotvec_from_quat(q), Rotation.from_quat(q).as_rotvec())
-    for R in (up_rotation("z", "y"), up_rotation("y", "z"), np.eye(3)):
+    got, ref = rot.quaternion_to_axis_angle_np(_wxyz(q)), Rotation.from_quat(q).as_rotvec()
+    assert np.abs(got - ref).max() <= 4e-15
+    assert np.array_equal(got[:4], ref[:4])  # the sign rule, exactly
+    Rs = Rotation.random(2000, random_state=3).as_matrix()
+    for R in (up_rotation("z", "y"), up_rotation("y", "z"), np.eye(3), *Rs[:3]):
+        assert np.array_equal(rot.matrix_to_quaternion_np(R), _wxyz(Rotation.from_matrix(R).as_quat(canonical=False)))
         ref = (Rotation.from_matrix(R) * Rotation.from_rotvec(v)).as_rotvec()
-        assert np.array_equal(S._rotvec_from_quat(S._quat_mul(S._quat_from_matrix(R), S._quat_from_rotvec(v))), ref)
+        got = rot.quaternion_to_axis_angle_np(rot.quaternion_multiply_np(rot.matrix_to_quaternion_np(R),
+                                                                         rot.axis_angle_to_quaternion_np(v)))
+        assert np.abs(got - ref).max() <= 4e-15
+    # batched matrices: the same as one at a time
+    assert np.array_equal(rot.matrix_to_quaternion_np(Rs), np.stack([rot.matrix_to_quaternion_np(R) for R in Rs]))
 
 
 def _resample_scipy(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPose:
@@ -65,7 +84,7 @@ def _resample_scipy(pose: SMPLXPose, src_fps: float, dst_fps: float) -> SMPLXPos
             out[k] = np.zeros((n,) + v.shape[1:], np.float32)
         elif k in S.ROTATION_FIELDS:
             q = Rotation.from_rotvec(v.astype(np.float64).reshape(-1, 3)).as_quat().reshape(T, -1, 4)
-            qi = S._slerp(q[i0], q[i1], w[:, None, None])
+            qi = rot.quaternion_slerp_np(q[i0], q[i1], w[:, None, None])  # slerp does not depend on the order
             out[k] = Rotation.from_quat(qi.reshape(-1, 4)).as_rotvec().reshape((n,) + v.shape[1:]).astype(np.float32)
         else:
             out[k] = S.lerp_frames(v, i0, i1, w).astype(np.float32)

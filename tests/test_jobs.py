@@ -450,7 +450,7 @@ def test_start_kills_a_leftover_child_and_runs_the_job(bundle_dir, bundle, motio
     import sys
     from dataclasses import asdict
 
-    from closet.service.jobs import Job, new_job_id
+    from closet.service.jobs import JobRecord, new_job_id
 
     jobs = tmp_path / "jobs"
     job_id = new_job_id()
@@ -459,7 +459,7 @@ def test_start_kills_a_leftover_child_and_runs_the_job(bundle_dir, bundle, motio
     shutil.copy(motions["short"], d / "motion.npz")
     orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "closet.cli.animate", job_id],
                               start_new_session=True)
-    job = Job(id=job_id, outfit=OUTFIT, options={"fps": 30.0, "num_points": POINTS, "formats": ["npz"], "mesh": False,
+    job = JobRecord(id=job_id, outfit=OUTFIT, options={"fps": 30.0, "num_points": POINTS, "formats": ["npz"], "mesh": False,
                                                  "z_up": True},
               input={"kind": "pose", "media_type": "application/x-npz", "file": "motion.npz", "bytes": 0, "sha256": "",
                      "frames": 8, "fps": 30.0}, fps=30.0, frames_total=8, state="running", runs=1, pid=orphan.pid)

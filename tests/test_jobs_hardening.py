@@ -41,7 +41,7 @@ from test_service_http import OUTFIT, LiveServer
 
 from closet.animation import encode_animated_glb
 from closet.service import jobs_child, jobs_upload
-from closet.service.jobs import Job, child_env, new_job_id
+from closet.service.jobs import JobRecord, child_env, new_job_id
 from closet.service.settings import ApiKey, Settings
 
 KEYS = [ApiKey(name="alice", key="alice-key-1", scopes=["infer", "read"]),
@@ -134,7 +134,7 @@ def _write_job(jobs: Path, motions, state="done", finished="2001-01-01T00:00:00.
     (d / "out").mkdir(parents=True)
     (d / "motion.npz").write_bytes(motions["short"].read_bytes())
     (d / "out" / "sequence.npz").write_bytes(b"x" * 100)
-    job = Job(id=job_id, outfit=OUTFIT, options={"fps": 30.0, "num_points": POINTS, "formats": ["npz"], "mesh": False,
+    job = JobRecord(id=job_id, outfit=OUTFIT, options={"fps": 30.0, "num_points": POINTS, "formats": ["npz"], "mesh": False,
                                                  "z_up": True, "up": None, "floor": False, "labels": False},
               input={"kind": "pose", "media_type": "application/x-npz", "file": "motion.npz", "bytes": 10,
                      "sha256": "", "frames": 8, "fps": 30.0}, fps=30.0, frames_total=8, state=state,
