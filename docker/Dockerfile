@@ -32,6 +32,7 @@ COPY model model
 COPY export export
 COPY service service
 COPY cli cli
+COPY animation animation
 # the package without its declared dependencies (torch is an extra; scipy is not needed to serve)
 RUN --mount=type=secret,id=pip-cert . /usr/local/bin/pip-env && /opt/closet/bin/pip install -q --no-deps . \
  && SP=$(/opt/closet/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \

@@ -243,3 +243,16 @@ def test_compose_two_replicas_behind_one_port():
     mounts = [v.split(":")[0] for n in replicas for v in services[n].get("volumes", [])]
     assert len(mounts) == len(set(mounts))
     assert re.search(r"upstream closet-jobs \{\s*server " + owners[0] + r":8000;\s*\}", conf)
+
+
+def test_the_image_copies_every_package_folder_the_distribution_maps():
+    """Every folder of pyproject's ``package-dir`` (read with tomllib, not by the Dockerfile's own layout) is copied
+    into the build stage before ``pip install .``, so a package moved to a new top-level folder cannot be left out."""
+    import tomllib
+
+    folders = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values())
+    text = (DOCKER / "Dockerfile").read_text()
+    copied = set(re.findall(r"^COPY (\S+) \1$", text, re.M))
+    assert folders <= copied, f"not copied into the image: {sorted(folders - copied)}"
+    install = text.index("pip install -q --no-deps .")
+    assert all(text.index(f"COPY {f} {f}") < install for f in folders)
