@@ -20,7 +20,6 @@ The ONNX files do not change; the manifest is rewritten atomically, its other ke
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle
+from .bundle import Bundle, load_bundle, update_manifest
 from .runtime_openvino import ACCURACY_BOUND, cpu_flags, cpu_support, isa_flags, openvino_version, record_key
 
 #: calibration frames per test clip (evenly spread over the clip)
@@ -238,7 +237,7 @@ def calibrate(path: str | Path, study: bool = False, write: bool = True, threads
             out["bf16_study"] = bf16_study(path, ref, poses, layers, threads, log)
     log(f"  ({time.perf_counter() - t0:.0f} s)")
     if write:
-        write_accuracy(path, out)
+        update_manifest(path, {"accuracy": out})
     return out
 
 
@@ -316,16 +315,6 @@ def bf16_study(path: Path, ref, poses: Poses, hidden: list[str], threads: int, l
         out.append({"bf16": what, **dev})
         log(f"    bf16 {what}: {_fmt(dev)}")
     return out
-
-
-def write_accuracy(path: Path, accuracy: dict) -> None:
-    """The manifest with ``accuracy`` replaced, written atomically (key order kept)."""
-    from ..animation.files import atomic_write
-
-    mpath = Path(path) / "manifest.json"
-    manifest = json.loads(mpath.read_text())
-    manifest["accuracy"] = accuracy
-    atomic_write(mpath, json.dumps(manifest, indent=2).encode())  # as closet export writes it
 
 
 def _fmt(r: dict) -> str:
