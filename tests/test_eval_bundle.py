@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from closet.export.bundle import load_bundle
 from closet.model.ops.canonical import canonical_body
 from closet.model.ops.sampling import sample_random, surface_points
-from closet.model.train.evaluate import BundlePoints, evaluate
+from closet.model.train.evaluate import BundlePoints, NetworkPoints, evaluate
 
 
 def canonical_frames(body, n: int = 3, offset: float = 0.02) -> dict:
@@ -64,16 +64,50 @@ def test_bundle_points_refuse_bad_requests(shared_bundle, frames):
         points(other, 0)
 
 
-def test_bundle_points_refuse_a_gravity_input_bundle(shared_bundle, tmp_path):
-    import shutil
+def test_a_gravity_input_bundle_scores_what_its_network_scores(shared_bundle, tmp_path):
+    """Canonical packed frames have no root rotation: a bundle that takes the gravity direction sees each frame posed
+    in the world with the frame's recorded root rotation, and its points come back to the canonical frame, so it
+    scores what its network, fed the same down direction, scores; frames that do not record the rotation are refused."""
+    from scipy.spatial.transform import Rotation
 
-    path = tmp_path / "gravity"
-    shutil.copytree(shared_bundle.path, path)
-    manifest = json.loads((path / "manifest.json").read_text())
-    manifest["canonical"]["gravity_up"] = [0.0, 1.0, 0.0]
-    (path / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ValueError, match="takes the gravity direction"):
-        BundlePoints({OUTFIT: load_bundle(path)}, [OUTFIT], 100)
+    from closet.export.build import export_bundle
+    from closet.model.network.closet import ClosetConfig, ClosetModel
+    from closet.model.ops.canonical import gravity_direction
+
+    body = shared_bundle.body
+    torch.manual_seed(SEED)
+    model = ClosetModel(ClosetConfig.small(gravity_input=True, decoder_activation="silu"), body.rest_vertices,
+                        body.faces).eval()
+    g = torch.Generator().manual_seed(SEED)
+    with torch.no_grad():  # random output heads and norms (zero or identity at init), so the input reaches every point
+        for name, t in model.state_dict().items():
+            if t.dtype.is_floating_point and ("running_var" in name or "weight" in name or "bias" in name):
+                t.add_(torch.randn(t.shape, generator=g) * 0.1)
+                if "running_var" in name:
+                    t.abs_().add_(0.5)
+    path = export_bundle(model, body, tmp_path / "gravity", outfit=OUTFIT, num_points=400, program=False)
+    with torch.no_grad():
+        frames = canonical_frames(body)
+    n = len(frames["outfit"])
+    tilts = Rotation.from_rotvec([[0.0, 0.4, 0.0], [-1.5, 0.2, 0.0], [0.3, -2.0, 1.0]][:n]).as_matrix()  # upright to lying
+    frames["root_rotation"] = torch.as_tensor(tilts, dtype=torch.float32)
+    frames["gravity"] = gravity_direction(frames["root_rotation"].double()).float()
+    net = evaluate(model, body, frames, [OUTFIT], n_points=400)
+    onnx = evaluate(BundlePoints({OUTFIT: load_bundle(path)}, [OUTFIT], 400), body, frames, [OUTFIT], n_points=400)
+    a = np.array([r["chamfer"] for r in net["methods"]["closet"]["per_frame"]])
+    b = np.array([r["chamfer"] for r in onnx["methods"]["closet"]["per_frame"]])
+    np.testing.assert_allclose(b, a, rtol=5e-3)
+    # point for point (the bundle's queries are the network's in another order): the lying frame's points match the
+    # network's with its own down direction, and not those with the upright frame's
+    from scipy.spatial import cKDTree
+
+    points = NetworkPoints(model, 400)
+    lying = BundlePoints({OUTFIT: load_bundle(path)}, [OUTFIT], 400)(frames, 1)[0]
+    assert cKDTree(points(frames, 1)[0]).query(lying)[0].max() < 2e-5
+    assert cKDTree(points(dict(frames, gravity=frames["gravity"][[0, 0, 0]]), 1)[0]).query(lying)[0].mean() > 2e-4
+    bare = {k: v for k, v in frames.items() if k not in ("root_rotation", "gravity")}
+    with pytest.raises(ValueError, match="do not record their root rotation"):
+        BundlePoints({OUTFIT: load_bundle(path)}, [OUTFIT], 400)(bare, 0)
 
 
 def test_eval_cli_takes_bundles(shared_bundle, tmp_path):

@@ -275,6 +275,14 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     placed = cfgs["stage_term_skin_free_template"]  # and template placement: features and frames at the template
     assert placed.network_overrides["query_placement"] == "template"
     assert dataclasses.replace(placed, network_overrides=free.network_overrides, out_dir=free.out_dir) == free
+    for lever, key, value in (("gravity", "gravity_input", True), ("wide", "decoder_hidden", 256)):
+        cfg = cfgs[f"stage_term_skin_free_{lever}"]  # the gravity input; a decoder twice as wide
+        assert cfg.network_overrides[key] == value
+        assert dataclasses.replace(cfg, network_overrides=free.network_overrides, out_dir=free.out_dir) == free
+    prod_gravity = cfgs["product_skin_gravity"]  # the gravity run's 30-epoch continuation
+    assert prod_gravity.init_from.endswith(f"{cfgs['stage_term_skin_free_gravity'].out_dir}/epoch_0012.pt")
+    assert dataclasses.replace(prod_gravity, network_overrides=free.network_overrides, out_dir=cfgs["product_skin"].out_dir,
+                               init_from=cfgs["product_skin"].init_from) == cfgs["product_skin"]
     prod_placed = cfgs["product_skin_template"]  # its 30-epoch continuation, as product_skin continues the freer table
     assert prod_placed.init_from.endswith(f"{placed.out_dir}/epoch_{placed.epochs:04d}.pt")
     assert dataclasses.replace(prod_placed, network_overrides=free.network_overrides, out_dir=cfgs["product_skin"].out_dir,

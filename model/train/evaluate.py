@@ -100,10 +100,6 @@ class BundlePoints:
                 raise ValueError(f"bundle {name!r} serves at most {b.max_points} points, asked for {n_points}")
             if b.body.topology_sha256 != first.body.topology_sha256:
                 raise ValueError(f"bundles {first.name!r} and {name!r} are on different bodies")
-            if "gravity_up" in b.manifest.get("canonical", {}):
-                # packed frames are canonical: the bundle would see no root rotation, so the wrong down direction
-                raise ValueError(f"bundle {name!r} takes the gravity direction, which canonical packed frames do "
-                                 "not carry; evaluate its checkpoint instead")
         self.bundles, self.outfit_names, self.n_points = bundles, list(outfit_names), n_points
         self.template = torch.as_tensor(first.rest_vertices, dtype=torch.float32)
         self.faces = torch.as_tensor(first.faces)
@@ -114,8 +110,20 @@ class BundlePoints:
             raise ValueError(f"frame {frames['names'][i]} is of outfit {name!r}, which has no bundle")
         b = self.bundles[name]
         v = frames["verts"][i : i + 1].numpy()
+        R = None
+        if "gravity_up" in b.manifest.get("canonical", {}):
+            # a canonical frame has no root rotation, so it would give the bundle the wrong down direction: pose
+            # the body in the world with the frame's root rotation, and bring the points back (the frame turns
+            # about the canonical origin, the root, so no translation enters)
+            if "root_rotation" not in frames:
+                raise ValueError(f"bundle {name!r} takes the gravity direction, and these frames do not record their "
+                                 "root rotation (no global_orient)")
+            R = frames["root_rotation"][i].double().numpy()
+            v = (v.astype(np.float64) @ R.T).astype(np.float32)
         A, _ = b.transforms_from_vertices(v)
         p, n = b.clothe(v, A, self.n_points)
+        if R is not None:
+            p, n = (p.astype(np.float64) @ R).astype(np.float32), (n.astype(np.float64) @ R).astype(np.float32)
         return p[0], n[0]
 
     def garment_template(self, outfit_idx: int, outfit: str) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..ops.canonical import gravity_direction
+
 
 def _frame_rng(seed: int, name: str) -> np.random.Generator:
     """The generator of one frame's load-time subset, from the seed and the frame id (``outfit/scan_name``;
@@ -36,8 +38,8 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     """All frames of the given outfits as stacked tensors: ``verts (N,V,3)``, ``vtransf (N,V,3,3)``,
     ``joint_transforms (N,J,4,4)`` (:func:`frame_joint_transforms`),
     ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and, where every frame has what they
-    need, ``scan_labels (N,K)`` and ``gravity (N,3)`` (the down direction in the canonical frame, from the
-    frames' ``global_orient``). ``stride`` keeps every k-th frame;
+    need, ``scan_labels (N,K)``, ``root_rotation (N,3,3)`` (the root's world rotation, from the frames'
+    ``global_orient``) and ``gravity (N,3)`` (the down direction in the canonical frame, from the same). ``stride`` keeps every k-th frame;
     ``max_frames`` caps the frames kept per outfit.
 
     Scans of uneven size are cut to the smallest (:func:`common_scan_subset`, seeded by ``seed`` and the
@@ -72,8 +74,9 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     }
     if all(lab is not None for lab in labels):  # the scan's labels (0 skin, k garment), for evaluation
         out["scan_labels"] = torch.as_tensor(np.stack(labels))
-    if all(o is not None for o in orient):  # the world's down direction in each canonical frame
-        out["gravity"] = frame_gravity(body, torch.as_tensor(np.stack(orient)))
+    if all(o is not None for o in orient):  # the root's world rotation and the world's down direction in each frame
+        out["root_rotation"] = body.root_rotation(torch.as_tensor(np.stack(orient)).float()).float()
+        out["gravity"] = gravity_direction(out["root_rotation"]).float()
     out["joint_transforms"] = frame_joint_transforms(body, out["verts"])
     return out
 
@@ -112,8 +115,6 @@ def rest_references(root, outfits: list[str], body, num_points: int = 50_000, se
 
 def frame_gravity(body, global_orient: torch.Tensor) -> torch.Tensor:
     """The down direction ``(N, 3)`` in the canonical frame of frames posed with ``global_orient (N, 3)``."""
-    from ..ops.canonical import gravity_direction
-
     return gravity_direction(body.root_rotation(global_orient.float())).float()
 
 
