@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..export.bundle import Bundle
-from ..model.body.pose import SMPLXPose, check_pose_fields
+from ..export.bundle import Bundle, InputError
+from ..model.body.pose import PoseError, SMPLXPose
 from ..model.body.sequence import lerp_frames, load_amass, resample_times
 
 
@@ -100,10 +100,12 @@ def _body_range_error(v: np.ndarray, max_extent: float, first: int = 0) -> str |
 
 def _vertex_motion(name: str, v, fps_file: float | None, fps: float | None, bundle: Bundle, max_abs: float) -> MotionInput:
     v = np.asarray(v)
-    V = bundle.body.num_vertices
-    if v.dtype.kind not in "fiu" or v.ndim != 3 or v.shape[1:] != (V, 3):
-        raise AnimationError(f"{name}: a vertex sequence must be numbers of shape (T,{V},3) for body "
-                             f"{bundle.body.name!r}, got {v.dtype.str} {list(v.shape)}")
+    if v.dtype.kind not in "fiu":
+        raise AnimationError(f"{name}: a vertex sequence must be numbers, got {v.dtype.str}")
+    try:
+        bundle.body.check_vertex_shape(v.shape, name, lead="T")
+    except InputError as exc:
+        raise AnimationError(str(exc)) from None
     if v.shape[0] < 1:
         raise AnimationError(f"{name}: no frames")
     with np.errstate(over="ignore", invalid="ignore"):
@@ -190,12 +192,9 @@ def load_motion(source: str | Path, bundle: Bundle, fps: float | None = 30.0, *,
         mo = load_deepmimic(str(source), fps=fps or 30.0)
         m = MotionInput(str(source).replace("/", "-"), mo.fps, pose=mo.pose)
     if m.pose is not None:
-        if m.pose.body_pose.shape[1] != bundle.body.body_joints:
-            raise AnimationError(f"{name}: body_pose has {m.pose.body_pose.shape[1]} joints, body {bundle.body.name!r} "
-                                 f"takes {bundle.body.body_joints}")
         try:
-            check_pose_fields(m.pose, bundle.body.pose_inputs, bundle.body.name, bundle.body.num_betas)
-        except ValueError as exc:
+            bundle.body.check_pose(m.pose)
+        except PoseError as exc:
             raise AnimationError(f"{name}: {exc}") from None
     if max_frames is not None and m.num_frames > max_frames:
         raise AnimationError(f"{name}: {m.num_frames} frames at {m.fps:g} fps; at most {max_frames} are allowed",

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..export.bundle import Bundle, BundleError, load_bundle
+from ..export.bundle import Bundle, BundleError, InputError, check_num_points, load_bundle
 from ..model.extras import install_hint
 from ..model.ops.axes import UP_AXES
 from ..service.codecs import encode_npz
@@ -361,9 +361,10 @@ def animate(bundle: Bundle, motion: MotionInput, out: str | Path, opts: AnimateO
         if f not in FORMATS:
             raise AnimationError(f"unknown format {f!r}; choose from {', '.join(FORMATS)}", field="format",
                                  code="invalid_option")
-    if not 1 <= opts.num_points <= bundle.max_points:
-        raise AnimationError(f"num_points must be in [1, {bundle.max_points}] for outfit {bundle.name!r}, got {opts.num_points}",
-                             field="num_points", code="invalid_option")
+    try:
+        check_num_points(opts.num_points, bundle.max_points, bundle.name)
+    except InputError as exc:
+        raise AnimationError(str(exc), field=exc.field, code="invalid_option") from None
     if opts.workers < (0 if opts.executor == "ray" else 1):  # ray: 0 is as many as the cluster holds
         raise AnimationError(f"workers must be at least 1, got {opts.workers}", field="workers", code="invalid_option")
     if opts.up is not None and opts.up not in UP_AXES:

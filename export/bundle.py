@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.body.frozen_format import read_frozen, topology_sha256
-from ..model.body.pose import BODY_FIELDS, SMPLXPose, check_pose_fields
+from ..model.body.pose import BODY_FIELDS, PoseError, SMPLXPose, check_pose_fields
 from ..model.data.ply import PlyError, read_ply_points
 from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
 
@@ -59,6 +59,28 @@ class BundleError(ValueError):
     def __init__(self, message: str, code: str = "invalid_bundle"):
         super().__init__(message)
         self.code = code
+
+
+class InputError(ValueError):
+    """An input a bundle cannot run: the message says what is wrong, ``field`` which input it concerns
+    (``num_points``, the vertex field), ``code`` is ``invalid_input``. Callers read the attributes, never the
+    wording."""
+
+    code = "invalid_input"
+
+    def __init__(self, message: str, field: str):
+        super().__init__(message)
+        self.field = field
+
+
+def check_num_points(n: int, max_points: int, outfit: str | None = None) -> int:
+    """``n`` as an int when it is a point count the bundle bakes (1 to ``max_points``), else
+    :class:`InputError` on ``num_points``: the one range check of the bundle, the service and the animation
+    runs (``outfit`` names the outfit in the message)."""
+    if not 1 <= n <= max_points:
+        where = "this outfit" if outfit is None else f"outfit {outfit!r}"
+        raise InputError(f"num_points must be in [1, {max_points}] for {where}, got {n}", "num_points")
+    return int(n)
 
 
 def package_version() -> str:
@@ -105,6 +127,29 @@ class BodyInfo:
     topology_sha256: str
     #: the SMPL-X fields the body graph is driven by (jaw and eyes only for bodies with those joints)
     pose_inputs: tuple[str, ...] = BODY_INPUTS
+
+    def check_pose(self, pose: SMPLXPose) -> None:
+        """Refuse a pose this body cannot take, with a :class:`PoseError` naming the field: another number of
+        ``body_pose`` joints, or fields the body graph does not have (``check_pose_fields``: nonzero jaw or
+        eye poses on a body without those joints, more betas or expression than it takes). The one pose
+        check of the bundle, the service and the motion files."""
+        joints = pose.body_pose.shape[1]
+        if joints != self.body_joints:
+            raise PoseError(f"body_pose has {joints} joints; body {self.name!r} takes {self.body_joints}",
+                            field="body_pose")
+        check_pose_fields(pose, self.pose_inputs, self.name, self.num_betas)
+
+    def check_vertex_shape(self, shape: tuple[int, ...], field: str = "vertices", lead: str = "B",
+                           single: bool = False) -> None:
+        """Refuse vertex arrays of another shape than ``(lead,V,3)`` (or ``(V,3)`` where ``single``) for this
+        body, with an :class:`InputError` on ``field``: the one vertex-shape check of the bundle, the service
+        and the motion files (``lead`` names the leading axis in the message: ``B`` poses, ``T`` frames)."""
+        V = self.num_vertices
+        shape = tuple(int(d) for d in shape)
+        if shape[-2:] == (V, 3) and len(shape) in ((2, 3) if single else (3,)):
+            return
+        want = f"({V},3) or ({lead},{V},3)" if single else f"({lead},{V},3)"
+        raise InputError(f"{field}: expected shape {want} for body {self.name!r}, got {list(shape)}", field)
 
 
 class Bundle:
@@ -259,12 +304,8 @@ class Bundle:
     def pose_to_body(self, pose: SMPLXPose) -> tuple[np.ndarray, np.ndarray]:
         """SMPL-X parameters -> posed vertices ``(B,V,3)`` and joint transforms ``(B,J,4,4)`` (float32).
 
-        Raises ``PoseError`` (a ``ValueError``) for fields this body cannot take: nonzero jaw/eye poses on
-        a body without those joints, betas or expression beyond what the body graph has."""
-        check_pose_fields(pose, self.body.pose_inputs, self.body.name, self.body.num_betas)
-        if pose.body_pose.shape[1] != self.body.body_joints:
-            raise ValueError(f"body_pose has {pose.body_pose.shape[1]} joints; body {self.body.name} takes "
-                             f"{self.body.body_joints}")
+        Raises ``PoseError`` (a ``ValueError``) for a pose this body cannot take (:meth:`BodyInfo.check_pose`)."""
+        self.body.check_pose(pose)
         feed = {k: np.ascontiguousarray(getattr(pose, k), np.float32) for k in self.body.pose_inputs}
         if self.body.num_betas:
             betas = np.zeros((pose.batch_size, self.body.num_betas), np.float32)
@@ -295,10 +336,9 @@ class Bundle:
         return lbs_residual(vertices, self.rest_vertices, self.weights, joint_transforms)
 
     def point_index(self, num_points: int | None) -> np.ndarray:
-        """``arange(n)`` int64 (a read-only view, made once per bundle)."""
-        n = self.max_points if num_points is None else int(num_points)
-        if not 1 <= n <= self.max_points:
-            raise ValueError(f"num_points must be in [1, {self.max_points}], got {n}")
+        """``arange(n)`` int64 (a read-only view, made once per bundle); :class:`InputError` for ``n`` out of
+        range (:func:`check_num_points`)."""
+        n = self.max_points if num_points is None else check_num_points(num_points, self.max_points, self.name)
         return self._arange[:n]
 
     @property
@@ -313,10 +353,10 @@ class Bundle:
         """Posed body ``(B,V,3)`` + ``(B,J,4,4)`` -> points ``(B,n,3)``, unit normals ``(B,n,3)`` (float32).
 
         The pose half runs once; the point half runs over ``chunk`` points at a time (the result does not
-        depend on ``chunk``: every point is computed from the pose and its own features alone)."""
+        depend on ``chunk``: every point is computed from the pose and its own features alone). Raises
+        :class:`InputError` for vertices of another shape or a point count out of range."""
         v = np.ascontiguousarray(vertices, np.float32)
-        if v.ndim != 3 or v.shape[1:] != (self.body.num_vertices, 3):
-            raise ValueError(f"vertices must be (B,{self.body.num_vertices},3), got {v.shape}")
+        self.body.check_vertex_shape(v.shape)
         A = np.ascontiguousarray(joint_transforms, np.float32)
         idx = self.point_index(num_points)
         feats, root = self.encode(v, A)

@@ -1,6 +1,7 @@
-"""Animation jobs: the supervisor. Motion uploads become jobs (:mod:`.jobs_upload`), jobs live on disk
-(:mod:`.jobs_store`: records, the state machine, owners, quotas, expiry) and run as child processes
-(:mod:`.jobs_child`) that report their own progress and errors.
+"""Animation jobs: the supervisor, the lifecycle of the jobs' processes. Motion uploads become jobs
+(:mod:`.jobs_upload`), jobs live on disk (:mod:`.jobs_store`: records, the state machine, owners, quotas,
+expiry), the API reads them through the board (:mod:`.jobs_board`: documents, ETAs, admission of uploads) and
+they run as child processes (:mod:`.jobs_child`) that report their own progress and errors.
 
 :class:`JobRunner` lives on the server's event loop (``start`` in the lifespan start-up, ``stop`` in its
 shutdown). It runs at most ``jobs_workers`` children at a time in arrival order, each
@@ -27,7 +28,6 @@ from __future__ import annotations
 import asyncio
 import errno
 import logging
-import math
 import os
 import shutil
 import signal
@@ -35,10 +35,10 @@ import subprocess
 import sys
 import time
 from collections.abc import AsyncIterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-from .errors import ApiError
+from .jobs_board import JobBoard, Running
 from .jobs_child import CHECKS_FILE, ERROR_FILE, RUN_FILE, child_env, kill_orphan, read_json, read_progress, signal_child
 from .jobs_store import (
     FINAL_STATES,
@@ -68,48 +68,23 @@ log = logging.getLogger("closet.service.jobs")
 CHILD_MODULE = "closet.service.jobs_child"
 
 
-@dataclass
-class _Running:
-    """A job's live child: the process and the frame rate seen since its first new frame (for the ETA)."""
-
-    proc: subprocess.Popen
-    done: asyncio.Event
-    executor: str = "local"
-    rate_t0: float | None = None
-    rate_d0: int = 0
-    rate: float | None = None
-
-
-class JobRunner:
-    """The jobs' supervisor (see the module docstring). ``outfits`` maps outfit names to objects with a
-    ``bundle`` (whose ``path`` the child loads)."""
+class JobRunner(JobBoard):
+    """The jobs' supervisor (see the module docstring) on top of the board's bookkeeping (documents, ETAs,
+    admission: :class:`~.jobs_board.JobBoard`). ``outfits`` maps outfit names to objects with a ``bundle``
+    (whose ``path`` the child loads)."""
 
     def __init__(self, settings: Settings, outfits: dict, metrics=None):
-        self.settings = settings
         self.outfits = outfits
         self.root = Path(settings.jobs_dir).expanduser().resolve()
-        self.store = JobStore(self.root)
-        self.running: dict[str, _Running] = {}
-        self.closing = False
-        self._queue: asyncio.Queue[str] | None = None
+        super().__init__(settings, JobStore(self.root))
         self._tasks: list[asyncio.Task] = []
-        self._uploads: dict[str | None, int] = {}
         self._cancelling: set[str] = set()
         self._changed: asyncio.Event | None = None
         self._verified: dict[str, tuple[int, int]] = {}  # file -> (size, mtime_ns) whose digest was checked
-        self.frames_computed = 0
         if metrics is not None:
             self._export_metrics(metrics)
 
-    # ---- paths and compatibility ---------------------------------------------------------------
-    @property
-    def jobs(self) -> dict[str, JobRecord]:
-        return self.store.jobs
-
-    @property
-    def unavailable(self) -> str | None:
-        return self.store.unavailable
-
+    # ---- paths ---------------------------------------------------------------------------------
     def job_dir(self, job_id: str) -> Path:
         return self.store.job_dir(job_id)
 
@@ -204,101 +179,7 @@ class JobRunner:
         self.store.save(job)
         self._notify()
 
-    # ---- access --------------------------------------------------------------------------------
-    def check_available(self, submitting: bool = False) -> None:
-        """503 when the folder is another server's (or unusable), and for new jobs while shutting down."""
-        if self.store.unavailable:
-            raise ApiError(503, f"jobs are unavailable: {self.store.unavailable}", headers={"Retry-After": "60"})
-        if submitting and (self.closing or self._queue is None):
-            raise ApiError(503, "shutting down: not accepting jobs", headers={"Retry-After": "1"})
-
-    def get(self, job_id: str, caller=None) -> JobRecord | None:
-        """The job if it exists and ``caller`` (an :class:`~closet.service.auth.Caller`, None without keys)
-        may see it."""
-        job = self.store.get(job_id)
-        if job is None or caller is None:
-            return job
-        return job if self.store.visible(job, caller.owner, caller.admin) else None
-
-    def page(self, caller, state: str | None, after, limit: int):
-        owner, admin = (None, True) if caller is None else (caller.owner, caller.admin)
-        return self.store.page(owner, admin, state, after, limit)
-
-    def queued_count(self) -> int:
-        return sum(j.state == State.QUEUED for j in self.store.jobs.values())
-
-    def eta_s(self, job: JobRecord) -> float | None:
-        r = self.running.get(job.id)
-        if job.state != State.RUNNING or r is None:
-            return None
-        left = job.frames_total - job.frames_done
-        if left <= 0:
-            return 0.0
-        return round(left / r.rate, 2) if r.rate else None
-
-    def document(self, job: JobRecord) -> dict:
-        """The job as the API shows it (``routes_jobs.JobDocument``)."""
-        r = self.running.get(job.id)
-        url = f"/v1/jobs/{job.id}"
-        doc = {"id": job.id, "url": url, "events": f"{url}/events", "state": job.state, "outfit": job.outfit,
-               "owner": job.owner_name, "options": dict(job.options),
-               "input": {k: v for k, v in job.input.items() if k != "file"}, "fps": job.fps,
-               "frames_total": job.frames_total, "frames_done": job.frames_done, "eta_s": self.eta_s(job),
-               "frames_per_s": round(r.rate, 3) if r and r.rate else None, "created": job.created,
-               "started": job.started, "finished": job.finished, "runs": job.runs, "executor": job.executor,
-               "error": job.error, "error_code": job.error_code, "error_field": job.error_field,
-               "exit_code": job.exit_code, "result": None, "results": {},
-               "stats": None, "disk_bytes": job.disk_bytes if job.state in FINAL_STATES else None}
-        if job.state == State.DONE:
-            doc["results"] = {f: f"{url}/result?format={f}" for f in result_formats(job.options)}
-            doc["result"] = f"{url}/result"
-            doc["stats"] = job.stats
-        return doc
-
-    def retry_after(self) -> int:
-        """Seconds a refused client should wait: the soonest running job's ETA, 1-3600 (30 when unknown)."""
-        etas = [e for j in self.store.jobs.values() if (e := self.eta_s(j)) is not None]
-        return int(min(3600, max(1, math.ceil(min(etas))))) if etas else 30
-
     # ---- submission ----------------------------------------------------------------------------
-    def reserve_slot(self, owner: str | None = None, keyed: bool = False) -> None:
-        """Admit an upload: 429 ``queue_full`` when ``jobs_max_queued`` jobs are queued (checked again when
-        the upload is complete: uploads in progress never hold the queue), 429 ``quota_exceeded`` past the
-        owner's quotas (uploads in progress count for the key); pair with :meth:`release_slot`. Without keys
-        (``keyed`` False) only the disk quota applies to the one owner."""
-        self.check_available(submitting=True)
-        self._check_queue()
-        s = self.settings
-        active, size = self.store.usage(owner)
-        active += self._uploads.get(owner, 0)
-        if keyed and active >= s.jobs_max_queued_per_key:
-            raise ApiError(429, f"this API key has {active} jobs queued, running or uploading (at most "
-                                f"{s.jobs_max_queued_per_key}, jobs_max_queued_per_key)", field="authorization",
-                           code="quota_exceeded", headers={"Retry-After": str(self.retry_after())})
-        self._check_bytes(size, 0)
-        self._uploads[owner] = self._uploads.get(owner, 0) + 1
-
-    def _check_queue(self) -> None:
-        limit = self.settings.jobs_max_queued
-        if self.queued_count() >= limit:
-            wait = self.retry_after()
-            raise ApiError(429, f"job queue full: {self.queued_count()} jobs queued (at most {limit}); retry after "
-                                f"{wait} s", headers={"Retry-After": str(wait)}, code="queue_full")
-
-    def _check_bytes(self, used: int, more: int) -> None:
-        cap = self.settings.jobs_max_bytes_per_key
-        if cap and used + more > cap:
-            raise ApiError(429, f"the jobs of this API key take {used} bytes on disk and this one would add about "
-                                f"{more}; at most {cap} (jobs_max_bytes_per_key): delete finished jobs",
-                           field="authorization", code="quota_exceeded", headers={"Retry-After": "60"})
-
-    def release_slot(self, owner: str | None = None) -> None:
-        n = self._uploads.get(owner, 0) - 1
-        if n > 0:
-            self._uploads[owner] = n
-        else:
-            self._uploads.pop(owner, None)
-
     async def submit(self, chunks: AsyncIterator[bytes], container: str, media_type: str, outfit_name: str,
                      options: dict, limit: int, caller=None) -> JobRecord:
         """Receive an upload (``chunks``, at most ``limit`` bytes) into a scratch folder, validate it, and
@@ -482,7 +363,7 @@ class JobRunner:
             self._fail(job, code, "could not start the job's process" + (": no space left" if code != "internal_error"
                                                                           else ""))
             return
-        run = _Running(proc, asyncio.Event(), executor, rate_d0=job.frames_done)
+        run = Running(proc, asyncio.Event(), executor, rate_d0=job.frames_done)
         self.running[job.id] = run
         self._move(job, State.RUNNING, pid=proc.pid, runs=job.runs + 1, executor=executor)
         log.info("job %s running (child %d, %s executor, run %d, %d of %d frames already done)", job.id, proc.pid,
@@ -492,11 +373,7 @@ class JobRunner:
                 await asyncio.sleep(self.settings.jobs_poll_s)
                 n = await asyncio.to_thread(read_progress, out)
                 if n is not None and n != job.frames_done:
-                    now = time.monotonic()
-                    if run.rate_t0 is None:
-                        run.rate_t0, run.rate_d0 = now, n
-                    elif now > run.rate_t0 and n > run.rate_d0:
-                        run.rate = (n - run.rate_d0) / (now - run.rate_t0)
+                    run.observe(n, time.monotonic())
                     self.frames_computed += max(0, n - job.frames_done)
                     job.frames_done = n
                     self._notify()
@@ -535,15 +412,3 @@ class JobRunner:
             if not self.closing:
                 self.running.pop(job.id, None)
             run.done.set()
-
-    # ---- metrics -------------------------------------------------------------------------------
-    def _export_metrics(self, m) -> None:
-        def count(state: str) -> float:
-            return float(sum(j.state == state for j in self.store.jobs.values()))
-
-        for s in STATES:
-            m.jobs.labels(s).set_function(lambda s=s: count(s))
-        m.jobs_disk_bytes.set_function(lambda: float(sum(j.estimated_bytes() for j in self.store.jobs.values())))
-        m.jobs_frames_per_second.set_function(lambda: float(sum(r.rate or 0.0 for r in self.running.values())))
-        m.jobs_frames.set_function(lambda: float(self.frames_computed))
-        m.jobs_uploads.set_function(lambda: float(sum(self._uploads.values())))

@@ -24,6 +24,7 @@ from .jobs_store import FINAL_STATES, decode_cursor, encode_cursor
 from .jobs_upload import MAX_FPS, MIN_FPS
 from .schemas import ErrorBody
 from .state import ServiceState
+from .validation import check_num_points
 
 #: points per frame when the request does not say (at most the outfit's maximum)
 DEFAULT_NUM_POINTS = 10_000
@@ -314,10 +315,8 @@ def make_router(settings) -> APIRouter:
         if o is None:
             raise ApiError(404, f"no outfit {outfit[:100]!r}; served: {sorted(state.outfits)}", field="outfit")
         fmts = _formats(format)
-        n = min(DEFAULT_NUM_POINTS, o.max_points) if num_points is None else num_points
-        if not 1 <= n <= o.max_points:
-            raise ApiError(422, f"num_points must be in [1, {o.max_points}] for outfit {outfit!r}, got {n}",
-                           field="num_points")
+        n = check_num_points(min(DEFAULT_NUM_POINTS, o.max_points) if num_points is None else num_points,
+                             o.max_points, outfit)
         if "usd" in fmts:
             try:
                 import pxr  # noqa: F401

@@ -220,7 +220,7 @@ def to_clothe_input(tensors: dict[str, np.ndarray], o: Outfit) -> ClotheInput:
                                        transforms_field="inputs.joint_transforms")
     if "joint_transforms" in tensors:
         raise ApiError(400, "joint_transforms needs body_vertices", field="inputs.joint_transforms")
-    pose = parse_pose_json(dict(tensors), o.body, o.limits, many=False)
+    pose = parse_pose_json(dict(tensors), o.body, o.limits, many=False, field="inputs")  # v2 errors: inputs.<name>
     return ClotheInput.of_pose(pose, True, "inputs")
 
 

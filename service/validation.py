@@ -9,8 +9,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..export.bundle import BodyInfo
-from ..model.body.pose import POSE_FIELDS, PoseError, SMPLXPose, check_pose_fields, parse_pose, parse_pose_batch
+from ..export.bundle import BodyInfo, InputError
+from ..export.bundle import check_num_points as bundle_num_points
+from ..model.body.pose import POSE_FIELDS, PoseError, SMPLXPose, parse_pose, parse_pose_batch
 from .codecs import JSON_TYPES, NPY_TYPES, RAW_TYPES, decode_json, decode_npy, decode_raw_float32
 from .errors import ApiError
 
@@ -93,10 +94,10 @@ def check_vertices(arr, body: BodyInfo, limits: Limits, field: str = "vertices")
     """``(V,3)`` or ``(B,V,3)`` numbers -> float32 ``(B,V,3)`` and whether the input was batched: the dtype,
     finiteness, shape, batch size and coordinate range, each checked here once."""
     v = to_float32(arr, field)
-    V = body.num_vertices
-    if v.ndim not in (2, 3) or v.shape[-2:] != (V, 3):
-        raise ApiError(422, f"{field}: expected shape ({V},3) or (B,{V},3) for body {body.name!r}, got "
-                            f"{list(v.shape)}", field=field)
+    try:
+        body.check_vertex_shape(v.shape, field, single=True)
+    except InputError as exc:
+        raise ApiError(422, str(exc), field=exc.field) from None
     batched = v.ndim == 3
     v = v if batched else v[None]
     check_batch(v.shape[0], limits, field)
@@ -143,19 +144,21 @@ def _pose_field(prefix: str, exc: PoseError, index: int | None = None) -> str:
 
 
 def check_pose_for_body(pose: SMPLXPose, body: BodyInfo, field: str) -> None:
-    """What ``Bundle.pose_to_body`` would refuse (``check_pose_fields``), refused up front as a 422 that
+    """What ``Bundle.pose_to_body`` would refuse (:meth:`BodyInfo.check_pose`), refused up front as a 422 that
     names the field (and, for a ``poses`` list, the item)."""
     rows = range(pose.batch_size) if field == "poses" and pose.batch_size > 1 else [None]
     for i in rows:
         try:
-            check_pose_fields(pose if i is None else pose[i], body.pose_inputs, body.name, body.num_betas)
+            body.check_pose(pose if i is None else pose[i])
         except PoseError as exc:
             msg = f"{field}: {exc}" if i is None else f"poses[{i}]: {exc}"
             raise ApiError(422, msg, field=_pose_field(field, exc, i)) from None
 
 
-def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool) -> SMPLXPose:
-    field = "poses" if many else "pose"
+def parse_pose_json(obj, body: BodyInfo, limits: Limits, many: bool, field: str | None = None) -> SMPLXPose:
+    """Pose fields (one object, or a list of them where ``many``) parsed for ``body``; every 422 names the
+    request field under ``field``: ``pose`` / ``poses`` by default, ``inputs`` for the v2 tensors."""
+    field = field or ("poses" if many else "pose")
     try:
         pose = parse_pose_batch(obj, body_joints=body.body_joints) if many else \
             parse_pose(obj, body_joints=body.body_joints)
@@ -196,9 +199,12 @@ def parse_shape_header(value: str, body: BodyInfo) -> tuple[int, ...]:
         dims = tuple(int(x) for x in re.split(r"[,x ]+", value.strip().strip("()[]")) if x)
     except ValueError:
         raise ApiError(400, f"X-Shape must be 'B,{body.num_vertices},3' or '{body.num_vertices},3'", field="x-shape") from None
-    if len(dims) not in (2, 3) or dims[-2:] != (body.num_vertices, 3) or min(dims) < 1:
-        raise ApiError(422, f"X-Shape {list(dims)}: expected ({body.num_vertices},3) or (B,{body.num_vertices},3)",
-                       field="x-shape")
+    try:
+        body.check_vertex_shape(dims, "X-Shape", single=True)
+    except InputError as exc:
+        raise ApiError(422, str(exc), field="x-shape") from None
+    if min(dims) < 1:
+        raise ApiError(422, f"X-Shape {list(dims)}: a batch of no poses", field="x-shape")
     return dims
 
 
@@ -232,9 +238,12 @@ def parse_clothe_body(media: str | None, raw: bytes, body: BodyInfo, limits: Lim
                         "(little-endian float32) or application/x-npy", field="content-type")
 
 
-def check_num_points(n: int | None, max_points: int) -> int:
+def check_num_points(n: int | None, max_points: int, outfit: str | None = None) -> int:
+    """``n`` points per pose (None: ``max_points``), the bundle's range check
+    (:func:`closet.export.bundle.check_num_points`) as a 422 on ``num_points``."""
     if n is None:
         return max_points
-    if not 1 <= n <= max_points:
-        raise ApiError(422, f"num_points must be in [1, {max_points}] for this outfit, got {n}", field="num_points")
-    return int(n)
+    try:
+        return bundle_num_points(n, max_points, outfit)
+    except InputError as exc:
+        raise ApiError(422, str(exc), field=exc.field) from None

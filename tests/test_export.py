@@ -13,7 +13,7 @@ import torch
 from bundle_fixtures import NUM_POINTS
 
 from closet.export.build import OPSET, export_bundle, query_points
-from closet.export.bundle import BundleError, load_bundle
+from closet.export.bundle import BundleError, InputError, load_bundle
 from closet.model.body import load_body_model
 from closet.model.body.pose import SMPLXPose, parse_pose
 from closet.model.data.ply import read_ply_points
@@ -94,10 +94,10 @@ def test_point_subset_is_a_prefix_and_even(exported):
         assert np.array_equal(b_.clothe(v, A, num_points=500, chunk=64)[0], bundle.clothe(v, A, num_points=500, chunk=64)[0])
     with pytest.raises(ValueError, match="chunk must be at least 1"):
         bundle.clothe(v, A, chunk=0)
-    with pytest.raises(ValueError, match="num_points must be in"):
-        bundle.clothe(v, A, num_points=bundle.max_points + 1)
-    with pytest.raises(ValueError, match="vertices must be"):
-        bundle.clothe(v[:, :10], A)
+    for kw, field in (({"num_points": bundle.max_points + 1}, "num_points"), ({}, "vertices")):
+        with pytest.raises(InputError) as err:  # refused with the input's field, whatever the wording
+            bundle.clothe(v[:, :10] if field == "vertices" else v, A, **kw)
+        assert err.value.field == field and err.value.code == "invalid_input"
 
 
 def test_template_and_manifest(exported):

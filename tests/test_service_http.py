@@ -835,6 +835,20 @@ def test_v2_overflowing_poses_answer_422(http, name, shape, data):
     assert isinstance(r.json()["error"], str) and err["field"] == f"inputs.{name}" and err["code"] == "pose_out_of_range"
 
 
+V2_POSE_ERRORS = [("body_pose", [1, 3], [0, 0, 0]), ("betas", [1, 1], [0.5]), ("jaw_pose", [1, 3], [0.3, 0, 0])]
+
+
+@pytest.mark.parametrize("name,shape,data", V2_POSE_ERRORS, ids=[c[0] for c in V2_POSE_ERRORS])
+def test_v2_pose_errors_name_the_inputs(http, name, shape, data):
+    """A pose refused at parsing names the v2 body's own field, ``inputs.<name>`` (v1 says ``pose.<name>``)."""
+    r = http.post(f"/v2/models/{OUTFIT}/infer", json={"parameters": {"num_points": 20}, "inputs": [
+        {"name": name, "shape": shape, "datatype": "FP32", "data": data}]})
+    assert r.status_code == 422, r.text
+    err = _error(r)
+    assert err["field"] == f"inputs.{name}" and err["code"] == "invalid_input", err
+    assert err["message"].startswith("inputs: "), err
+
+
 def _nan_clothe(real):
     """``Bundle.clothe`` that spoils its output for bodies moved 1 m along x (points) or -x (normals)."""
     def clothe(v, t, n=None):
