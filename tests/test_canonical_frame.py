@@ -243,7 +243,7 @@ def test_default_bundle_moves_rigidly_over_http(default_bundle):
         P, N = clothe_pose(pose)
         pelvis = np.asarray(default_bundle.manifest["canonical"]["rest_root"]) + tr  # SMPL-X: transl moves the pelvis
         for _ in range(2):
-            M = _rigid(rng, 10.0, _up(default_bundle))
+            M = _rigid(rng, 5.0, _up(default_bundle))  # up to 8.7 m away: the service takes bodies within 10 m
             R_new = M[:3, :3] @ Rotation.from_rotvec(go).as_matrix()
             p_new = M[:3, :3] @ pelvis + M[:3, 3]  # where the pelvis goes; the root turns about it
             moved = dict(pose, global_orient=Rotation.from_matrix(R_new).as_rotvec().tolist(), transl=(tr + p_new - pelvis).tolist())
@@ -262,4 +262,4 @@ def test_default_bundle_moves_rigidly_over_http(default_bundle):
                 return z["points"][None] if z["points"].ndim == 2 else z["points"], \
                     z["normals"][None] if z["normals"].ndim == 2 else z["normals"]
 
-        check_rigid(clothe_vertices, v, A, rng, trials=2, up=_up(default_bundle))
+        check_rigid(clothe_vertices, v, A, rng, trials=2, max_t=5.0, up=_up(default_bundle))

@@ -133,9 +133,10 @@ class BundlePoints:
 
 
 def as_points(model, n_points: int):
-    """``model`` as a frame -> points callable: a :class:`BundlePoints` as is, a network wrapped in
-    :class:`NetworkPoints`."""
-    return model if isinstance(model, BundlePoints) else NetworkPoints(model, n_points)
+    """``model`` as a frame -> points callable: a network wrapped in :class:`NetworkPoints`; anything else (a
+    :class:`BundlePoints`, or another callable with its interface: ``template``, ``faces``, ``garment_template``)
+    as is."""
+    return NetworkPoints(model, n_points) if isinstance(model, torch.nn.Module) else model
 
 
 def body_surface(body, verts: torch.Tensor, face_idx, bary):
