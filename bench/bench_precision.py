@@ -56,7 +56,9 @@ def frame_flops(bundle_path: Path, n: int, threads: int) -> float:
     b = load_bundle(bundle_path)
     body = load_body_model(str(b.path / "body.npz"))
     torch.manual_seed(0)
-    model = ClosetModel(ClosetConfig.from_dict(b.manifest["network"]["config"]), body.rest_vertices, body.faces).eval()
+    # the FLOPs depend on the shapes alone, so random weights (and the body's skinning weights for a learned table) do
+    model = ClosetModel(ClosetConfig.from_dict(b.manifest["network"]["config"]), body.rest_vertices, body.faces,
+                        skin_weights=body.weights).eval()
     model = graph_activations_(copy.deepcopy(model).fuse_batchnorm_())
     fi, bary = query_points(model.template, model.faces, n)
     enc = EncodeGraph(model, body.weights, body.rest_joints[0]).eval()
