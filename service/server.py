@@ -123,6 +123,10 @@ def build_server(settings: Settings, app=None, **config_kwargs) -> ClosetServer:
 
     app = app if app is not None else create_app(settings)
     config_kwargs.setdefault("http", JsonH11Protocol)
+    # no permessage-deflate on WebSockets: a stream frame is float32 arrays (about 240 kB at 10K points) that deflate
+    # shrinks by 5%, and compressing each one on the event loop took 12-15 ms of a 40-50 ms frame on two cores
+    # (bench/RESULTS.md, "The stream without compression"); clients that offer it see it declined (RFC 7692)
+    config_kwargs.setdefault("ws_per_message_deflate", False)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
                             timeout_graceful_shutdown=int(max(1, settings.shutdown_timeout_s)), lifespan="on",
                             proxy_headers=False, server_header=False, **config_kwargs)

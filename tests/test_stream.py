@@ -222,6 +222,8 @@ def test_a_client_that_stops_reading_does_not_grow_the_server():
         wait_ready(url, proc, timeout=300)
         ws_url = f"ws://127.0.0.1:{port}{URL}"
         with websockets.connect(ws_url, max_size=None) as ws:  # warm: a few frames of 50,000 points
+            # the client offers permessage-deflate (its default); the server declines it: frames go uncompressed
+            assert ws.response.headers.get("Sec-WebSocket-Extensions") is None, ws.response.headers
             json.loads(ws.recv())
             for _ in range(3):
                 ws.send(json.dumps({"pose": POSE, "num_points": 50000}))
