@@ -133,6 +133,8 @@ def test_page_loads_and_draws_two_poses(page, out_dir):
 
 
 def test_slider_drag_streams_frames(page, out_dir):
+    # the page has loaded its presets and drawn (run alone, this test must not drag sliders the page then resets)
+    wait_for(page, "() => window.viewer.stats.drawn > 0 && window.viewer.presets !== undefined")
     page.select_option("#joint", "15")  # left shoulder
     box = page.locator("#rz").bounding_box()
     y = box["y"] + box["height"] / 2
