@@ -5,6 +5,7 @@ finiteness after the float32 cast, plausible range, batch size, pose fields (thr
 from __future__ import annotations
 
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -90,14 +91,22 @@ def to_float32(arr, field: str) -> np.ndarray:
     return out
 
 
+@contextmanager
+def _as_422(field: str | None = None):
+    """A bundle's :class:`~closet.export.bundle.InputError` raised inside as the service's 422, on ``field``
+    (default: the error's own)."""
+    try:
+        yield
+    except InputError as exc:
+        raise ApiError(422, str(exc), field=field or exc.field) from None
+
+
 def check_vertices(arr, body: BodyInfo, limits: Limits, field: str = "vertices") -> tuple[np.ndarray, bool]:
     """``(V,3)`` or ``(B,V,3)`` numbers -> float32 ``(B,V,3)`` and whether the input was batched: the dtype,
     finiteness, shape, batch size and coordinate range, each checked here once."""
     v = to_float32(arr, field)
-    try:
+    with _as_422():
         body.check_vertex_shape(v.shape, field, single=True)
-    except InputError as exc:
-        raise ApiError(422, str(exc), field=exc.field) from None
     batched = v.ndim == 3
     v = v if batched else v[None]
     check_batch(v.shape[0], limits, field)
@@ -199,10 +208,8 @@ def parse_shape_header(value: str, body: BodyInfo) -> tuple[int, ...]:
         dims = tuple(int(x) for x in re.split(r"[,x ]+", value.strip().strip("()[]")) if x)
     except ValueError:
         raise ApiError(400, f"X-Shape must be 'B,{body.num_vertices},3' or '{body.num_vertices},3'", field="x-shape") from None
-    try:
+    with _as_422("x-shape"):
         body.check_vertex_shape(dims, "X-Shape", single=True)
-    except InputError as exc:
-        raise ApiError(422, str(exc), field="x-shape") from None
     if min(dims) < 1:
         raise ApiError(422, f"X-Shape {list(dims)}: a batch of no poses", field="x-shape")
     return dims
@@ -243,7 +250,5 @@ def check_num_points(n: int | None, max_points: int, outfit: str | None = None) 
     (:func:`closet.export.bundle.check_num_points`) as a 422 on ``num_points``."""
     if n is None:
         return max_points
-    try:
+    with _as_422():
         return bundle_num_points(n, max_points, outfit)
-    except InputError as exc:
-        raise ApiError(422, str(exc), field=exc.field) from None

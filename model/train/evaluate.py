@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..ops.canonical import to_canonical, to_world
 from ..ops.lbs import skin
 from ..ops.sampling import sample_fixed, surface_points
 from .frames import gravity_of, transforms_of
@@ -118,12 +119,12 @@ class BundlePoints:
             if "root_rotation" not in frames:
                 raise ValueError(f"bundle {name!r} takes the gravity direction, and these frames do not record their "
                                  "root rotation (no global_orient)")
-            R = frames["root_rotation"][i].double().numpy()
-            v = (v.astype(np.float64) @ R.T).astype(np.float32)
+            R = frames["root_rotation"][i : i + 1].double()
+            v = to_world(torch.as_tensor(v).double(), R).float().numpy()
         A, _ = b.transforms_from_vertices(v)
         p, n = b.clothe(v, A, self.n_points)
         if R is not None:
-            p, n = (p.astype(np.float64) @ R).astype(np.float32), (n.astype(np.float64) @ R).astype(np.float32)
+            p, n = (to_canonical(torch.as_tensor(x).double(), R).float().numpy() for x in (p, n))
         return p[0], n[0]
 
     def garment_template(self, outfit_idx: int, outfit: str) -> tuple[np.ndarray, np.ndarray]:

@@ -39,8 +39,8 @@ def load_frames(root, outfits, split, body, max_frames=None, stride: int = 1, se
     ``joint_transforms (N,J,4,4)`` (:func:`frame_joint_transforms`),
     ``scan (N,K,3)``, ``scan_n (N,K,3)``, ``outfit (N,)``, ``names``, and, where every frame has what they
     need, ``scan_labels (N,K)``, ``root_rotation (N,3,3)`` (the root's world rotation, from the frames'
-    ``global_orient``) and ``gravity (N,3)`` (the down direction in the canonical frame, from the same). ``stride`` keeps every k-th frame;
-    ``max_frames`` caps the frames kept per outfit.
+    ``global_orient``) and ``gravity (N,3)`` (the down direction in the canonical frame, from the same).
+    ``stride`` keeps every k-th frame; ``max_frames`` caps the frames kept per outfit.
 
     Scans of uneven size are cut to the smallest (:func:`common_scan_subset`, seeded by ``seed`` and the
     frame's id: the same arguments load the same subsets). Not a prefix: scans are stored ordered by label (skin
