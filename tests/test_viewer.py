@@ -3,8 +3,10 @@ browser through ``executable_path``; Playwright never downloads one). Skipped wh
 
 One served default skirt (``closet serve`` in a subprocess), one page, in order: the page loads with no console
 errors; a clothe over the socket is drawn (canvas pixels not blank, and different between two poses); dragging a
-joint slider updates the body through the socket (the rate is measured and printed); a motion uploaded from the
-page becomes a job that plays at least two frames. Screenshots go to the test's tmp folder (printed) and the rates
+joint slider updates the body through the socket (the rate is measured and printed); the frames after the first
+come without labels and the drawing keeps garment and body apart, with the frame header's timings in the stats;
+with drawing off, frames still arrive and nothing is drawn; a motion uploaded from the page becomes a job that
+plays at least two frames. Screenshots go to the test's tmp folder (printed) and the rates
 to ``viewer_rates.json`` beside them.
 """
 
@@ -57,7 +59,7 @@ def server(tmp_path_factory):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_ready(url, proc, timeout=300)
+        wait_ready(url, proc, timeout=900)  # a shared machine under load starts it slowly
         yield url
     finally:
         stop(proc)
@@ -157,6 +159,56 @@ def test_slider_drag_streams_frames(page, out_dir):
            page_render_fps=round(s1["renderFps"], 1), server_dropped=s1["dropped"], latency_ms=round(s1["latencyMs"], 1))
     assert frames >= 3, f"{frames} frames in {dt:.1f} s of slider drag"
     assert abs(float(page.input_value("#rz")) - (-3.14)) < 0.2  # the drag ended where it began
+    assert page.console_errors == [], page.console_errors
+
+
+def tints(img: np.ndarray) -> tuple[float, float]:
+    """Shares of the canvas in the garment's blue and in the body's skin tint (the point shader's two colours)."""
+    r, b = img[..., 0], img[..., 2]
+    return float((b > r + 40).mean()), float((r > b + 40).mean())
+
+
+def test_labels_once_and_header_timings(page, out_dir):
+    wait_for(page, "() => window.viewer.stats.drawn > 0 && window.viewer.presets !== undefined")
+    # the pose messages the page sends from here on, recorded on their way into the (already open) socket
+    page.evaluate("""() => { const send = WebSocket.prototype.send; window.sentMessages = [];
+      WebSocket.prototype.send = function (d) { window.sentMessages.push(d); return send.call(this, d); }; }""")
+    t0 = dict(stats(page)["timing"])
+    for preset in ("walk", "arms_down", "squat"):
+        page.click(f"button[data-preset={preset}]")
+        wait_frame_after(page, stats(page)["lastSeq"])
+    s = stats(page)
+    sent = [json.loads(m) for m in page.evaluate("() => window.sentMessages")]
+    assert len(sent) >= 3 and [m["labels"] for m in sent] == [False] * len(sent), sent
+    assert page.evaluate("() => window.viewer.state.labelsFor") == int(page.input_value("#points"))
+    garment, body = tints(canvas_pixels(page, out_dir / "pose_squat_labels.png"))
+    assert garment > 0.002 and body > 0.002, (garment, body)  # both still told apart without labels in the frames
+    frames = s["timing"]["frames"] - t0["frames"]
+    assert frames >= 3
+    server = (s["timing"]["serverMs"] - t0["serverMs"]) / frames
+    compute = (s["timing"]["computeMs"] - t0["computeMs"]) / frames
+    latency = (s["timing"]["latencyMs"] - t0["latencyMs"]) / frames
+    assert 0 < compute <= server <= latency, (compute, server, latency)
+    assert s["timing"]["renders"] > t0["renders"] and s["timing"]["frameJsMs"] > t0["frameJsMs"]
+    record(out_dir, garment_share=round(garment, 4), body_share=round(body, 4), server_ms=round(server, 1),
+           compute_ms=round(compute, 1), latency_ms=round(latency, 1))
+    assert page.console_errors == [], page.console_errors
+
+
+def test_frames_arrive_undrawn_with_drawing_off(page):
+    wait_for(page, "() => window.viewer.stats.drawn > 0")
+    page.evaluate("() => { window.viewer.options.draw = false; }")
+    try:
+        s0 = stats(page)
+        page.click("button[data-preset=walk]")
+        wait_frame_after(page, s0["lastSeq"])
+        s1 = stats(page)
+        assert s1["framesReceived"] > s0["framesReceived"] and s1["drawn"] == s0["drawn"]
+    finally:
+        page.evaluate("() => { window.viewer.options.draw = true; }")
+    page.click("button[data-preset=squat]")
+    wait_frame_after(page, s1["lastSeq"])
+    assert stats(page)["drawn"] > s1["drawn"]
     assert page.console_errors == [], page.console_errors
 
 

@@ -9,15 +9,26 @@ const JOINTS = ["left_hip", "right_hip", "spine1", "left_knee", "right_knee", "s
 const FRAME_MAGIC = 0x31534c43; // "CLS1" little-endian
 const HEADER_BYTES = 36;
 
-// ---- state, exposed for tests as window.viewer ---------------------------------------------------------------
-const stats = { framesReceived: 0, streamFps: 0, renderFps: 0, latencyMs: 0, dropped: 0, lastSeq: 0, sent: 0,
-  errors: 0, drawn: 0, playedFrames: 0, playFrame: -1, mode: "live", connected: false, lastError: "" };
+// ---- state, exposed for tests and benches as window.viewer ---------------------------------------------------
+// stats.timing holds running totals (ms) over the live frames and the renders, so a reader averages any span
+// from two reads: latency (pose sent to frame received), server and compute (the frame header's server_ms and
+// compute_ms), frameJs (the page's own work on a frame: parse and copy into the point buffers) and render
+// (renderer.render, which also uploads the changed buffers; with options.finish, until the drawing is done).
+const stats = { framesReceived: 0, streamFps: 0, renderFps: 0, latencyMs: 0, serverMs: 0, computeMs: 0, dropped: 0,
+  lastSeq: 0, sent: 0, errors: 0, drawn: 0, playedFrames: 0, playFrame: -1, mode: "live", connected: false,
+  lastError: "",
+  timing: { frames: 0, latencyMs: 0, serverMs: 0, computeMs: 0, frameJsMs: 0, renders: 0, renderMs: 0 } };
 const st = {
   key: sessionStorage.getItem("closet-api-key") || "",
   outfit: null, outfits: [], pose: zeroPose(), seq: 0, inFlight: 0, dirty: false, ws: null, wsOutfit: null,
-  anim: null, playing: false, playT0: 0, playStart: 0, frameTimes: [],
+  anim: null, playing: false, playT0: 0, playStart: 0, frameTimes: [], sentAt: new Map(), labelsFor: 0,
 };
-window.viewer = { stats, state: st };
+// options.inFlight: live poses sent ahead of their frames (a second one lets the server clothe while a frame
+// travels and is drawn; where the server and the browser share the cores it adds latency and no frames).
+// options.draw: false keeps receiving frames without drawing them, and options.finish waits for every render to
+// complete, so a bench can split the frame's cost between the socket, the page and the drawing.
+const options = { inFlight: 1, draw: true, finish: false };
+window.viewer = { stats, state: st, options };
 
 function zeroPose() {
   return { global_orient: [0, 0, 0], body_pose: new Array(63).fill(0), transl: [0, 0, 0] };
@@ -60,9 +71,16 @@ async function api(path, opts = {}) {
 }
 
 // ---- three.js scene -------------------------------------------------------------------------------------------
+// the drawing buffer's settings are fixed when the context is made, so the page's address picks them:
+// ?antialias=1 (multisampled: smoother point edges, a dearer render with software WebGL) and ?preserve=0 (the drawn
+// frame not kept for readPixels and toDataURL; screenshots of the page work either way)
 const canvas = $("canvas");
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+const query = new URLSearchParams(location.search);
+const flag = (name, dflt) => (query.has(name) ? query.get(name) !== "0" : dflt);
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: flag("antialias", false),
+  preserveDrawingBuffer: flag("preserve", true) });
 renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+const gl = renderer.getContext();
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x15171c);
 const camera = new THREE.PerspectiveCamera(35, 1, 0.01, 100);
@@ -108,6 +126,8 @@ function setPoints(points, normals, labels) {
   const n = points.length / 3;
   const pos = pointGeom.getAttribute("position");
   if (!pos || pos.count !== n) {
+    pointGeom.dispose(); // the old count's GPU buffers
+    st.labelsFor = 0; // fresh buffers: the live stream asks for the labels again
     pointGeom.setAttribute("position", new THREE.BufferAttribute(new Float32Array(points), 3));
     pointGeom.setAttribute("normal", new THREE.BufferAttribute(new Float32Array(normals), 3));
     pointGeom.setAttribute("label", new THREE.BufferAttribute(new Float32Array(n).fill(1), 1));
@@ -121,7 +141,7 @@ function setPoints(points, normals, labels) {
     la.needsUpdate = true;
   }
   pointGeom.setDrawRange(0, n);
-  needsRender = true;
+  redraw();
   cloud.visible = $("mode-points").checked || st.anim !== null;
   if (meshObj) meshObj.visible = !cloud.visible;
   stats.drawn++;
@@ -129,6 +149,7 @@ function setPoints(points, normals, labels) {
 
 // ---- orbit (drag, shift/right-drag pan, wheel) --------------------------------------------------------------
 const orbit = { theta: 0.5, phi: 1.35, radius: 3.2, target: new THREE.Vector3(0, -0.1, 0) };
+window.viewer.orbit = orbit; // the camera as the drag and the wheel leave it (read every frame)
 function placeCamera() {
   const { theta, phi, radius, target } = orbit;
   camera.position.set(target.x + radius * Math.sin(phi) * Math.sin(theta), target.y + radius * Math.cos(phi),
@@ -143,6 +164,7 @@ canvas.addEventListener("pointerdown", (e) => {
 });
 canvas.addEventListener("pointermove", (e) => {
   if (!drag) return;
+  wake();
   const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
   drag.x = e.clientX; drag.y = e.clientY;
   if (drag.pan) {
@@ -159,6 +181,7 @@ canvas.addEventListener("pointerup", () => { drag = null; });
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
   orbit.radius = Math.min(20, Math.max(0.3, orbit.radius * Math.exp(e.deltaY * 0.001)));
+  wake();
 }, { passive: false });
 
 function resize() {
@@ -171,9 +194,19 @@ function resize() {
   }
 }
 
-let renderCount = 0, renderT0 = performance.now(), needsRender = true;
+// Frames on demand: a frame is asked for only when something may have changed (a stream frame, a drag, the wheel,
+// a resize, a playing animation), so a still page costs the cores nothing while the server shares them.
+let renderCount = 0, renderT0 = performance.now(), needsRender = true, frameAsked = false;
 let lastCam = "";
+function wake() {
+  if (!frameAsked) { frameAsked = true; requestAnimationFrame(tick); }
+}
+function redraw() { needsRender = true; wake(); }
+window.viewer.redraw = redraw; // for a caller that changes viewer.orbit itself (a bench): draws it next frame
+new ResizeObserver(wake).observe(canvas);
+
 function tick(now) {
+  frameAsked = false;
   resize();
   placeCamera();
   const cam = camera.position.toArray().join() + camera.aspect;
@@ -183,18 +216,24 @@ function tick(now) {
     const f = Math.floor(st.playStart + ((now - st.playT0) / 1000) * fps) % st.anim.frames;
     if (f !== stats.playFrame) showAnimFrame(f);
   }
-  if (needsRender) { // only when something changed: an idle page leaves the cores to the server
+  if (needsRender) {
+    const t0 = performance.now();
     renderer.render(scene, camera);
+    if (options.finish) gl.finish();
+    stats.timing.renderMs += performance.now() - t0;
+    stats.timing.renders++;
     renderCount++;
     needsRender = false;
   }
-  if (now - renderT0 > 1000) {
-    stats.renderFps = (renderCount * 1000) / (now - renderT0);
-    renderCount = 0; renderT0 = now;
-    hud();
-  }
-  requestAnimationFrame(tick);
+  if (st.playing || drag) wake();
 }
+
+setInterval(() => {
+  const now = performance.now();
+  stats.renderFps = (renderCount * 1000) / (now - renderT0);
+  renderCount = 0; renderT0 = now;
+  hud();
+}, 1000);
 
 function hud() {
   const t = st.frameTimes, now = performance.now();
@@ -215,7 +254,7 @@ function connect() {
   const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/outfits/${encodeURIComponent(st.outfit)}/stream`;
   const ws = new WebSocket(url);
   ws.binaryType = "arraybuffer";
-  st.ws = ws; st.wsOutfit = st.outfit; st.inFlight = 0; stats.connected = false;
+  st.ws = ws; st.wsOutfit = st.outfit; st.inFlight = 0; st.labelsFor = 0; stats.connected = false;
   ws.onopen = () => { if (st.key) ws.send(JSON.stringify({ api_key: st.key })); };
   ws.onmessage = (ev) => {
     if (typeof ev.data === "string") {
@@ -241,35 +280,45 @@ function connect() {
 }
 
 function onFrame(buf) {
+  const t0 = performance.now();
   const dv = new DataView(buf);
   if (dv.getUint32(0, true) !== FRAME_MAGIC) return;
   const seq = dv.getUint32(4, true), n = dv.getUint32(8, true), flags = dv.getUint32(12, true);
   stats.dropped = dv.getUint32(16, true);
+  stats.computeMs = dv.getFloat32(24, true); stats.serverMs = dv.getFloat32(28, true);
   const pts = new Float32Array(buf, HEADER_BYTES, n * 3);
   const nrm = new Float32Array(buf, HEADER_BYTES + 12 * n, n * 3);
   const labels = flags & 1 ? new Uint8Array(buf, HEADER_BYTES + 24 * n, n) : null;
-  const sentAt = st.sentAt && st.sentAt.get(seq);
+  const tm = stats.timing;
+  const sentAt = st.sentAt.get(seq);
   if (sentAt !== undefined) {
-    stats.latencyMs = performance.now() - sentAt;
+    stats.latencyMs = t0 - sentAt;
     for (const k of st.sentAt.keys()) if (k <= seq) st.sentAt.delete(k);
+    tm.frames++; tm.latencyMs += stats.latencyMs; tm.serverMs += stats.serverMs; tm.computeMs += stats.computeMs;
   }
   st.inFlight = Math.max(0, st.inFlight - 1);
   stats.framesReceived++; stats.lastSeq = seq;
-  st.frameTimes.push(performance.now());
-  if (stats.mode === "live") setPoints(pts, nrm, labels);
+  st.frameTimes.push(t0);
+  if (stats.mode === "live" && options.draw) {
+    setPoints(pts, nrm, labels);
+    if (labels) st.labelsFor = n;
+  }
   if (st.dirty) sendPose();
+  tm.frameJsMs += performance.now() - t0;
 }
 
 function sendPose() {
   const ws = st.ws;
   if (!ws || ws.readyState !== WebSocket.OPEN || !stats.connected) { st.dirty = true; return; }
-  if (st.inFlight >= 1 || ws.bufferedAmount > 65536) { st.dirty = true; return; } // newest pose wins, here too
+  // newest pose wins, here too
+  if (st.inFlight >= options.inFlight || ws.bufferedAmount > 65536) { st.dirty = true; return; }
   st.dirty = false;
   st.seq = (st.seq + 1) >>> 0;
-  st.sentAt = st.sentAt || new Map();
   st.sentAt.set(st.seq, performance.now());
   st.inFlight++; stats.sent++;
-  ws.send(JSON.stringify({ seq: st.seq, num_points: Number($("points").value), labels: true, pose: st.pose }));
+  const n = Number($("points").value);
+  // the labels depend on the point count alone: asked for again only when the count changes
+  ws.send(JSON.stringify({ seq: st.seq, num_points: n, labels: st.labelsFor !== n, pose: st.pose }));
 }
 
 function poseChanged() {
@@ -397,7 +446,7 @@ async function refreshMesh() {
     scene.add(meshObj);
     cloud.visible = !$("mode-mesh").checked;
     meshObj.visible = $("mode-mesh").checked;
-    needsRender = true;
+    redraw();
     say(`Poisson mesh: ${(pos.length / 3).toLocaleString()} vertices, ${(idx.length / 3).toLocaleString()} faces.`);
   } catch (e) {
     say(e.message, true);
@@ -541,6 +590,7 @@ function play(on) {
   st.playT0 = performance.now();
   st.playStart = Math.max(0, stats.playFrame);
   $("play").textContent = on ? "Pause" : "Play";
+  wake();
 }
 
 async function download(fmt) {
@@ -565,7 +615,7 @@ async function start() {
   ["rx", "ry", "rz"].forEach((id) => $(id).addEventListener("input", onSlider));
   $("points").onchange = () => sendPose();
   $("outfit").onchange = () => { st.outfit = $("outfit").value; connect(); };
-  $("mode-points").onchange = () => { cloud.visible = true; if (meshObj) meshObj.visible = false; needsRender = true; };
+  $("mode-points").onchange = () => { cloud.visible = true; if (meshObj) meshObj.visible = false; redraw(); };
   $("mode-mesh").onchange = () => { if (stats.mode !== "live") goLive(); refreshMesh(); };
   $("dl-ply").onclick = () => download("ply");
   $("dl-glb").onclick = () => download("glb");
@@ -596,7 +646,7 @@ async function start() {
     $("file").value = "";
   };
   syncSliders();
-  requestAnimationFrame(tick);
+  wake();
   await boot();
 }
 
