@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle, update_manifest
+from .bundle import DECODE_CHUNK, Bundle, load_bundle, update_manifest
 from .runtime_openvino import ACCURACY_BOUND, cpu_flags, cpu_support, isa_flags, openvino_version, record_key
 
 #: calibration frames per test clip (evenly spread over the clip)
@@ -151,6 +151,16 @@ def emulated_bundle(path: Path, graphs: dict[str, set[str] | None], threads: int
     return b
 
 
+def decoder_feeds(b: Bundle, poses: Poses, chunk: int = DECODE_CHUNK):
+    """The decoder's real inputs: each pose encoded by ``b``, its points in chunks of ``chunk`` rows, as
+    :meth:`~closet.export.bundle.Bundle.decode` feeds them (what int8 is calibrated on)."""
+    for v, A in poses.bodies:
+        f, root = b.encode(v, A)
+        for i in range(0, b.max_points, chunk):
+            yield {"vertex_features": f, "root": root,
+                   "point_index": np.arange(i, min(b.max_points, i + chunk), dtype=np.int64)}
+
+
 # ---- int8 activation ranges --------------------------------------------------------------------------------
 def activation_ranges(path: Path, layers: list[str], b: Bundle, poses: Poses) -> dict[str, list[float]]:
     """``[min, max]`` of the activation input of each of ``layers`` (ONNX node names) over the poses' decoder
@@ -169,12 +179,9 @@ def activation_ranges(path: Path, layers: list[str], b: Bundle, poses: Poses) ->
     names = list(dict.fromkeys(tensors.values()))
     lo = {t: np.inf for t in names}
     hi = {t: -np.inf for t in names}
-    for v, A in poses.bodies:
-        f, root = b.encode(v, A)
-        for i in range(0, b.max_points, 16384):
-            idx = np.arange(i, min(b.max_points, i + 16384), dtype=np.int64)
-            for t, x in zip(names, sess.run(names, {"vertex_features": f, "root": root, "point_index": idx})):
-                lo[t], hi[t] = min(lo[t], float(x.min())), max(hi[t], float(x.max()))
+    for feed in decoder_feeds(b, poses):
+        for t, x in zip(names, sess.run(names, feed)):
+            lo[t], hi[t] = min(lo[t], float(x.min())), max(hi[t], float(x.max()))
     return {layer: [round(lo[t], 6), round(hi[t], 6)] for layer, t in tensors.items()}
 
 

@@ -300,6 +300,18 @@ def apply_int8(model, layers: list[str], ranges: dict[str, list[float]]):
     return model
 
 
+def folded_model(path: str | Path, model=None):
+    """``path`` (or its graph ``model``, changed in place) read by OpenVINO with its constants folded and shapes
+    made static (OpenVINO's offline pass, which compile_model runs too): the stages of :func:`stages` then have
+    the static input shapes that the layer fusions need. Quantisation comes after it, since the folding turns a
+    FakeQuantize of a weight into an fp32 constant."""
+    from openvino._offline_transformations import apply_moc_transformations
+
+    model = core().read_model(str(path)) if model is None else model
+    apply_moc_transformations(model, cf=True)
+    return model
+
+
 class OpenVINOSession:
     """One graph compiled by OpenVINO with the onnxruntime session call ``run(output_names, feed) -> list``.
     Thread-safe: every calling thread has its own infer requests.
@@ -316,23 +328,20 @@ class OpenVINOSession:
       graph nodes run kernels that are less exact than bf16 inputs with fp32 accumulation;
     * ``int8``: the listed layers quantised (:func:`apply_int8`).
 
+    ``path``: an ONNX file, or a graph already folded by :func:`folded_model` (a study's quantised copy).
     ``closet calibrate`` measures the accuracy records with this class, as serving runs it."""
 
     CACHE_BYTES = 64 << 20  #: the per-point outputs kept: one 50K-point set of the default bundles
 
-    def __init__(self, path: str | Path, threads: int = 0, bf16: list[str] | None = None,
+    def __init__(self, path, threads: int = 0, bf16: list[str] | None = None,
                  int8: tuple[list[str], dict] | None = None, cached: tuple[str, ...] = ("point_index",)):
         require_openvino()
-        from openvino._offline_transformations import apply_moc_transformations
-
-        model = core().read_model(str(path))
+        folded = not isinstance(path, (str, Path))  # an already folded graph (a quantised :func:`folded_model`)
+        model = path if folded else core().read_model(str(path))
         names = {p.get_friendly_name() for p in model.get_parameters()}
         self.cached = tuple(x for x in cached if x in names)
-        if bf16 or self.cached:
-            # constants folded and shapes made static first (OpenVINO's offline pass, which compile_model runs
-            # too): a stage's inputs then have the static shapes that the layer fusions need. Before int8, whose
-            # FakeQuantize of the weights the folding would turn into fp32 constants.
-            apply_moc_transformations(model, cf=True)
+        if not folded and (bf16 or self.cached or int8):
+            folded_model(path, model)
         if int8:
             apply_int8(model, *int8)
         # one stream: compiled with two, OpenVINO 2026.5 gave wrong decoder points (by centimetres), even one
