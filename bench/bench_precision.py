@@ -96,7 +96,7 @@ def configurations(path: Path, threads: int) -> dict:
             out[key] = (None, cpu_support("bf16"))
             continue
         b = load_bundle(path, verify=False, threads=threads, runtime="openvino", precision="fp32")
-        b.precision, b._sessions = prec, {}  # as recorded, whether or not serving allows it
+        b.run_as_recorded(prec)  # whether or not serving allows it
         why = check_record(recs.get(key)) if prec != "fp32" else None
         out[key] = (b, f"serving refuses it: {why}" if why else "")
     return out

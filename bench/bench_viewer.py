@@ -43,7 +43,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -277,20 +276,15 @@ def main() -> None:
     a = ap.parse_args()
 
     from playwright.sync_api import sync_playwright
-    from server_process import free_port, stop, wait_ready
+    from server_process import start, stop
     from test_viewer import CHROMIUM, CHROMIUM_ARGS
 
     if CHROMIUM is None:
         sys.exit("no system chromium (apt-get install chromium)")
     counts = [int(x) for x in a.points.split(",")]
     everything: dict = {}
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "closet.cli.serve", "--bundle", str(a.bundle), "--port", str(port),
-                             "--log-level", "warning", "--no-jobs"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+    proc, url = start(a.bundle, "--no-jobs", timeout=a.ready_timeout)
     try:
-        wait_ready(url, proc, a.ready_timeout)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
             pid = proc.pid

@@ -126,7 +126,7 @@ def session_bundle(path: Path, threads: int, decode=None, precision: str = "fp32
     from closet.export.bundle import load_bundle
 
     b = load_bundle(path, verify=False, threads=threads, spinning=False, runtime=runtime, precision="fp32")
-    b.precision, b._sessions = precision, {}
+    b.run_as_recorded(precision)
     if decode is not None:
         b._sessions["decode"] = decode
     return b

@@ -246,6 +246,13 @@ class Bundle:
             self.requested = (runtime, precision)
             self.runtime, self.precision, self.precision_reason = rt, prec, why
 
+    def run_as_recorded(self, precision: str) -> None:
+        """Run ``precision`` in the current runtime as the manifest's accuracy record describes it, without the
+        checks :meth:`set_runtime` makes for serving (the CPU's support, the accuracy bound): what calibration
+        and the benches measure, including a record serving refuses. Sessions are re-created on their next use."""
+        with self._lock:
+            self.precision, self._sessions, self._bindings = precision, {}, {}
+
     def runtime_info(self) -> dict:
         """What runs this bundle: runtime, precision, what was asked for, why (auto), the accuracy record used."""
         from .runtime_openvino import ACCURACY_BOUND, record_key

@@ -232,7 +232,7 @@ def calibrate(path: str | Path, study: bool = False, write: bool = True, threads
         q_layers = constant_weight_layers(path / "decode.onnx", layers)
         ranges = activation_ranges(path, q_layers, ref_b, poses)
         ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/int8": {"layers": q_layers, "activation_ranges": ranges}}}}
-        ov.precision, ov._sessions = "int8", {}
+        ov.run_as_recorded("int8")
         why = cpu_support("int8", flags)
         recs["openvino/int8"] = {**deviation(ref, clothe_all(ov, poses)), "layers": q_layers, "activation_ranges": ranges,
                                  "method": "measured (OpenVINO int8: per-channel symmetric weights, per-tensor "
@@ -265,7 +265,7 @@ def bf16_record(path: Path, ov: Bundle, ref, poses: Poses, hidden: list[str], lo
     for what, inputs in BF16_REGIONS:
         region = [*hidden, *inputs]
         ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/bf16": {"layers": region}}}}
-        ov.precision, ov._sessions = "bf16", {}
+        ov.run_as_recorded("bf16")
         dev = deviation(ref, clothe_all(ov, poses))
         rows.append({"region": what, "layers": region, **dev,
                      "runtime_precisions": ov.session("decode").runtime_precisions()})
@@ -283,7 +283,7 @@ def int8_study(ov: Bundle, ref, poses: Poses, layers: list[str], ranges: dict, l
     for layer in layers:
         ov.manifest = {**ov.manifest, "accuracy": {"records": {"openvino/int8": {"layers": [layer],
                                                                                  "activation_ranges": ranges}}}}
-        ov.precision, ov._sessions = "int8", {}
+        ov.run_as_recorded("int8")
         dev = deviation(ref, clothe_all(ov, poses))
         rows.append({"int8": f"{layer} alone", **dev})
         log(f"    int8 {layer} alone: {_fmt(dev)}")

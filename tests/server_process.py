@@ -1,10 +1,15 @@
-"""A real ``closet serve`` process for the tests that need one: a free port, waiting for readiness, stopping."""
+"""A real ``closet serve`` process for the tests and benches that need one: a free port, starting it, waiting for
+readiness, stopping."""
 
 from __future__ import annotations
 
+import os
 import socket
 import subprocess
+import sys
 import time
+
+SERVE = [sys.executable, "-m", "closet.cli.serve"]
 
 
 def free_port() -> int:
@@ -40,3 +45,18 @@ def stop(proc: subprocess.Popen, timeout: float = 30) -> None:
         proc.wait(timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+def start(bundle, *args: str, env: dict | None = None, timeout: float = 90) -> tuple[subprocess.Popen, str]:
+    """``closet serve --bundle BUNDLE ARGS`` on a free port at log level warning, ``env`` added to this process's
+    environment; returns the process and its URL once it is ready (the process killed if it never is)."""
+    port = free_port()
+    proc = subprocess.Popen(SERVE + ["--bundle", str(bundle), "--port", str(port), "--log-level", "warning", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, proc, timeout)
+    except Exception:
+        proc.kill()
+        raise
+    return proc, url

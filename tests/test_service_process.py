@@ -15,10 +15,8 @@ import time
 
 import httpx
 import pytest
-from server_process import free_port, wait_ready
+from server_process import SERVE, start
 from test_service_http import OUTFIT, service_bundle_dir
-
-SERVE = [sys.executable, "-m", "closet.cli.serve"]
 
 
 @pytest.fixture(scope="module")
@@ -26,22 +24,9 @@ def bundle_dir(tmp_path_factory):
     return service_bundle_dir(tmp_path_factory)
 
 
-def _start(bundle_dir, *args, env: dict | None = None) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    proc = subprocess.Popen(SERVE + ["--bundle", str(bundle_dir), "--port", str(port), "--log-level", "warning", *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(url, proc)
-    except Exception:
-        proc.kill()
-        raise
-    return proc, url
-
-
 @pytest.fixture(scope="module")
 def served(bundle_dir):
-    proc, url = _start(bundle_dir)
+    proc, url = start(bundle_dir)
     yield url
     proc.send_signal(signal.SIGTERM)
     try:
@@ -113,7 +98,7 @@ def test_sigterm_not_ready_then_drains_and_exits(bundle_dir):
 
     import numpy as np
 
-    proc, url = _start(bundle_dir, "--drain-delay-s", "0.8", env={"CLOSET_MAX_REQUEST_BATCH": "64"})
+    proc, url = start(bundle_dir, "--drain-delay-s", "0.8", env={"CLOSET_MAX_REQUEST_BATCH": "64"})
     try:
         r = httpx.post(url + f"/v1/outfits/{OUTFIT}/clothe", params={"num_points": 10}, json={"poses": [{}] * 64},
                        timeout=30)

@@ -4,9 +4,6 @@ socket usable, API keys, per-connection limits, and a client that stops reading 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -14,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from server_process import free_port, stop, wait_ready
+from server_process import start, stop
 from starlette.websockets import WebSocketDisconnect
 
 from closet.export.bundle import load_bundle
@@ -212,15 +209,10 @@ def test_a_client_that_stops_reading_does_not_grow_the_server():
     websockets = pytest.importorskip("websockets.sync.client")
     import httpx
 
-    port = free_port()
-    env = dict(os.environ, CLOSET_STREAM_SEND_TIMEOUT_S="4", CLOSET_STREAM_MAX_MESSAGES_PER_S="10000")
-    proc = subprocess.Popen([sys.executable, "-m", "closet.cli.serve", "--bundle", str(SKIRT), "--port", str(port),
-                             "--log-level", "warning", "--no-jobs", "--no-warmup"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
+    env = {"CLOSET_STREAM_SEND_TIMEOUT_S": "4", "CLOSET_STREAM_MAX_MESSAGES_PER_S": "10000"}
+    proc, url = start(SKIRT, "--no-jobs", "--no-warmup", env=env, timeout=300)
     try:
-        wait_ready(url, proc, timeout=300)
-        ws_url = f"ws://127.0.0.1:{port}{URL}"
+        ws_url = url.replace("http://", "ws://") + URL
         with websockets.connect(ws_url, max_size=None) as ws:  # warm: a few frames of 50,000 points
             # the client offers permessage-deflate (its default); the server declines it: frames go uncompressed
             assert ws.response.headers.get("Sec-WebSocket-Extensions") is None, ws.response.headers

@@ -16,14 +16,12 @@ import io
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from server_process import free_port, stop, wait_ready
+from server_process import start, stop
 
 pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[dev]')")
 
@@ -52,14 +50,10 @@ def out_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    port = free_port()
     jobs = tmp_path_factory.mktemp("viewer-jobs")
-    cmd = [sys.executable, "-m", "closet.cli.serve", "--bundle", str(SKIRT), "--port", str(port), "--log-level",
-           "warning", "--jobs-dir", str(jobs)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
+    # a shared machine under load starts it slowly
+    proc, url = start(SKIRT, "--jobs-dir", str(jobs), timeout=900)
     try:
-        wait_ready(url, proc, timeout=900)  # a shared machine under load starts it slowly
         yield url
     finally:
         stop(proc)
