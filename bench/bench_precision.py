@@ -177,14 +177,19 @@ def table(results: dict, flops: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], epilog=__doc__,
+def parse_args(doc: str, argv: list[str] | None, rounds: int) -> argparse.Namespace:
+    """The runtime benches' options: ``--bundle``, ``--points``, ``--rounds``, ``--threads``."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0], epilog=doc,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", nargs="*", type=Path, default=None, help="default: the committed default bundles")
     ap.add_argument("--points", type=int, default=50_000)
-    ap.add_argument("--rounds", type=int, default=9)
+    ap.add_argument("--rounds", type=int, default=rounds)
     ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    a = parse_args(__doc__, argv, rounds=9)
     from closet.export.runtime_openvino import openvino_version
     from closet.service.settings import resolve_bundle_dirs
 

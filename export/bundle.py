@@ -39,6 +39,7 @@ from ..model.body.frozen_format import read_frozen, topology_sha256
 from ..model.body.pose import BODY_FIELDS, PoseError, SMPLXPose, check_pose_fields
 from ..model.data.ply import PlyError, read_ply_points
 from ..model.ops.frames import FitResidual, JointRecovery, lbs_residual
+from .runtime_openvino import OPENVINO_GRAPHS
 
 BUNDLE_FORMAT = "closet-bundle/3"
 #: the network graphs of each format this loader runs (``body`` comes with every format)
@@ -259,7 +260,8 @@ class Bundle:
 
         rec = dict((self.manifest.get("accuracy") or {}).get("records", {}).get(record_key(self.runtime, self.precision)) or {})
         rec.pop("activation_ranges", None)
-        return {"runtime": self.runtime, "precision": self.precision,
+        graphs = {g: self.runtime if g in OPENVINO_GRAPHS else "onnxruntime" for g in ("body", *self.graphs)}
+        return {"runtime": self.runtime, "precision": self.precision, "graphs": graphs,
                 "requested": {"runtime": self.requested[0], "precision": self.requested[1]},
                 "reason": self.precision_reason, "accuracy": rec or None, "bound": ACCURACY_BOUND}
 
@@ -275,7 +277,7 @@ class Bundle:
         if sess is not None:
             return sess
         with self._lock:
-            if graph not in self._sessions and self.runtime == "openvino":
+            if graph not in self._sessions and self.runtime == "openvino" and graph in OPENVINO_GRAPHS:
                 self._sessions[graph] = self._openvino_session(graph)
             if graph not in self._sessions:
                 import onnxruntime as ort

@@ -249,6 +249,8 @@ def calibrate(path: str | Path, study: bool = False, write: bool = True, threads
 
 
 #: the bf16 regions ``closet calibrate`` tries, widest first: what runs bf16 besides the decoder's hidden layers
+#: (a region of the input and hidden layers without the interpolation measures the same as the feature path: OpenVINO
+#: runs the interpolation's gathers and products fp32 inside a bf16 region too)
 BF16_REGIONS = (("the decoder's feature path: the vertex features' interpolation, the input and hidden layers",
                  ("vertex_features",)),
                 ("the decoder's hidden layers", ()))

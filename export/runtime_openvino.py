@@ -1,14 +1,15 @@
 """The second CPU runtime (OpenVINO, the ``openvino`` extra) and the reduced precisions of a bundle.
 
-A bundle runs in one *runtime* (``onnxruntime``, the default, or ``openvino``) at one *precision*:
+A bundle runs in one *runtime* (``onnxruntime``, the default, or ``openvino``) at one *precision*. The openvino
+runtime compiles the decoder (:data:`OPENVINO_GRAPHS`); the per-pose graphs run on onnxruntime either way.
 
 ``fp32``
     every graph as exported.
 ``bf16``
     OpenVINO only: a region of the decoder (:func:`stages`: every node on a path from the record's layers and
     graph inputs to its hidden ``H x H`` layers, which hold nearly all of a frame's FLOPs) runs on bf16 dot
-    products (bf16 inputs and weights, fp32 accumulation, as AMX and AVX512-BF16 compute); the body and encode
-    graphs, the decoder's output layers and all position arithmetic stay fp32 (:class:`OpenVINOSession` runs the
+    products (bf16 inputs and weights, fp32 accumulation, as AMX and AVX512-BF16 compute); the decoder's output
+    layers and all position arithmetic stay fp32 (:class:`OpenVINOSession` runs the
     region as a graph of its own). bf16 *everywhere* moves points by millimetres: coordinates of 1 m have a bf16
     spacing of 4-8 mm (``closet calibrate --study`` measures where the error comes from).
 ``int8``
@@ -38,6 +39,10 @@ PRECISION_CHOICES = (*PRECISIONS, "auto")
 ACCURACY_BOUND = {"max_mm": 1.0, "mean_mm": 0.1}
 #: fastest first (auto tries them in this order): what each gains over fp32 on a CPU with its dot products
 SPEED_ORDER = (("openvino", "bf16"), ("openvino", "int8"), ("openvino", "fp32"), ("onnxruntime", "fp32"))
+#: the graphs that the openvino runtime compiles: the decoder, which holds nearly all of a frame's FLOPs; the per-pose
+#: graphs (body, encode: gathers and small layers on the body's vertices) stay on onnxruntime, which runs them faster
+#: (bench/RESULTS.md, "Runtimes and precisions")
+OPENVINO_GRAPHS = ("decode",)
 #: the /proc/cpuinfo flags that give each reduced precision its dot products
 CPU_FLAGS = {"bf16": ("avx512_bf16", "amx_bf16"), "int8": ("avx512_vnni", "amx_int8", "avx_vnni")}
 #: the ISA flags worth reporting (vector width, int8 and bf16 dot products, AMX tiles)
@@ -309,7 +314,47 @@ def folded_model(path: str | Path, model=None):
 
     model = core().read_model(str(path)) if model is None else model
     apply_moc_transformations(model, cf=True)
+    split_matmul_outputs(model)
     return model
+
+
+def split_matmul_outputs(model) -> int:
+    """Replace every ``VariadicSplit`` of a constant-weight MatMul's output along its last axis by one MatMul per
+    part, on that part's rows of the weight (in place; returns how many splits went). The results are exact (each
+    output column is the same dot product), and OpenVINO 2026.5's CPU plugin runs such a split by its reference
+    kernel, a copy of the whole output: the decoder's joint input-layer GEMM (:meth:`PopDecoder.input_terms`, one
+    GEMM for onnxruntime) is split this way into its first-layer and skip-layer terms. The parts keep the layer's
+    name before a ``/`` (:func:`layer_name`), so that a region or int8 scope naming the layer takes all of them."""
+    import openvino.opset13 as ops
+
+    done = 0
+    for sp in model.get_ordered_ops():
+        if sp.get_type_name() != "VariadicSplit":
+            continue
+        mm = sp.input_value(0).get_node()
+        if mm.get_type_name() != "MatMul" or mm.input_value(1).get_node().get_type_name() != "Constant":
+            continue
+        consts = [sp.input_value(i).get_node() for i in (1, 2)]
+        if any(c.get_type_name() != "Constant" for c in consts):
+            continue
+        axis, lengths = int(consts[0].get_data()), [int(x) for x in consts[1].get_data()]
+        rank = mm.get_output_partial_shape(0).rank
+        if not rank.is_static or axis not in (-1, rank.get_length() - 1) or -1 in lengths:
+            continue
+        at = mm.get_attributes()
+        W = mm.input_value(1).get_node().get_data()
+        start = 0
+        for k, n in enumerate(lengths):
+            part = np.take(W, np.arange(start, start + n), axis=-2 if at["transpose_b"] else -1)  # its output columns
+            start += n
+            new = ops.matmul(mm.input_value(0), ops.constant(np.ascontiguousarray(part)), at["transpose_a"], at["transpose_b"])
+            new.set_friendly_name(f"{mm.get_friendly_name()}/part{k}")
+            for t in list(sp.output(k).get_target_inputs()):
+                t.replace_source_output(new.output(0))
+        done += 1
+    if done:
+        model.validate_nodes_and_infer_types()
+    return done
 
 
 class OpenVINOSession:

@@ -183,6 +183,7 @@ def test_the_service_reports_the_runtime(calibrated):
     o = Outfit(load_bundle(dst), settings, metrics)
     info = o.detail()["runtime"]
     assert info["runtime"] == "openvino" and info["requested"] == {"runtime": "openvino", "precision": "auto"}
+    assert info["graphs"]["decode"] == "openvino" and info["graphs"]["encode"] == "onnxruntime"
     assert info["precision"] in ("fp32", "bf16", "int8") and info["reason"]
     text = metrics.render()[0].decode()
     assert f'closet_outfit_runtime{{outfit="{o.name}",precision="{info["precision"]}",runtime="openvino"}} 1.0' in text
@@ -257,6 +258,51 @@ def test_stages_cut_the_decoder_without_changing_it(shared_bundle):
     assert [k for k, *_ in s.stages] == [PER_POINT, BEFORE]
     p1, n1 = s.run(["points", "normals"], feed)
     assert _deviation_mm(p0, p1) < 1e-2 and float(np.abs(n0 - n1).max()) < 1e-4
+
+
+@needs_ov
+def test_split_matmul_outputs_gives_each_part_its_own_matmul():
+    """A constant-weight MatMul whose output is split along its last axis becomes one MatMul per part, with
+    the same results (numpy), and no split is left; the parts keep the layer's name."""
+    import openvino as ov
+    import openvino.opset13 as ops
+
+    from closet.export.runtime_openvino import core, layer_name, split_matmul_outputs
+
+    rng = np.random.default_rng(0)
+    x, W = rng.standard_normal((7, 5)).astype(np.float32), rng.standard_normal((6, 5)).astype(np.float32)
+    p = ops.parameter([7, 5], np.float32)
+    mm = ops.matmul(p, ops.constant(W), False, True)
+    mm.set_friendly_name("node_linear_9/WithoutBiases")
+    parts = ops.variadic_split(mm, ops.constant(np.array(-1, np.int64)), ops.constant(np.array([2, 4], np.int64)))
+    model = ov.Model([ops.result(ops.relu(parts.output(0))), ops.result(parts.output(1))], [p])
+    assert split_matmul_outputs(model) == 1
+    kinds = [n.get_type_name() for n in model.get_ordered_ops()]
+    assert "VariadicSplit" not in kinds and kinds.count("MatMul") == 2
+    assert {layer_name(n) for n in model.get_ordered_ops() if n.get_type_name() == "MatMul"} == {"node_linear_9"}
+    got = core().compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "f32"})([x])
+    y = x @ W.T
+    np.testing.assert_allclose(got[0], np.maximum(y[:, :2], 0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got[1], y[:, 2:], rtol=1e-5, atol=1e-6)
+
+
+@needs_ov
+def test_openvino_compiles_the_decoder_and_onnxruntime_runs_the_per_pose_graphs(shared_bundle):
+    """The openvino runtime compiles only the decoder (the per-pose graphs are faster on onnxruntime), and says
+    so; the folded decoder has its joint input-layer GEMM split (no split of a MatMul's output left)."""
+    import onnxruntime as ort
+
+    from closet.export.runtime_openvino import OpenVINOSession, folded_model
+
+    b = load_bundle(shared_bundle.path, runtime="openvino", precision="fp32")
+    assert isinstance(b.session("body"), ort.InferenceSession) and isinstance(b.session("encode"), ort.InferenceSession)
+    assert isinstance(b.session("decode"), OpenVINOSession)
+    assert b.runtime_info()["graphs"] == {"body": "onnxruntime", "encode": "onnxruntime", "decode": "openvino"}
+    assert load_bundle(shared_bundle.path).runtime_info()["graphs"] == dict.fromkeys(("body", "encode", "decode"), "onnxruntime")
+    m = folded_model(shared_bundle.path / "decode.onnx")
+    ops_ = m.get_ordered_ops()
+    assert not [n for n in ops_ if n.get_type_name() == "VariadicSplit" and n.input_value(0).get_node().get_type_name() == "MatMul"]
+    assert any(n.get_friendly_name().endswith("/part1") for n in ops_ if n.get_type_name() == "MatMul")
 
 
 @needs_ov
