@@ -70,10 +70,19 @@ def configurations(path: Path, threads: int) -> dict:
         return b
 
     split = rov.split_matmul_outputs
+
+    def no_split(model) -> int:  # the decoder as OpenVINO reads it, its input-layer GEMM's output split by OpenVINO
+        return 0
+
+    def split_then_relu(model) -> int:  # the serving graph with ReLU in place of SiLU
+        done = split(model)
+        relu_for_silu(model)
+        return done
+
     return {"onnxruntime fp32": (opened(), True),
-            "openvino bf16, every graph": (opened("bf16", ("body", "encode", "decode"), lambda m: 0), True),
+            "openvino bf16, every graph": (opened("bf16", ("body", "encode", "decode"), no_split), True),
             "openvino bf16": (opened("bf16"), True),
-            "openvino bf16, ReLU for SiLU": (opened("bf16", None, lambda m: (split(m), relu_for_silu(m))[0]), False)}
+            "openvino bf16, ReLU for SiLU": (opened("bf16", None, split_then_relu), False)}
 
 
 def measure(path: Path, points: int, rounds: int, threads: int) -> dict:
