@@ -283,6 +283,13 @@ def test_the_template_study_configs_differ_only_in_the_lever():
     assert prod_gravity.init_from.endswith(f"{cfgs['stage_term_skin_free_gravity'].out_dir}/epoch_0012.pt")
     assert dataclasses.replace(prod_gravity, network_overrides=free.network_overrides, out_dir=cfgs["product_skin"].out_dir,
                                init_from=cfgs["product_skin"].init_from) == cfgs["product_skin"]
+    for name in ("stage_term_skin_free_gravity", "product_skin_gravity"):  # the same two runs with a ReLU decoder
+        relu, silu = cfgs[f"{name}_relu"], cfgs[name]
+        assert relu.network_overrides == {**silu.network_overrides, "decoder_activation": "relu"}
+        assert dataclasses.replace(relu, network_overrides=silu.network_overrides, out_dir=silu.out_dir,
+                                   init_from=silu.init_from) == silu
+    assert cfgs["product_skin_gravity_relu"].init_from.endswith(
+        f"{cfgs['stage_term_skin_free_gravity_relu'].out_dir}/epoch_0012.pt")
     prod_placed = cfgs["product_skin_template"]  # its 30-epoch continuation, as product_skin continues the freer table
     assert prod_placed.init_from.endswith(f"{placed.out_dir}/epoch_{placed.epochs:04d}.pt")
     assert dataclasses.replace(prod_placed, network_overrides=free.network_overrides, out_dir=cfgs["product_skin"].out_dir,
