@@ -394,7 +394,9 @@ class Bundle:
         and ``decode_workers - 1`` pool threads) on a single-threaded session: a chunk's activations stay in
         its core's caches, and every op of the graph runs in parallel, where one multi-threaded run
         parallelises only inside its large ops. With one pose, each chunk's graph writes its points into the
-        result itself (IOBinding: no per-chunk output arrays, no copy).
+        result itself (IOBinding: no per-chunk output arrays, no copy). An OpenVINO session runs the chunks one
+        after the other, every chunk as long as the first (the last one padded with its last point), since it
+        compiles each input shape.
         ``session``: another onnxruntime session of a graph with the decode signature (e.g. a quantised
         copy); default the bundle's own."""
         if chunk < 1:
@@ -408,6 +410,7 @@ class Bundle:
         # OpenVINO: one stream with its own threads, the chunks one after the other (its requests run side by side
         # from several Python threads gave wrong points)
         workers = self.decode_workers if hasattr(sess, "io_binding") else 1
+        pad = not hasattr(sess, "io_binding")  # OpenVINO compiles each input shape (OpenVINOSession)
         rounds = -(-n * B // (workers * chunk))  # chunks per worker, so that every chunk has <= chunk rows
         step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
 
@@ -423,8 +426,12 @@ class Bundle:
                     io.bind_output(name, "cpu", 0, np.float32, (1, j - i, 3), out[:, i:j].ctypes.data)
                 sess.run_with_iobinding(io)
                 return
-            feed = {"vertex_features": feats, "root": root, "point_index": point_index[i:j]}
-            pts[:, i:j], nrm[:, i:j] = sess.run(["points", "normals"], feed)
+            idx = point_index[i:j]
+            if pad and j - i < step:  # the last chunk repeats its last point up to the others' length: one shape
+                idx = np.concatenate([idx, np.full(step - (j - i), idx[-1], np.int64)])
+            feed = {"vertex_features": feats, "root": root, "point_index": idx}
+            p, q = sess.run(["points", "normals"], feed)
+            pts[:, i:j], nrm[:, i:j] = p[:, :j - i], q[:, :j - i]
 
         starts = range(0, n, step)
         if workers == 1 or len(starts) == 1:

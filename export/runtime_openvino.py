@@ -373,10 +373,16 @@ class OpenVINOSession:
       graph nodes run kernels that are less exact than bf16 inputs with fp32 accumulation;
     * ``int8``: the listed layers quantised (:func:`apply_int8`).
 
+    Every input shape runs its own compile of the stages with that shape made static (OpenVINO's dynamic-shape
+    kernels cost more per call), made on its first run and kept for the :attr:`MAX_SHAPES` most recent shapes; a
+    shape always runs the same compile, so the results depend on the inputs alone. :meth:`Bundle.decode` cuts a
+    frame's points into equal chunks, so that one point count is one shape.
+
     ``path``: an ONNX file, or a graph already folded by :func:`folded_model` (a study's quantised copy).
     ``closet calibrate`` measures the accuracy records with this class, as serving runs it."""
 
     CACHE_BYTES = 64 << 20  #: the per-point outputs kept: one 50K-point set of the default bundles
+    MAX_SHAPES = 4  #: input shapes whose compiles are kept (a compile of the default decoder takes about 0.4 s)
 
     def __init__(self, path, threads: int = 0, bf16: list[str] | None = None,
                  int8: tuple[list[str], dict] | None = None, cached: tuple[str, ...] = ("point_index",)):
@@ -391,30 +397,68 @@ class OpenVINOSession:
             apply_int8(model, *int8)
         # one stream: compiled with two, OpenVINO 2026.5 gave wrong decoder points (by centimetres), even one
         # request at a time; concurrent requests on one stream are exact. No pinning: the cores are shared.
-        config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1",
-                  "ENABLE_CPU_PINNING": "NO"}
+        self._config = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": "1",
+                        "ENABLE_CPU_PINNING": "NO"}
         if threads:
-            config["INFERENCE_NUM_THREADS"] = str(threads)
-        if bf16 or self.cached:
-            parts = split_stages(model, stages(model, bf16, self.cached))
-        else:
-            parts = [(BEFORE, model, [(p.get_friendly_name(), 0) for p in model.get_parameters()],
-                      [("result", o.get_any_name()) for o in model.outputs])]
-        self.stages = []
-        for k, sub, keys_in, keys_out in parts:
-            cfg = {**config, "INFERENCE_PRECISION_HINT": "bf16" if k == REGION else "f32"}
-            self.stages.append((k, core().compile_model(sub, "CPU", cfg), keys_in, keys_out))
-        self._local = threading.local()
+            self._config["INFERENCE_NUM_THREADS"] = str(threads)
+        self._model, self._bf16 = model, bf16
+        self._staged = bool(bf16 or self.cached)
+        if self._staged:
+            stages(model, bf16, self.cached)  # a region naming what the graph lacks fails here, not at the first run
+        self._compiles: dict[tuple, tuple[list, threading.local]] = {}  # by input shapes, most recently used last
+        self._compile_lock = threading.Lock()
+        self._last: tuple | None = None
         self._cache: dict[bytes, dict] = {}
         self._cache_lock = threading.Lock()
 
+    def _parts(self, model) -> list[tuple[int, object, list, list]]:
+        if self._staged:  # cut after the reshape, which adds shape nodes of its own
+            return split_stages(model, stages(model, self._bf16, self.cached))
+        return [(BEFORE, model, [(p.get_friendly_name(), 0) for p in model.get_parameters()],
+                 [("result", o.get_any_name()) for o in model.outputs])]
+
+    def _compile(self, shapes: dict[str, tuple[int, ...]] | None) -> list:
+        """The stages compiled with ``shapes`` (input name -> shape) made static, or as read (None)."""
+        model = self._model
+        if shapes is not None:
+            model = model.clone()
+            model.reshape({k: list(v) for k, v in shapes.items()})
+        out = []
+        for k, sub, keys_in, keys_out in self._parts(model):
+            cfg = {**self._config, "INFERENCE_PRECISION_HINT": "bf16" if k == REGION else "f32"}
+            out.append((k, core().compile_model(sub, "CPU", cfg), keys_in, keys_out))
+        return out
+
+    def _compiled(self, feed: dict) -> tuple[list, threading.local]:
+        """The compile for ``feed``'s input shapes (made now on their first run), and its per-thread requests."""
+        key = tuple((k, tuple(np.shape(feed[k]))) for k in sorted(feed))
+        with self._compile_lock:
+            hit = self._compiles.pop(key, None)
+            if hit is None:
+                hit = (self._compile(dict(key)), threading.local())
+            self._compiles[key] = hit
+            while len(self._compiles) > self.MAX_SHAPES:
+                self._compiles.pop(next(iter(self._compiles)))  # the least recently used
+            self._last = key
+        return hit
+
+    @property
+    def stages(self) -> list:
+        """``(stage, compiled model, inputs, outputs)`` per stage of the most recently run shape (before any run,
+        a compile of the graph as read)."""
+        with self._compile_lock:
+            if self._last in self._compiles:
+                return self._compiles[self._last][0]
+        return self._compile(None)
+
     def run(self, output_names, feed: dict) -> list[np.ndarray]:
-        reqs = getattr(self._local, "requests", None)
+        compiled_stages, local = self._compiled(feed)
+        reqs = getattr(local, "requests", None)
         if reqs is None:
-            reqs = self._local.requests = [c.create_infer_request() for _, c, _, _ in self.stages]
+            reqs = local.requests = [c.create_infer_request() for _, c, _, _ in compiled_stages]
         values = {(k, 0): v for k, v in feed.items()}
         res = {}
-        for req, (k, compiled, keys_in, keys_out) in zip(reqs, self.stages):
+        for req, (k, compiled, keys_in, keys_out) in zip(reqs, compiled_stages):
             if k == PER_POINT:
                 values.update(self._per_point(req, compiled, keys_in, keys_out, values))
                 continue
@@ -429,8 +473,12 @@ class OpenVINOSession:
         return [np.array(res[x]) for x in names]  # copies: the requests reuse their tensors
 
     def _per_point(self, req, compiled, keys_in, keys_out, values) -> dict:
-        """The per-point stage's outputs for these inputs: kept from an earlier run, else computed and kept."""
+        """The per-point stage's outputs for these inputs: kept from an earlier run, else computed and kept. They
+        are kept as OpenVINO tensors, which the next stages read in place (OpenVINO copies a read-only array on
+        every run, and a writeable one could be changed by whoever holds it)."""
         import hashlib
+
+        import openvino as ov
 
         h = hashlib.blake2b(digest_size=16)
         for x in keys_in:
@@ -444,9 +492,7 @@ class OpenVINOSession:
                 self._cache[key] = hit  # most recently used last
                 return hit
         got = req.infer([values[x] for x in keys_in])
-        out = {x: np.array(got[o]) for x, o in zip(keys_out, compiled.outputs)}
-        for a in out.values():
-            a.flags.writeable = False
+        out = {x: ov.Tensor(np.array(got[o]), shared_memory=True) for x, o in zip(keys_out, compiled.outputs)}
         with self._cache_lock:
             self._cache[key] = out
             while len(self._cache) > 1 and self.cache_bytes() > self.CACHE_BYTES:
@@ -454,7 +500,7 @@ class OpenVINOSession:
         return out
 
     def cache_bytes(self) -> int:
-        return sum(a.nbytes for entry in self._cache.values() for a in entry.values())
+        return sum(t.byte_size for entry in self._cache.values() for t in entry.values())
 
     def runtime_precisions(self) -> dict[str, int]:
         """Executed layers by runtime precision (what the CPU plugin actually chose), e.g. {'f32': 90, 'bf16': 8}."""

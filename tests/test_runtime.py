@@ -327,6 +327,46 @@ def test_the_per_point_stage_runs_once_per_point_set(shared_bundle):
 
 
 @needs_ov
+def test_each_input_shape_runs_its_own_static_compile(shared_bundle):
+    """A shape is compiled once with static shapes and reused; at most MAX_SHAPES compiles are kept, the least
+    recently used going first; a shape compiled again gives the same points."""
+    from closet.export.runtime_openvino import OpenVINOSession
+
+    ref = load_bundle(shared_bundle.path)
+    s = OpenVINOSession(ref.path / "decode.onnx")
+    s.MAX_SHAPES = 2
+    feeds = {n: _decode_feed(ref, n) for n in (100, 120, 140)}
+    first = s.run(["points"], feeds[100])[0]
+    compiled = s._compiles[next(iter(s._compiles))][0]
+    assert all(c.input(i).get_partial_shape().is_static for _, c, _, _ in compiled for i in range(len(c.inputs)))
+    assert np.array_equal(s.run(["points"], feeds[100])[0], first) and len(s._compiles) == 1  # reused
+    for n in (120, 140):
+        got = s.run(["points"], feeds[n])[0]
+        assert got.shape == (1, n, 3)
+        assert _deviation_mm(got, ref.session("decode").run(["points"], feeds[n])[0]) < 1e-2
+    shapes = [dict(k)["point_index"] for k in s._compiles]
+    assert shapes == [(120,), (140,)]  # the first went
+    assert np.array_equal(s.run(["points"], feeds[100])[0], first)
+
+
+@needs_ov
+def test_openvino_decodes_equal_chunks(shared_bundle):
+    """Bundle.decode hands OpenVINO chunks of one length (the last padded with its last point), so a point count
+    is one compile; the points are onnxruntime's, in order, none of the padding returned."""
+    from closet.model.body.pose import preset_poses
+
+    ref = load_bundle(shared_bundle.path)
+    b = load_bundle(shared_bundle.path, runtime="openvino", precision="fp32")
+    v, A = ref.pose_to_body(preset_poses()["squat"])
+    n = min(ref.max_points, 401)
+    want = ref.clothe(v, A, n, chunk=100)
+    got = b.clothe(v, A, n, chunk=100)  # 5 chunks of 81 points, the last one 77 points and 4 repeats
+    assert got[0].shape == (1, n, 3) and _deviation_mm(got[0], want[0]) < 1e-2
+    assert float(np.abs(got[1] - want[1]).max()) < 1e-4
+    assert [dict(k)["point_index"] for k in b.session("decode")._compiles] == [(-(-n // 5),)]
+
+
+@needs_ov
 def test_bf16_runs_its_region_on_bf16_kernels_and_the_rest_fp32(shared_bundle):
     """Where the CPU has bf16 dot products, the region's layers run bf16 and no layer outside it does; the
     points stay within the accuracy bound of onnxruntime fp32 on the test bundle."""
