@@ -50,6 +50,9 @@ FRAME_NOTE = ("metres; the body model's axes (SMPL-X: Y up, +Z front); inputs an
 REQUIRED_FILES = ("body.onnx", "body.npz", "template.ply")  #: plus the format's FORMAT_GRAPHS
 #: rows (poses x points) per decode call: a chunk's activations stay in its core's caches (``python -m bench``)
 DECODE_CHUNK = 16384
+#: OpenVINO's decode chunks are a multiple of this many points: the point counts of one multiple share a compile
+#: (:class:`closet.export.runtime_openvino.OpenVINOSession`), at a cost of under 256 padded points per chunk
+OPENVINO_CHUNK_QUANTUM = 256
 BODY_INPUTS = BODY_FIELDS  #: the body graph's inputs for every body (plus FACE_FIELDS and betas where it has them)
 
 
@@ -395,8 +398,8 @@ class Bundle:
         its core's caches, and every op of the graph runs in parallel, where one multi-threaded run
         parallelises only inside its large ops. With one pose, each chunk's graph writes its points into the
         result itself (IOBinding: no per-chunk output arrays, no copy). An OpenVINO session runs the chunks one
-        after the other, every chunk as long as the first (the last one padded with its last point), since it
-        compiles each input shape.
+        after the other, since it compiles each input shape: every chunk as long as the first, rounded up to a
+        multiple of :data:`OPENVINO_CHUNK_QUANTUM` points (the last one padded with its last point).
         ``session``: another onnxruntime session of a graph with the decode signature (e.g. a quantised
         copy); default the bundle's own."""
         if chunk < 1:
@@ -413,6 +416,8 @@ class Bundle:
         pad = not hasattr(sess, "io_binding")  # OpenVINO compiles each input shape (OpenVINOSession)
         rounds = -(-n * B // (workers * chunk))  # chunks per worker, so that every chunk has <= chunk rows
         step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
+        if pad:  # few shapes: nearby point counts share a compile
+            step = -(-step // OPENVINO_CHUNK_QUANTUM) * OPENVINO_CHUNK_QUANTUM
 
         def run(i: int) -> None:
             j = min(n, i + step)

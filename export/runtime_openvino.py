@@ -407,6 +407,7 @@ class OpenVINOSession:
             stages(model, bf16, self.cached)  # a region naming what the graph lacks fails here, not at the first run
         self._compiles: dict[tuple, tuple[list, threading.local]] = {}  # by input shapes, most recently used last
         self._compile_lock = threading.Lock()
+        self._pending: dict[tuple, threading.Event] = {}  # shapes being compiled now
         self._last: tuple | None = None
         self._cache: dict[bytes, dict] = {}
         self._cache_lock = threading.Lock()
@@ -417,12 +418,10 @@ class OpenVINOSession:
         return [(BEFORE, model, [(p.get_friendly_name(), 0) for p in model.get_parameters()],
                  [("result", o.get_any_name()) for o in model.outputs])]
 
-    def _compile(self, shapes: dict[str, tuple[int, ...]] | None) -> list:
-        """The stages compiled with ``shapes`` (input name -> shape) made static, or as read (None)."""
-        model = self._model
-        if shapes is not None:
-            model = model.clone()
-            model.reshape({k: list(v) for k, v in shapes.items()})
+    def _compile(self, shapes: dict[str, tuple[int, ...]]) -> list:
+        """The stages compiled with ``shapes`` (input name -> shape) made static."""
+        model = self._model.clone()
+        model.reshape({k: list(v) for k, v in shapes.items()})
         out = []
         for k, sub, keys_in, keys_out in self._parts(model):
             cfg = {**self._config, "INFERENCE_PRECISION_HINT": "bf16" if k == REGION else "f32"}
@@ -430,26 +429,43 @@ class OpenVINOSession:
         return out
 
     def _compiled(self, feed: dict) -> tuple[list, threading.local]:
-        """The compile for ``feed``'s input shapes (made now on their first run), and its per-thread requests."""
+        """The compile for ``feed``'s input shapes and its per-thread requests. A shape's first run compiles it,
+        outside the session's lock (runs of compiled shapes go on meanwhile) and once (other threads wanting the
+        same shape wait for it)."""
         key = tuple((k, tuple(np.shape(feed[k]))) for k in sorted(feed))
-        with self._compile_lock:
-            hit = self._compiles.pop(key, None)
-            if hit is None:
-                hit = (self._compile(dict(key)), threading.local())
-            self._compiles[key] = hit
-            while len(self._compiles) > self.MAX_SHAPES:
-                self._compiles.pop(next(iter(self._compiles)))  # the least recently used
-            self._last = key
-        return hit
+        while True:
+            with self._compile_lock:
+                hit = self._compiles.pop(key, None)
+                if hit is not None:
+                    self._compiles[key] = hit  # most recently used last
+                    self._last = key
+                    return hit
+                pending = self._pending.get(key)
+                if pending is None:
+                    pending = self._pending[key] = threading.Event()
+                    break
+            pending.wait()  # another thread compiles this shape; then look again
+        try:
+            hit = (self._compile(dict(key)), threading.local())
+            with self._compile_lock:
+                self._compiles[key] = hit
+                while len(self._compiles) > self.MAX_SHAPES:
+                    self._compiles.pop(next(iter(self._compiles)))  # the least recently used
+                self._last = key
+            return hit
+        finally:
+            with self._compile_lock:
+                self._pending.pop(key).set()
 
     @property
     def stages(self) -> list:
-        """``(stage, compiled model, inputs, outputs)`` per stage of the most recently run shape (before any run,
-        a compile of the graph as read)."""
+        """``(stage, compiled model, inputs, outputs)`` per stage of the shape run most recently (what
+        :meth:`runtime_precisions` reports); a session that has not run yet has none."""
         with self._compile_lock:
             if self._last in self._compiles:
                 return self._compiles[self._last][0]
-        return self._compile(None)
+        raise RuntimeError("the session has no compiled stages before its first run (each input shape compiles "
+                           "on its first run)")
 
     def run(self, output_names, feed: dict) -> list[np.ndarray]:
         compiled_stages, local = self._compiled(feed)

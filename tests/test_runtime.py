@@ -255,8 +255,10 @@ def test_stages_cut_the_decoder_without_changing_it(shared_bundle):
         stages(model, ["no_such_layer"])
 
     s = OpenVINOSession(ref.path / "decode.onnx")  # fp32, the per-point part cached
-    assert [k for k, *_ in s.stages] == [PER_POINT, BEFORE]
+    with pytest.raises(RuntimeError, match="before its first run"):
+        s.stages
     p1, n1 = s.run(["points", "normals"], feed)
+    assert [k for k, *_ in s.stages] == [PER_POINT, BEFORE]
     assert _deviation_mm(p0, p1) < 1e-2 and float(np.abs(n0 - n1).max()) < 1e-4
 
 
@@ -350,20 +352,60 @@ def test_each_input_shape_runs_its_own_static_compile(shared_bundle):
 
 
 @needs_ov
+def test_a_new_shape_compiles_once_while_compiled_shapes_run(shared_bundle):
+    """Threads asking for a shape that is being compiled wait for that one compile; a thread running a compiled
+    shape meanwhile does not wait for it."""
+    import threading
+    import time
+
+    from closet.export.runtime_openvino import OpenVINOSession
+
+    ref = load_bundle(shared_bundle.path)
+    s = OpenVINOSession(ref.path / "decode.onnx")
+    small, big = _decode_feed(ref, 64), _decode_feed(ref, 96)
+    s.run(["points"], small)
+    calls, started, release = [], threading.Event(), threading.Event()
+    compile_ = s._compile
+
+    def slow_compile(shapes):
+        calls.append(shapes["point_index"])
+        started.set()
+        release.wait(30)
+        return compile_(shapes)
+
+    s._compile = slow_compile
+    out = {}
+    threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, s.run(["points"], big)[0])) for i in range(3)]
+    for t in threads:
+        t.start()
+    assert started.wait(30)
+    t0 = time.perf_counter()
+    s.run(["points"], small)  # compiled already: runs while the new shape compiles
+    assert time.perf_counter() - t0 < 10 and not release.is_set()
+    release.set()
+    for t in threads:
+        t.join(60)
+    assert calls == [(96,)] and len(out) == 3
+    assert all(np.array_equal(out[i], out[0]) for i in out)
+
+
+@needs_ov
 def test_openvino_decodes_equal_chunks(shared_bundle):
-    """Bundle.decode hands OpenVINO chunks of one length (the last padded with its last point), so a point count
-    is one compile; the points are onnxruntime's, in order, none of the padding returned."""
+    """Bundle.decode hands OpenVINO chunks of one length, a multiple of OPENVINO_CHUNK_QUANTUM points (the last
+    padded with its last point), so that nearby point counts share a compile; the points are onnxruntime's, in
+    order, none of the padding returned."""
+    from closet.export.bundle import OPENVINO_CHUNK_QUANTUM as Q
     from closet.model.body.pose import preset_poses
 
     ref = load_bundle(shared_bundle.path)
     b = load_bundle(shared_bundle.path, runtime="openvino", precision="fp32")
     v, A = ref.pose_to_body(preset_poses()["squat"])
-    n = min(ref.max_points, 401)
-    want = ref.clothe(v, A, n, chunk=100)
-    got = b.clothe(v, A, n, chunk=100)  # 5 chunks of 81 points, the last one 77 points and 4 repeats
-    assert got[0].shape == (1, n, 3) and _deviation_mm(got[0], want[0]) < 1e-2
-    assert float(np.abs(got[1] - want[1]).max()) < 1e-4
-    assert [dict(k)["point_index"] for k in b.session("decode")._compiles] == [(-(-n // 5),)]
+    for n in (min(ref.max_points, Q + 145), min(ref.max_points, Q + 44)):  # two chunks each, the second padded
+        want = ref.clothe(v, A, n, chunk=100)
+        got = b.clothe(v, A, n, chunk=Q)
+        assert got[0].shape == (1, n, 3) and _deviation_mm(got[0], want[0]) < 1e-2
+        assert float(np.abs(got[1] - want[1]).max()) < 1e-4
+    assert [dict(k)["point_index"] for k in b.session("decode")._compiles] == [(Q,)]  # one compile for both
 
 
 @needs_ov
@@ -377,6 +419,7 @@ def test_bf16_runs_its_region_on_bf16_kernels_and_the_rest_fp32(shared_bundle):
     ref = load_bundle(shared_bundle.path)
     feed = _decode_feed(ref, ref.max_points)
     s = OpenVINOSession(ref.path / "decode.onnx", bf16=_hidden(ref) + ["vertex_features"])
+    got = s.run(["points"], feed)[0]
     for k, compiled, _, _ in s.stages:
         kinds = {(n.get_rt_info()["layerType"].astype(str), n.get_rt_info()["runtimePrecision"].astype(str))
                  for n in compiled.get_runtime_model().get_ordered_ops()}
@@ -384,7 +427,6 @@ def test_bf16_runs_its_region_on_bf16_kernels_and_the_rest_fp32(shared_bundle):
             assert ("FullyConnected", "bf16") in kinds
         else:
             assert not any(p == "bf16" for _, p in kinds), k
-    got = s.run(["points"], feed)[0]
     ref_p = ref.session("decode").run(["points"], feed)[0]
     d = np.linalg.norm(got - ref_p, axis=-1) * 1e3
     assert 0 < d.max() < ACCURACY_BOUND["max_mm"] and d.mean() < ACCURACY_BOUND["mean_mm"]
@@ -399,6 +441,7 @@ def test_int8_layers_keep_their_int8_kernels_when_the_graph_is_cut(calibrated):
     dst, acc = calibrated
     rec = acc["records"]["openvino/int8"]
     s = OpenVINOSession(dst / "decode.onnx", int8=(rec["layers"], rec["activation_ranges"]))
+    s.run(["points"], _decode_feed(load_bundle(dst), 64))
     assert len(s.stages) > 1 and s.runtime_precisions().get("u8", 0) >= len(rec["layers"])
 
 
