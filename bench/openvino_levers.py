@@ -7,13 +7,13 @@ frame each per round over ``--rounds`` rounds (the three bench poses in turn), m
 process's CPU time per frame:
 
 * ``onnxruntime fp32``: the reference, the service's options;
-* ``openvino bf16, every graph``: the manifest's bf16 record with the body and encode graphs on OpenVINO too and
-  the decoder's input-layer GEMM split by OpenVINO's own kernel (the runtime before these levers);
-* ``openvino bf16``: the runtime as it serves (only the decoder on OpenVINO, the GEMM split into one per part);
-* ``openvino bf16, ReLU for SiLU`` (speed only): the same with every SiLU of the decoder replaced by ReLU in
-  OpenVINO's graph: the trained weights then give wrong points, so it has no deviation; it measures what a
-  decoder trained with ReLU would run at, the activation being the bf16 layers' largest cost besides the
-  dot products.
+* ``openvino bf16, no levers``: the manifest's bf16 record with the body and encode graphs on OpenVINO too, the
+  decoder's input-layer GEMM split by OpenVINO's own kernel, and the decoder as one compile of its dynamic shapes
+  whose per-point outputs are read-only arrays (which OpenVINO copies on every run);
+* ``openvino bf16, dynamic shapes``: only the decoder on OpenVINO and the GEMM split into one per part, but still
+  the one dynamic compile with read-only per-point arrays;
+* ``openvino bf16``: the runtime as it serves (a static compile per input shape, the per-point outputs kept as
+  OpenVINO tensors).
 
 The deviation is the largest point distance from onnxruntime fp32 over the bench poses. The header has the CPU,
 its ISA flags and the load average before and after. Needs the openvino extra and a CPU with bf16 dot products.
@@ -35,71 +35,78 @@ from bench_precision import POSES, load_line, parse_args  # noqa: E402
 from machine import cpu_info  # noqa: E402
 
 
-def relu_for_silu(model) -> int:
-    """Replace every Swish (SiLU) of ``model`` by a ReLU of the same input, in place; returns how many."""
-    import openvino.opset13 as ops
+def dynamic_session_class(rov):
+    """:class:`OpenVINOSession` as it ran before its static compiles: one compile of the graph's dynamic shapes for
+    every input, and the per-point outputs kept as read-only arrays."""
 
-    done = 0
-    for op in model.get_ordered_ops():
-        if op.get_type_name() == "Swish":
-            r = ops.relu(op.input_value(0))
-            r.set_friendly_name(f"{op.get_friendly_name()}/relu")
-            for t in list(op.output(0).get_target_inputs()):
-                t.replace_source_output(r.output(0))
-            done += 1
-    model.validate_nodes_and_infer_types()
-    return done
+    class DynamicSession(rov.OpenVINOSession):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self._arrays: dict[int, tuple] = {}
+
+        def _compiled(self, feed: dict):
+            return super()._compiled({})  # one key: the graph as read
+
+        def _per_point(self, req, compiled, keys_in, keys_out, values) -> dict:
+            tensors = super()._per_point(req, compiled, keys_in, keys_out, values)  # the kept ones: the same objects
+            hit = self._arrays.get(id(tensors))
+            if hit is None or hit[0] is not tensors:
+                hit = self._arrays[id(tensors)] = (tensors, {k: _read_only(t.data) for k, t in tensors.items()})
+            return hit[1]
+
+    return DynamicSession
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a = a.view()
+    a.flags.writeable = False
+    return a
 
 
 def configurations(path: Path, threads: int) -> dict:
-    """Name -> (bundle with its sessions open, whether its points are comparable)."""
+    """Name -> bundle with its sessions open, each with its levers in place."""
     from closet.export import bundle as bundle_mod
     from closet.export import runtime_openvino as rov
     from closet.export.bundle import load_bundle
 
-    def opened(precision: str = "fp32", graphs: tuple[str, ...] | None = None, split=None):
+    def opened(precision: str = "fp32", graphs: tuple[str, ...] | None = None, split=None, session=None):
         b = load_bundle(path, verify=False, threads=threads, spinning=False,
                         runtime="onnxruntime" if precision == "fp32" else "openvino", precision=precision)
-        keep = bundle_mod.OPENVINO_GRAPHS, rov.split_matmul_outputs
+        keep = bundle_mod.OPENVINO_GRAPHS, rov.split_matmul_outputs, rov.OpenVINOSession
         bundle_mod.OPENVINO_GRAPHS = graphs or keep[0]
         rov.split_matmul_outputs = split or keep[1]
+        rov.OpenVINOSession = session or keep[2]
         try:
-            b.open_sessions()  # the sessions are made now, with the lever in place
+            b.open_sessions()  # the sessions are made now, with the levers in place
         finally:
-            bundle_mod.OPENVINO_GRAPHS, rov.split_matmul_outputs = keep
+            bundle_mod.OPENVINO_GRAPHS, rov.split_matmul_outputs, rov.OpenVINOSession = keep
         return b
-
-    split = rov.split_matmul_outputs
 
     def no_split(model) -> int:  # the decoder as OpenVINO reads it, its input-layer GEMM's output split by OpenVINO
         return 0
 
-    def split_then_relu(model) -> int:  # the serving graph with ReLU in place of SiLU
-        done = split(model)
-        relu_for_silu(model)
-        return done
-
-    return {"onnxruntime fp32": (opened(), True),
-            "openvino bf16, every graph": (opened("bf16", ("body", "encode", "decode"), no_split), True),
-            "openvino bf16": (opened("bf16"), True),
-            "openvino bf16, ReLU for SiLU": (opened("bf16", None, split_then_relu), False)}
+    dynamic = dynamic_session_class(rov)
+    return {"onnxruntime fp32": opened(),
+            "openvino bf16, no levers": opened("bf16", ("body", "encode", "decode"), no_split, dynamic),
+            "openvino bf16, dynamic shapes": opened("bf16", None, None, dynamic),
+            "openvino bf16": opened("bf16")}
 
 
 def measure(path: Path, points: int, rounds: int, threads: int) -> dict:
     from closet.model.body.pose import preset_poses
 
     cfg = configurations(path, threads)
-    ref = cfg["onnxruntime fp32"][0]
+    ref = cfg["onnxruntime fp32"]
     bodies = [ref.pose_to_body(preset_poses()[k]) for k in POSES]
     base = [ref.clothe(v, A, points)[0] for v, A in bodies]
     rows = {}
-    for name, (b, comparable) in cfg.items():
+    for name, b in cfg.items():
         got = [b.clothe(v, A, points)[0] for v, A in bodies]  # also the warm-up
         dev = max(float(np.linalg.norm(g - r, axis=-1).max()) for g, r in zip(got, base)) * 1e3
-        rows[name] = {"times": [], "cpu": [], "max_mm": dev if comparable else None}
+        rows[name] = {"times": [], "cpu": [], "max_mm": dev}
     for i in range(rounds):
         v, A = bodies[i % len(bodies)]
-        for name, (b, _) in cfg.items():
+        for name, b in cfg.items():
             t, c = time.perf_counter(), time.process_time()
             b.clothe(v, A, points)
             rows[name]["times"].append(time.perf_counter() - t)
@@ -114,7 +121,7 @@ def table(results: dict) -> str:
         t0, c0 = (statistics.median(rows["onnxruntime fp32"][k]) for k in ("times", "cpu"))
         for name, r in rows.items():
             t, c = statistics.median(r["times"]), statistics.median(r["cpu"])
-            dev = "(other weights' points)" if r["max_mm"] is None else f"{r['max_mm']:.3f}"
+            dev = f"{r['max_mm']:.3f}"
             lines.append(f"| {bundle} | {name} | {t * 1e3:.1f} ({min(r['times']) * 1e3:.0f}-{max(r['times']) * 1e3:.0f}) | "
                          f"{t / t0:.2f} | {c * 1e3:.0f} ({c / c0:.2f}) | {dev} |")
     return "\n".join(lines) + "\n"
