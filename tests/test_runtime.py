@@ -256,7 +256,7 @@ def test_stages_cut_the_decoder_without_changing_it(shared_bundle):
 
     s = OpenVINOSession(ref.path / "decode.onnx")  # fp32, the per-point part cached
     with pytest.raises(RuntimeError, match="before its first run"):
-        s.stages
+        _ = s.stages
     p1, n1 = s.run(["points", "normals"], feed)
     assert [k for k, *_ in s.stages] == [PER_POINT, BEFORE]
     assert _deviation_mm(p0, p1) < 1e-2 and float(np.abs(n0 - n1).max()) < 1e-4
