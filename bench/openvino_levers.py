@@ -121,9 +121,8 @@ def table(results: dict) -> str:
         t0, c0 = (statistics.median(rows["onnxruntime fp32"][k]) for k in ("times", "cpu"))
         for name, r in rows.items():
             t, c = statistics.median(r["times"]), statistics.median(r["cpu"])
-            dev = f"{r['max_mm']:.3f}"
             lines.append(f"| {bundle} | {name} | {t * 1e3:.1f} ({min(r['times']) * 1e3:.0f}-{max(r['times']) * 1e3:.0f}) | "
-                         f"{t / t0:.2f} | {c * 1e3:.0f} ({c / c0:.2f}) | {dev} |")
+                         f"{t / t0:.2f} | {c * 1e3:.0f} ({c / c0:.2f}) | {r['max_mm']:.3f} |")
     return "\n".join(lines) + "\n"
 
 

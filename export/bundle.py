@@ -412,8 +412,8 @@ class Bundle:
         sess = session if session is not None else self.session("decode")
         # OpenVINO: one stream with its own threads, the chunks one after the other (its requests run side by side
         # from several Python threads gave wrong points)
-        workers = self.decode_workers if hasattr(sess, "io_binding") else 1
-        pad = not hasattr(sess, "io_binding")  # OpenVINO compiles each input shape (OpenVINOSession)
+        pad = not hasattr(sess, "io_binding")  # OpenVINO: it compiles each input shape (OpenVINOSession)
+        workers = 1 if pad else self.decode_workers
         rounds = -(-n * B // (workers * chunk))  # chunks per worker, so that every chunk has <= chunk rows
         step = max(1, -(-n // (workers * rounds)))  # equal chunks: no worker waits on a remainder
         if pad:  # few shapes: nearby point counts share a compile

@@ -382,7 +382,7 @@ class OpenVINOSession:
     ``closet calibrate`` measures the accuracy records with this class, as serving runs it."""
 
     CACHE_BYTES = 64 << 20  #: the per-point outputs kept: one 50K-point set of the default bundles
-    MAX_SHAPES = 4  #: input shapes whose compiles are kept (a compile of the default decoder takes about 0.4 s)
+    MAX_SHAPES = 4  #: input shapes whose compiles are kept (docs/api.md: what a compile costs)
 
     def __init__(self, path, threads: int = 0, bf16: list[str] | None = None,
                  int8: tuple[list[str], dict] | None = None, cached: tuple[str, ...] = ("point_index",)):
@@ -405,10 +405,9 @@ class OpenVINOSession:
         self._staged = bool(bf16 or self.cached)
         if self._staged:
             stages(model, bf16, self.cached)  # a region naming what the graph lacks fails here, not at the first run
-        self._compiles: dict[tuple, tuple[list, threading.local]] = {}  # by input shapes, most recently used last
+        self._compiles: dict[tuple, tuple[list, threading.local]] = {}  # by input shapes, most recently run last
         self._compile_lock = threading.Lock()
         self._pending: dict[tuple, threading.Event] = {}  # shapes being compiled now
-        self._last: tuple | None = None
         self._cache: dict[bytes, dict] = {}
         self._cache_lock = threading.Lock()
 
@@ -437,8 +436,7 @@ class OpenVINOSession:
             with self._compile_lock:
                 hit = self._compiles.pop(key, None)
                 if hit is not None:
-                    self._compiles[key] = hit  # most recently used last
-                    self._last = key
+                    self._compiles[key] = hit  # most recently run last
                     return hit
                 pending = self._pending.get(key)
                 if pending is None:
@@ -451,7 +449,6 @@ class OpenVINOSession:
                 self._compiles[key] = hit
                 while len(self._compiles) > self.MAX_SHAPES:
                     self._compiles.pop(next(iter(self._compiles)))  # the least recently used
-                self._last = key
             return hit
         finally:
             with self._compile_lock:
@@ -462,8 +459,8 @@ class OpenVINOSession:
         """``(stage, compiled model, inputs, outputs)`` per stage of the shape run most recently (what
         :meth:`runtime_precisions` reports); a session that has not run yet has none."""
         with self._compile_lock:
-            if self._last in self._compiles:
-                return self._compiles[self._last][0]
+            if self._compiles:
+                return self._compiles[next(reversed(self._compiles))][0]
         raise RuntimeError("the session has no compiled stages before its first run (each input shape compiles "
                            "on its first run)")
 
